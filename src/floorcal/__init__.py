@@ -1,0 +1,40 @@
+"""floorcal: calibrate a floor-facing camera from one photo of a floor pattern.
+
+The floor-to-image map is the 8-parameter projective map of the plane (Platonov 2007):
+solved exactly from four points, fitted over many, with its uncertainty.
+"""
+
+from .datasets import worked_example
+from .errors import (
+    ChainTooShortError,
+    ConvergenceError,
+    CornerDetectionError,
+    DegenerateGeometryError,
+    FloorcalError,
+    InputError,
+)
+from .exact import closed_form, exact_map, four_point_map, triangular_complexes
+from .projective import PARAMETER_NAMES, LineMap, ProjectiveMap, cross_ratio
+from .units import Length, parse_length
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "PARAMETER_NAMES",
+    "ChainTooShortError",
+    "ConvergenceError",
+    "CornerDetectionError",
+    "DegenerateGeometryError",
+    "FloorcalError",
+    "InputError",
+    "Length",
+    "LineMap",
+    "ProjectiveMap",
+    "closed_form",
+    "cross_ratio",
+    "exact_map",
+    "four_point_map",
+    "parse_length",
+    "triangular_complexes",
+    "worked_example",
+]

@@ -1,0 +1,69 @@
+"""What every subcommand shares: one-line errors, number parsing, output folders."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from ..errors import InputError
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line on stderr and exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class VertexHelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the hand-made layout of descriptions and epilogs."""
+
+
+def parse_numbers(text: str, count: int, what: str) -> list[float]:
+    """Split "1,2,3" into `count` floats, or raise InputError naming `what`."""
+    parts = [part for part in text.replace(" ", "").split(",") if part != ""]
+    if len(parts) != count:
+        raise InputError(f"{what} needs {count} comma-separated numbers, got {len(parts)} in {text!r}")
+    try:
+        return [float(part) for part in parts]
+    except ValueError:
+        raise InputError(f"{what} must be numbers, got {text!r}") from None
+
+
+def parse_frame(text: str) -> tuple[float, float]:
+    """Read a frame size "176x144" (width x height, pixels)."""
+    parts = text.lower().split("x")
+    if len(parts) != 2:
+        raise InputError(f"--frame must look like 176x144 (width x height in px), got {text!r}")
+    try:
+        P, Q = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise InputError(f"--frame must look like 176x144 (width x height in px), got {text!r}") from None
+    if not (0 < P < math.inf and 0 < Q < math.inf):
+        raise InputError(f"--frame width and height must be positive, got {text!r}")
+    return P, Q
+
+
+def print_json(document: dict) -> None:
+    """Print one JSON object on stdout."""
+    json.dump(document, sys.stdout, indent=2, allow_nan=False)
+    sys.stdout.write("\n")
+
+
+def prepare_out_dir(path: str | None, names: list[str], force: bool) -> Path | None:
+    """Create the output folder; refuse to overwrite any of `names` unless `force`."""
+    if path is None:
+        return None
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {path!r} exists and is not a folder")
+    clash = [name for name in names if (out / name).exists()]
+    if clash and not force:
+        raise InputError(
+            f"--out {path!r} already holds {', '.join(clash)}; pass --force to overwrite"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    return out
