@@ -107,3 +107,118 @@ def _horizon_top(H: ProjectiveMap, P: float) -> float:
     if abs(B) < 1e-15:
         return 0.0
     return float(min(-C / B, -(A * P + C) / B))
+
+
+# -- error fields over the frame ------------------------------------------------------
+
+
+def field_levels(*fields, linear_max_ratio: float = 30.0, count: int = 12) -> np.ndarray:
+    """Contour levels shared by one or more fields, in the paper's style.
+
+    Linear steps in a round size (1 mm steps for errors of a few cm) when the finite
+    values span less than `linear_max_ratio`; else 1-2-5 steps per decade (errors that
+    run from centimetres to kilometres).
+    """
+    values = np.concatenate([np.asarray(f, dtype=float).ravel() for f in fields])
+    values = values[np.isfinite(values) & (values > 0)]
+    if values.size == 0:
+        return np.array([0.0, 1.0])
+    low, high = np.percentile(values, 0.5), values.max()
+    if high <= linear_max_ratio * low:
+        raw = (high - low) / count
+        step = 10 ** np.floor(np.log10(raw))
+        step *= min((1, 2, 5, 10), key=lambda m: abs(m * step - raw))
+        return np.arange(np.floor(low / step) * step, high + step, step)
+    decades = np.arange(np.floor(np.log10(low)), np.ceil(np.log10(high)) + 1)
+    levels = np.array([m * 10**d for d in decades for m in (1, 2, 5)])
+    return levels[(levels >= levels[levels <= low].max(initial=levels[0])) & (levels <= high * 5)]
+
+
+def plot_field(values, grid, frame, *, ax=None, levels=None, unit: str = "cm",
+               title: str | None = None, label: str = "floor error", rect=None,
+               H: ProjectiveMap | None = None, cmap: str = "viridis"):
+    """A per-pixel field as filled contours with isolines, q down, as in the paper.
+
+    Parameters
+    ----------
+    values : (nq, np) array, floor units
+    grid : (nq, np, 2) array, pixels (floorcal.fields.frame_grid)
+    frame : (P, Q), pixels
+    ax : matplotlib Axes, optional
+    levels : array, optional
+        Contour levels (floorcal.plotting.field_levels); give the same levels to fields
+        shown side by side, so they share one colour scale.
+    rect : (p3, q3, p0, q0), optional
+        A calibration rectangle to outline.
+    H : ProjectiveMap, optional
+        Draws the horizon when it passes within half a frame of the top edge.
+    """
+    import matplotlib.colors as mcolors
+
+    if ax is None:
+        fig, (ax,) = _figure(1, width=6.0, height=4.8)
+    else:
+        fig = ax.figure
+    values = np.asarray(values, dtype=float)
+    levels = field_levels(values) if levels is None else np.asarray(levels)
+    logarithmic = levels.size > 2 and levels[0] > 0 and levels[-1] / levels[0] > 100
+    norm = mcolors.LogNorm(levels[0], levels[-1]) if logarithmic else None
+    shown = np.clip(np.where(np.isfinite(values), values, levels[-1]), levels[0], levels[-1])
+    filled = ax.contourf(grid[..., 0], grid[..., 1], shown, levels=levels, cmap=cmap, norm=norm,
+                         extend="neither")
+    lines = ax.contour(grid[..., 0], grid[..., 1], shown, levels=levels, colors="k",
+                       linewidths=0.5, norm=norm)
+    ax.clabel(lines, lines.levels[::2], fontsize=7, fmt="%g")
+    colorbar = fig.colorbar(filled, ax=ax, shrink=0.85)
+    colorbar.set_label(f"{label} [{unit}]")
+    P, Q = frame
+    if rect is not None:
+        p3, q3, p0, q0 = rect
+        ax.plot([p3, p0, p0, p3, p3], [q3, q3, q0, q0, q3], color="tab:red", lw=1.5,
+                label="calibration rectangle")
+    if H is not None and _horizon_top(H, P) > -0.5 * Q:
+        draw_horizon(ax, H, (0, P))
+    _image_axes(ax, (0, P), (0, Q))
+    if rect is not None or H is not None:
+        handles, _ = ax.get_legend_handles_labels()
+        if handles:
+            ax.legend(loc="lower right", fontsize=7)
+    if title:
+        ax.set_title(title, fontsize=10)
+    return fig
+
+
+def plot_fields_side_by_side(fields, grid, frame, titles, *, unit: str = "cm",
+                             label: str = "floor error", rect=None, H=None):
+    """Several fields on one colour scale (the same contour levels), in one row."""
+    fig, axes = _figure(len(fields), width=5.2, height=4.4)
+    levels = field_levels(*fields)
+    for ax, values, title in zip(axes, fields, titles):
+        plot_field(values, grid, frame, ax=ax, levels=levels, unit=unit, title=title,
+                   label=label, rect=rect, H=H)
+    fig.tight_layout()
+    return fig
+
+
+def plot_error_histogram(values, *, ax=None, unit: str = "cm", label: str = "floor error",
+                         title: str | None = None):
+    """Relative frequencies of error sizes over the frame (the paper's histograms)."""
+    if ax is None:
+        fig, (ax,) = _figure(1, width=5.0, height=3.5)
+    else:
+        fig = ax.figure
+    values = np.asarray(values, dtype=float).ravel()
+    values = values[np.isfinite(values)]
+    levels = field_levels(values)
+    edges = np.unique(np.concatenate([[min(levels[0], values.min())], levels, [values.max()]]))
+    counts, edges = np.histogram(values, bins=edges)
+    ax.bar(np.arange(len(counts)), counts / counts.sum(), width=0.9, color="tab:blue")
+    ax.set_xticks(np.arange(len(counts)))
+    ax.set_xticklabels([f"{a:.3g}-{b:.3g}" for a, b in zip(edges[:-1], edges[1:])],
+                       rotation=60, ha="right", fontsize=7)
+    ax.set_xlabel(f"{label} [{unit}]")
+    ax.set_ylabel("relative frequency")
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
