@@ -4,6 +4,7 @@ The floor-to-image map is the 8-parameter projective map of the plane (Platonov 
 solved exactly from four points, fitted over many, with its uncertainty.
 """
 
+from .correspondences import Correspondences
 from .datasets import worked_example
 from .errors import (
     ChainTooShortError,
@@ -14,6 +15,7 @@ from .errors import (
     InputError,
 )
 from .exact import closed_form, exact_map, four_point_map, triangular_complexes
+from .fit import CramerRaoBound, FitResult, UncertaintyField, cramer_rao_bound, fit_map, fit_points
 from .projective import PARAMETER_NAMES, LineMap, ProjectiveMap, cross_ratio
 from .units import Length, parse_length
 
@@ -24,15 +26,22 @@ __all__ = [
     "ChainTooShortError",
     "ConvergenceError",
     "CornerDetectionError",
+    "Correspondences",
+    "CramerRaoBound",
     "DegenerateGeometryError",
+    "FitResult",
     "FloorcalError",
     "InputError",
     "Length",
     "LineMap",
     "ProjectiveMap",
+    "UncertaintyField",
     "closed_form",
+    "cramer_rao_bound",
     "cross_ratio",
     "exact_map",
+    "fit_map",
+    "fit_points",
     "four_point_map",
     "parse_length",
     "triangular_complexes",
