@@ -222,3 +222,40 @@ def plot_error_histogram(values, *, ax=None, unit: str = "cm", label: str = "flo
         ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return fig
+
+
+# -- least squares (fit) -----------------------------------------------------------------
+
+
+def plot_uncertainty_field(field, fit=None, *, ax=None, levels=None, unit: str = "cm",
+                           title: str | None = None, label: str = "95% floor error radius"):
+    """The 95% floor error radius over the frame (floorcal.fit.UncertaintyField), with the
+    calibration points: inliers as white dots, outliers as red crosses.
+
+    Parameters
+    ----------
+    field : UncertaintyField
+    fit : FitResult or CramerRaoBound, optional
+        Draws its points and horizon.
+    levels : array, optional
+        Contour levels shared with other panels.
+    """
+    H = getattr(fit, "map", None)
+    if title is None and fit is not None and hasattr(fit, "correspondences"):
+        title = f"{fit.correspondences.n} points, loss {fit.loss}, noise model: {fit.model}"
+    fig = plot_field(field.radius95, field.grid, field.frame, ax=ax, levels=levels, unit=unit,
+                     title=title, label=label, H=H)
+    ax = fig.axes[0] if ax is None else ax
+    if fit is not None:
+        if hasattr(fit, "correspondences"):
+            pixels, good = fit.correspondences.image_pq, fit.inliers
+        else:
+            pixels = fit.map.to_image(fit.floor_xy)
+            good = np.ones(len(pixels), dtype=bool)
+        ax.plot(*pixels[good].T, "o", ms=3, mfc="white", mec="k", mew=0.5, label="calibration points")
+        if (~good).any():
+            ax.plot(*pixels[~good].T, "x", ms=5, color="tab:red", label="outliers")
+        ax.set_xlim(0, field.frame[0])
+        ax.set_ylim(field.frame[1], 0)
+        ax.legend(loc="lower right", fontsize=7)
+    return fig

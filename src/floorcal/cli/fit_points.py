@@ -1,0 +1,160 @@
+"""``floorcal fit-points``: the least-squares map from many floor points and their pixels."""
+
+from __future__ import annotations
+
+from ._common import VertexHelpFormatter, parse_frame, prepare_out_dir, print_json
+
+FIGURE = "uncertainty_field.png"
+
+EPILOG = """\
+points.csv: a header row, then one row per point (lines starting with # are skipped):
+  x,y,p,q                 floor point (x forward, y left, in --unit) and its pixel (px)
+  optional per point:     sigma_px  or  cov_pp,cov_pq,cov_qq     (pixel noise, px / px^2)
+                          sigma_floor  or  cov_xx,cov_xy,cov_yy  (floor noise, unit / unit^2)
+
+what is minimized:
+  no noise given, or --sigma-px only   reprojection error in the image (pixel noise)
+  --sigma-floor only                   floor error of the points seen at the pixels
+  both                                 errors in variables (Gold Standard): pixel and
+                                       floor errors, the true floor points fitted too
+
+example:
+  floorcal fit-points corners.csv --sigma-px 0.3 --sigma-floor 0.5 --loss cauchy --out fit/
+"""
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "fit-points",
+        help="the least-squares map from many floor points and their pixels, with its covariance",
+        description="Fit the 8 parameters to N >= 4 pairs of floor points and pixels under "
+        "the noise you state, with their covariance, outlier flags and (with --out) the "
+        "uncertainty field over the frame.",
+        epilog=EPILOG,
+        formatter_class=VertexHelpFormatter,
+    )
+    parser.add_argument("points", metavar="points.csv", help="the point pairs (format below)")
+    parser.add_argument("--sigma-px", type=float, metavar="PX",
+                        help="pixel noise, standard deviation per coordinate in px (default: "
+                        "none stated; with no noise stated at all it is estimated from the "
+                        "residuals)")
+    parser.add_argument("--sigma-floor", type=float, metavar="LEN",
+                        help="floor noise, standard deviation per coordinate in --unit "
+                        "(default: the floor points are exact)")
+    parser.add_argument("--loss", default="linear", choices=("linear", "huber", "cauchy"),
+                        help="linear: least squares; huber, cauchy: robust to outliers, with "
+                        "a robust start (default: linear)")
+    parser.add_argument("--estimate-scale", action="store_true",
+                        help="scale the stated noise by a factor estimated from the residuals")
+    parser.add_argument("--unit", default="cm", help="floor unit of x, y (default: cm)")
+    parser.add_argument("--frame", metavar="PxQ",
+                        help="frame width x height in px, for the uncertainty field (default: "
+                        "the smallest frame from (0, 0) holding all the pixels)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the robust start's sampling (default: 0)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--out", metavar="DIR",
+                        help=f"write {FIGURE}: the 95%% floor error over the frame")
+    parser.add_argument("--force", action="store_true", help="overwrite files in --out")
+    parser.set_defaults(run=run)
+
+
+MODELS = {
+    "pixel": "pixel noise: the reprojection error in the image",
+    "floor": "floor noise: the floor error of the points seen at the pixels",
+    "both": "pixel and floor noise: errors in variables (Gold Standard)",
+}
+
+
+def _finite_or_none(values):
+    import math
+
+    return [[None if not math.isfinite(v) else v for v in row] for row in values]
+
+
+def run(args) -> int:
+    import math
+
+    import numpy as np
+
+    from ..correspondences import Correspondences, read_csv
+    from ..errors import InputError
+    from ..fit import fit_map
+    from ..projective import PARAMETER_NAMES
+    from ..report import format_map, map_summary
+    from ..units import check_unit
+
+    unit = check_unit(args.unit)
+    frame = parse_frame(args.frame) if args.frame else None
+    floor_xy, image_pq, column_px, column_floor = read_csv(args.points)
+    for flag, value, column, name in (("--sigma-px", args.sigma_px, column_px, "sigma_px"),
+                                      ("--sigma-floor", args.sigma_floor, column_floor, "sigma_floor")):
+        if value is not None and column is not None:
+            raise InputError(f"{args.points!r} has per-point {name} columns: do not give {flag} too")
+        if value is not None and not (value >= 0 and math.isfinite(value)):
+            raise InputError(f"{flag} must be a number >= 0, got {value!r}")
+    corr = Correspondences.from_sigmas(
+        floor_xy, image_pq,
+        column_px if column_px is not None else args.sigma_px,
+        column_floor if column_floor is not None else args.sigma_floor,
+    )
+    fit = fit_map(corr, loss=args.loss, estimate_scale=True if args.estimate_scale else None,
+                  rng=args.seed)
+    if frame is None:
+        frame = (float(np.ceil(image_pq[:, 0].max())), float(np.ceil(image_pq[:, 1].max())))
+    out = prepare_out_dir(args.out, [FIGURE], args.force)
+
+    if out is not None:
+        from ..plotting import plot_uncertainty_field
+
+        field = fit.uncertainty_field(frame, step=max(frame) / 200.0)
+        figure = plot_uncertainty_field(field, fit, unit=unit)
+        figure.savefig(out / FIGURE, dpi=90)
+
+    std = fit.std
+    if args.json:
+        document = {
+            **map_summary(fit.map, unit),
+            "covariance": _finite_or_none(fit.covariance.tolist()),
+            "std": {name: (float(s) if math.isfinite(s) else None) for name, s in zip(PARAMETER_NAMES, std)},
+            "rms_residual_px": fit.rms_residual_px,
+            "n_points": corr.n,
+            "n_inliers": fit.n_inliers,
+            "inliers": fit.inliers.tolist(),
+            "model": fit.model,
+            "loss": fit.loss,
+            "noise_scale": fit.noise_scale if math.isfinite(fit.noise_scale) else None,
+            "scale_estimated": fit.scale_estimated,
+            "convergence": {"iterations": fit.convergence.iterations,
+                            "cost": fit.convergence.cost,
+                            "gradient_norm": fit.convergence.gradient_norm},
+            "frame": list(frame),
+        }
+        if out is not None:
+            document["figure"] = str(out / FIGURE)
+        print_json(document)
+        return 0
+
+    print(f"least-squares map: floor ({unit}) -> image (px), {corr.n} points, loss {fit.loss}")
+    print(f"  noise model: {MODELS[fit.model]}")
+    if fit.scale_estimated:
+        what = "pixel noise" if corr.cov_px is None and corr.cov_floor is None else "noise scale factor"
+        scale = "n/a (no redundant points)" if math.isnan(fit.noise_scale) else f"{fit.noise_scale:.4g}"
+        print(f"  {what} estimated from the residuals: {scale}" + (" px" if what == "pixel noise" and not math.isnan(fit.noise_scale) else ""))
+    print(f"  inliers: {fit.n_inliers} of {corr.n}; rms reprojection residual of the inliers "
+          f"{fit.rms_residual_px:.4g} px")
+    if fit.n_inliers < corr.n:
+        outliers = np.flatnonzero(~fit.inliers)
+        listed = ", ".join(str(i) for i in outliers[:20]) + (" ..." if len(outliers) > 20 else "")
+        print(f"  outliers (rows, from 0): {listed}")
+    print(f"  solver: {fit.convergence.iterations} iterations, final cost "
+          f"{fit.convergence.cost:.6g} (about {2 * fit.n_inliers - 8} expected)")
+    print(format_map(fit.map, unit, frame=frame, std=None if np.isnan(std).any() else std))
+    centre = (frame[0] / 2, frame[1] / 2)
+    C = fit.floor_covariance(centre)
+    if np.isfinite(C).all():
+        print(f"floor point at the frame centre ({centre[0]:g}, {centre[1]:g}) px: "
+              f"std x {math.sqrt(C[0, 0]):.3g} {unit}, std y {math.sqrt(C[1, 1]):.3g} {unit}")
+    if out is not None:
+        print(f"wrote {out / FIGURE}")
+    return 0
