@@ -70,8 +70,15 @@ def _checked_covariance(values, n: int, name: str, unit: str) -> np.ndarray | No
             f"(shape ({n}, 2, 2)), got shape {values.shape}"
         )
     if values.strides[0] == 0:  # one covariance for every point: check it once
-        one = _checked_covariance(values[:1].copy(), 1, name, unit)
-        return np.broadcast_to(one[0], (n, 2, 2))
+        (s00, s01), (s10, s11) = values[0].tolist()
+        if not all(map(math.isfinite, (s00, s01, s10, s11))):
+            raise InputError(f"{name} has NaN or infinite entries")
+        if abs(s01 - s10) > SYMMETRY_RTOL * (abs(s00) + abs(s11)):
+            raise InputError(f"{name}: the covariances of rows 0, 1, 2, 3, 4 are not symmetric ({unit}^2)")
+        if s00 <= 0 or s00 * s11 - s01 * s10 <= 0:
+            raise InputError(f"{name}: the covariances of rows 0, 1, 2, 3, 4 are not positive definite ({unit}^2)")
+        one = np.array([[s00, 0.5 * (s01 + s10)], [0.5 * (s01 + s10), s11]])
+        return np.broadcast_to(one, (n, 2, 2))
     if not np.isfinite(values).all():
         raise InputError(f"{name} has NaN or infinite entries")
     s00, s01, s10, s11 = values[:, 0, 0], values[:, 0, 1], values[:, 1, 0], values[:, 1, 1]
@@ -179,9 +186,11 @@ class Correspondences:
         sigma_floor : float, (N,) or (N, 2, 2) array_like, optional
             Floor noise likewise, floor units (covariances in floor units^2).
         """
-        floor = as_points(floor_xy, "floor_xy")
-        n = len(floor)
-        return cls(floor, image_pq, _sigma_as_covariance(sigma_px, n, "sigma_px", "px"),
+        try:
+            n = len(floor_xy)
+        except TypeError:
+            n = 0  # not a sequence: the constructor says what is wrong
+        return cls(floor_xy, image_pq, _sigma_as_covariance(sigma_px, n, "sigma_px", "px"),
                    _sigma_as_covariance(sigma_floor, n, "sigma_floor", "floor units"))
 
     @property

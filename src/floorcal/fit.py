@@ -153,16 +153,19 @@ def _mapped_function(with_x: bool, shared: bool, blocks: int):
 _BUFFERS = threading.local()
 
 
-def _run(function, arguments, outputs) -> None:
-    """Evaluate a casadi function on C-contiguous float64 arrays, into `outputs`.
-
-    Each thread keeps one casadi buffer per function, so calls cost about a microsecond.
-    """
+def _buffer(function):
+    """This thread's casadi buffer for `function` (buffer, evaluate): arguments and
+    results are bound to it before each evaluation, so a call costs about a microsecond."""
     cache = _BUFFERS.__dict__.setdefault("buffers", {})
     entry = cache.get(id(function))
     if entry is None or entry[0] is not function:
         entry = cache[id(function)] = (function, *function.buffer())
-    _, buffer, evaluate = entry
+    return entry[1], entry[2]
+
+
+def _run(function, arguments, outputs) -> None:
+    """Evaluate a casadi function on C-contiguous float64 arrays, into `outputs`."""
+    buffer, evaluate = _buffer(function)
     for i, array in enumerate(arguments):
         buffer.set_arg(i, memoryview(array))
     for i, array in enumerate(outputs):
@@ -192,7 +195,6 @@ class _Kernel:
         self.padded = blocks * _BLOCK
         self.with_x = with_x
         self.function = _mapped_function(with_x, True, blocks)
-        self.buffer, self.evaluate = self.function.buffer()
         self.x, self.p = _pad(x, self.padded), _pad(p, self.padded)
         self.l = _pad(l, self.padded, 0.0)
 
@@ -200,14 +202,13 @@ class _Kernel:
         """The same kernel with the points outside `mask` (N,) given zero weight."""
         other = object.__new__(_Kernel)
         other.__dict__.update(self.__dict__)
-        other.buffer, other.evaluate = self.function.buffer()
         other.l = self.l.copy()
         other.l[: self.n][~mask] = 0.0
         return other
 
     def __call__(self, theta: np.ndarray, x: np.ndarray | None = None):
         """(r (P, 2), J (P, 2, 8)[, A (P, 2, 2)]) at `theta`, for points `x` (P, 2) if given."""
-        buffer = self.buffer
+        buffer, evaluate = _buffer(self.function)
         r = np.empty((self.padded, 2))
         J = np.empty((self.padded, 2, 8))
         buffer.set_arg(0, memoryview(theta))
@@ -219,9 +220,9 @@ class _Kernel:
         if self.with_x:
             A = np.empty((self.padded, 2, 2))
             buffer.set_res(2, memoryview(A))
-            self.evaluate()
+            evaluate()
             return r, J, A
-        self.evaluate()
+        evaluate()
         return r, J
 
 
@@ -316,14 +317,12 @@ def _inverse_spd(M: np.ndarray) -> np.ndarray:
     """
     scale = 1.0 / np.sqrt(np.abs(np.diagonal(M)) + 1e-300)
     scaled = M * scale[:, None] * scale
-    lapack = _lapack()
-    factor, info = lapack.dpotrf(scaled, lower=1)
-    if info != 0:
-        raise DegenerateGeometryError(_UNDETERMINED)
-    inverse, info = lapack.dpotri(factor, lower=1)
+    # Cholesky solve against the identity: LAPACK's dpotri would be as exact, but
+    # OpenBLAS runs it on worker threads that take milliseconds to wake on a busy machine.
+    _, inverse, info = _lapack().dposv(scaled, np.eye(8), lower=1)
     if info != 0 or not 8.0 * np.trace(inverse) < _MAX_CONDITION:
         raise DegenerateGeometryError(_UNDETERMINED)
-    inverse = np.tril(inverse) + np.tril(inverse, -1).T
+    inverse = 0.5 * (inverse + inverse.T)
     return inverse * scale[:, None] * scale
 
 
@@ -1334,12 +1333,13 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
         weight = np.zeros(state.z.shape)
         weight[:n] = inliers
         w2 = np.repeat(weight, 2)[:, None]
-    J = state.pieces[0].reshape(-1, 8)
-    Ju = J * w2 if robust else J
-    information = Ju.T @ J
-    if problem.model == "both":
-        ET, WT = state.pieces[1].reshape(-1, 8), state.pieces[2].reshape(-1, 8)
-        information = information - (ET * w2 if robust else ET).T @ WT
+        J = state.pieces[0].reshape(-1, 8)
+        information = (J * w2).T @ J
+        if problem.model == "both":
+            ET, WT = state.pieces[1].reshape(-1, 8), state.pieces[2].reshape(-1, 8)
+            information = information - (ET * w2).T @ WT
+    else:  # all points, weight 1: the solver's own matrix
+        information = state.information * solver_scale2
     information = 0.5 * (information + information.T)
     factor = scale2 / _EFFICIENCY[loss] if robust else scale2
     cov_solved = _inverse_spd(information) * factor
