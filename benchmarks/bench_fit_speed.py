@@ -1,0 +1,98 @@
+"""Speed of floorcal.fit_points beside cv2.findHomography and scikit-image, same process.
+
+For each N, one seeded random floor camera and a floor grid of about N corners with
+0.5 px pixel noise and 0.5 cm floor noise. Every repetition calls each method once on
+the same data, interleaved, so that a busy machine slows all of them alike; the table
+gives the median time per call over the repetitions, and the ratio of floorcal's median
+to cv2.findHomography method 0's (also the median of the per-repetition ratios). The
+machine is shared with other work: timings are noisy, medians are reported for that
+reason. floorcal's time includes validation, the covariance and the result object; the
+first call of a new N builds its casadi function (not timed: a warm-up call precedes).
+
+Run from the repository root: python benchmarks/bench_fit_speed.py [--repeats 400]
+Writes benchmarks/results/bench_fit_speed.json.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # see bench_fit_accuracy.py
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+from skimage.transform import ProjectiveTransform  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_fit_accuracy import grid_of_about, random_camera  # noqa: E402
+
+from floorcal import fit_points  # noqa: E402
+
+RESULTS = Path(__file__).with_name("results") / "bench_fit_speed.json"
+SIZES = (4, 9, 16, 25, 50, 100, 200, 500)
+
+
+def methods(sigma_px, sigma_floor):
+    return {
+        "cv2 method 0": lambda xy, pq: cv2.findHomography(xy, pq, 0),
+        "cv2 RANSAC": lambda xy, pq: cv2.findHomography(xy, pq, cv2.RANSAC, 3.0),
+        "skimage": lambda xy, pq: ProjectiveTransform.from_estimate(xy, pq),
+        "floorcal (no noise stated)": lambda xy, pq: fit_points(xy, pq),
+        "floorcal sigma_px": lambda xy, pq: fit_points(xy, pq, sigma_px=sigma_px),
+        "floorcal sigma_floor": lambda xy, pq: fit_points(xy, pq, sigma_floor=sigma_floor),
+        "floorcal both": lambda xy, pq: fit_points(xy, pq, sigma_px=sigma_px, sigma_floor=sigma_floor),
+        "floorcal both, cauchy": lambda xy, pq: fit_points(xy, pq, sigma_px=sigma_px, sigma_floor=sigma_floor,
+                                                           loss="cauchy"),
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--repeats", type=int, default=400)
+    parser.add_argument("--out", default=str(RESULTS))
+    args = parser.parse_args(argv)
+    rng = np.random.default_rng(2007)
+    H, frame = random_camera(rng)
+    rows = []
+    names = list(methods(0.5, 0.5))
+    print(f"median time per call, microseconds ({args.repeats} interleaved repetitions); "
+          "ratio = floorcal / cv2 method 0")
+    print(f"{'N':>4} " + " ".join(f"{name[:22]:>22}" for name in names))
+    for count in SIZES:
+        xy_true = grid_of_about(H, frame, count, rng)
+        pq = H.to_image(xy_true) + rng.normal(0, 0.5, xy_true.shape)
+        xy = xy_true + rng.normal(0, 0.5, xy_true.shape)
+        calls = methods(0.5, 0.5)
+        for call in calls.values():
+            call(xy, pq)  # warm-up: builds the casadi function for this N
+        times = {name: np.empty(args.repeats) for name in calls}
+        for k in range(args.repeats):
+            for name, call in calls.items():
+                start = time.perf_counter()
+                call(xy, pq)
+                times[name][k] = time.perf_counter() - start
+        base = times["cv2 method 0"]
+        row = {"n": len(xy), "times_us": {}, "ratio_to_cv2_method0": {}, "median_of_ratios": {}}
+        for name, t in times.items():
+            row["times_us"][name] = float(np.median(t) * 1e6)
+            row["ratio_to_cv2_method0"][name] = float(np.median(t) / np.median(base))
+            row["median_of_ratios"][name] = float(np.median(t / base))
+        rows.append(row)
+        print(f"{len(xy):4d} " + " ".join(
+            f"{row['times_us'][name]:9.0f} ({row['ratio_to_cv2_method0'][name]:5.2f}x)  " for name in names), flush=True)
+    document = {"description": __doc__.split("\n\n")[1].replace("\n", " "), "frame": list(frame),
+                "opencv": cv2.__version__, "repeats": args.repeats, "rows": rows}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(document, indent=1))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
