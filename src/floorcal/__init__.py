@@ -4,6 +4,20 @@ The floor-to-image map is the 8-parameter projective map of the plane (Platonov 
 solved exactly from four points, fitted over many, with its uncertainty.
 """
 
+from .bounds import (
+    BoxWorstCase,
+    ErrorField,
+    Majorant,
+    RectangleScan,
+    Variations,
+    box_worst_case,
+    error_field,
+    first_order_variations,
+    floor_sensitivity,
+    majorant,
+    rectangle_scan,
+    sign_vectors,
+)
 from .datasets import worked_example
 from .errors import (
     ChainTooShortError,
@@ -21,6 +35,11 @@ __version__ = "0.1.0"
 
 __all__ = [
     "PARAMETER_NAMES",
+    "BoxWorstCase",
+    "ErrorField",
+    "Majorant",
+    "RectangleScan",
+    "Variations",
     "ChainTooShortError",
     "ConvergenceError",
     "CornerDetectionError",
@@ -30,11 +49,18 @@ __all__ = [
     "Length",
     "LineMap",
     "ProjectiveMap",
+    "box_worst_case",
     "closed_form",
     "cross_ratio",
+    "error_field",
     "exact_map",
+    "first_order_variations",
+    "floor_sensitivity",
     "four_point_map",
+    "majorant",
     "parse_length",
+    "rectangle_scan",
+    "sign_vectors",
     "triangular_complexes",
     "worked_example",
 ]
