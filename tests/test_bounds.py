@@ -287,14 +287,15 @@ def test_a_step_gives_a_coarser_grid(trikol, exact):
 
 
 @pytest.mark.slow
-def test_float32_scan_on_a_large_frame(camera_maps):
-    """A 640 x 480 frame of a random camera, against a float64 enumeration."""
-    camera, H = camera_maps[3]
+@pytest.mark.parametrize("camera, delta", [(3, 0.5), (11, 0.1)])
+def test_float32_scan_on_a_large_frame(camera_maps, camera, delta):
+    """A 640 x 480 frame of a random camera, 5 mm and 1 mm errors, against float64."""
+    _, H = camera_maps[camera]
     frame = (640, 480)
     corners = np.array([[640, 480], [0, 480], [640, 0], [0, 0]], dtype=float)
     quad = H.inverse().to_image(corners)  # floor points of the frame's corners
-    field = error_field(quad, frame, delta=0.5, step=2.0)
-    quads = quad[None] + 0.5 * sign_vectors().reshape(256, 4, 2)
+    field = error_field(quad, frame, delta=delta, step=4.0)
+    quads = quad[None] + delta * sign_vectors().reshape(256, 4, 2)
     coefficients = closed_form(quads, frame).coefficients
     nominal = exact_map(quad, frame=frame).to_floor(field.grid)
     largest = np.zeros(field.grid.shape)

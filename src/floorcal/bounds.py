@@ -53,15 +53,16 @@ METHODS = ("exact", "linear", "box", "majorant")
 # The exact field is scanned in float32 (twice the speed of float64 and half the
 # memory traffic), then the error of the vector each pixel picked is computed again in
 # float64. The scan works on the differences of the perturbed and nominal inverse maps,
-# so its rounding is relative to the error itself: measured 3e-6 relative on the worked
-# example and a 1920 x 1080 frame (tests/test_bounds.py). It can therefore rank two
-# vectors whose errors differ by less than SCAN_RTOL the wrong way round, and the
-# reported maximum can fall short of the true one by that much.
+# so its rounding is relative to the error itself: it can rank two vectors whose errors
+# differ by less than SCAN_RTOL the wrong way round, and the reported maximum can fall
+# short of the true one by that much (measured: below 3e-6 on the worked example and on
+# random cameras, for errors of 1 mm to 1 cm; tests/test_bounds.py).
 SCAN_RTOL = 1e-5
 # Pixels per block of work: large enough that numpy's per-call overhead and the
-# interpreter lock stay small beside the arithmetic (so two threads run twice as fast),
-# small enough that a block's dozen float32 buffers stay near the 2 MB L2 cache.
-_BLOCK_PIXELS = 1 << 17
+# interpreter lock stay small beside the arithmetic (so two threads run nearly twice as
+# fast), small enough that a block's float32 buffers stay near the 2 MB L2 cache
+# (measured best of 2^15 .. 2^18 on a 1920 x 1080 frame).
+_BLOCK_PIXELS = 1 << 16
 # Sensitivities smaller than this, relative to the largest of the pixel's eight, are
 # rounding noise (a corner pixel's floor point is one vertex, and depends on no other
 # coordinate): they do not count as a change of sign in the box method's test.
@@ -708,68 +709,67 @@ def _vertex_scan(N0, Nk, p, q):
     map k sees no floor at the pixel (no finite bound), NaN where the nominal map sees
     none.
 
-    The scan runs in float32 on the differences E_k = N_k - N_0, which keeps its
-    rounding relative to the errors themselves:
-    x_k - x_0 = (E_k,u.r - x_0 E_k,w.r) / W_k.r. The winner of each pixel is then
-    evaluated again in float64 (SCAN_RTOL).
+    Per block of rows and per map, in float32 and preallocated buffers: the
+    differences E_k = N_k - N_0 of the perturbed and nominal forms, each evaluated as
+    one broadcast sum of a row and a column term, give
+    x_k - x_0 = (E_k,u.r - x_0 E_k,w.r) / w_k (and likewise y, both at once), whose
+    rounding is relative to the error itself rather than to the floor coordinates;
+    then the running maximum and its vector. The winner of each pixel is evaluated
+    again in float64 (SCAN_RTOL).
     """
     f32 = np.float32
-    K = len(Nk)
     E = Nk - N0
-    Ep = (E[:, :, 0, None] * p).astype(f32)  # (K, 3, np)
+    Ep = (E[:, :, 0, None] * p).astype(f32)  # (K, 3, np): the p terms of the differences
     corners = np.array([[p[0], q[0], 1.0], [p[-1], q[0], 1.0], [p[0], q[-1], 1.0], [p[-1], q[-1], 1.0]])
-    crossing = np.any(corners @ Nk[:, 2].T <= 0, axis=0)  # W_k changes sign on the grid
+    crossing = np.any(corners @ Nk[:, 2].T <= 0, axis=0)  # w_k changes sign on the grid
     nq, npix = len(q), len(p)
-    max_dx = np.empty((nq, npix))
-    max_dy = np.empty((nq, npix))
-    arg_x = np.empty((nq, npix), np.int16)
-    arg_y = np.empty((nq, npix), np.int16)
+    out = np.empty((2, nq, npix))
+    out_arg = np.empty((2, nq, npix), np.int16)
 
     def work(i0: int, i1: int) -> None:
         qq = q[i0:i1]
-        shape = (i1 - i0, npix)
+        rows = i1 - i0
         r = np.stack(np.broadcast_arrays(p[None, :], qq[:, None], 1.0), axis=-1)  # (rows, np, 3)
         u0, v0, w0 = np.moveaxis(r @ N0.T, -1, 0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            x0, y0 = u0 / w0, v0 / w0
-        x0_32, y0_32, w0_32 = x0.astype(f32), y0.astype(f32), w0.astype(f32)
-        Eq = (E[:, :, 1, None] * qq + E[:, :, 2, None]).astype(f32)  # (K, 3, rows)
-        eu, ev, ew, wk, t = (np.empty(shape, f32) for _ in range(5))
-        beyond = np.empty(shape, bool)
-        better = np.empty(shape, bool)
-        bx, by = np.full(shape, -1.0, f32), np.full(shape, -1.0, f32)
-        ax, ay = np.zeros(shape, np.int16), np.zeros(shape, np.int16)
+            xy0 = np.stack([u0 / w0, v0 / w0])
+        xy0_32, w0_32 = xy0.astype(f32), w0.astype(f32)
+        Eq = (E[:, :, 1, None] * qq + E[:, :, 2, None]).astype(f32)  # (K, 3, rows): q and 1 terms
+        euv, t = np.empty((2, rows, npix), f32), np.empty((2, rows, npix), f32)
+        ew, wk = np.empty((rows, npix), f32), np.empty((rows, npix), f32)
+        beyond = np.empty((rows, npix), bool)
+        better = np.empty((2, rows, npix), bool)
+        best = np.full((2, rows, npix), -1.0, f32)
+        arg = np.zeros((2, rows, npix), np.int16)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            for k in range(K):
-                np.add(Ep[k, 0][None, :], Eq[k, 0][:, None], out=eu)
-                np.add(Ep[k, 1][None, :], Eq[k, 1][:, None], out=ev)
+            for k in range(len(Nk)):
                 np.add(Ep[k, 2][None, :], Eq[k, 2][:, None], out=ew)
                 np.add(w0_32, ew, out=wk)
                 if crossing[k]:
                     np.less_equal(wk, 0, out=beyond)
                 np.divide(1, wk, out=wk)
-                for e, c0, best, arg in ((eu, x0_32, bx, ax), (ev, y0_32, by, ay)):
-                    np.multiply(c0, ew, out=t)
-                    np.subtract(e, t, out=t)
-                    np.multiply(t, wk, out=t)
-                    np.abs(t, out=t)
-                    if crossing[k]:
-                        np.copyto(t, np.inf, where=beyond)
-                    np.greater(t, best, out=better)
-                    np.maximum(best, t, out=best)
-                    np.copyto(arg, k, where=better)
+                np.add(Ep[k, :2, None, :], Eq[k, :2, :, None], out=euv)
+                np.multiply(xy0_32, ew, out=t)
+                np.subtract(euv, t, out=t)
+                np.multiply(t, wk, out=t)
+                np.abs(t, out=t)
+                if crossing[k]:
+                    np.copyto(t, np.inf, where=beyond)
+                np.greater(t, best, out=better)
+                np.copyto(best, t, where=better)
+                np.copyto(arg, k, where=better)
             # The winners again, in float64.
-            for row, best, arg, c0, out, out_arg in ((0, bx, ax, x0, max_dx, arg_x), (1, by, ay, y0, max_dy, arg_y)):
-                Ek, Wk = E[arg, row], Nk[arg, 2]  # (rows, np, 3)
-                numerator = np.einsum("...k,...k->...", r, Ek) - c0 * np.einsum("...k,...k->...", r, E[arg, 2])
-                value = np.abs(numerator / np.einsum("...k,...k->...", r, Wk))
-                value[np.isinf(best)] = np.inf
+            for row in (0, 1):
+                a = arg[row]
+                numerator = np.einsum("...k,...k->...", r, E[a, row]) - xy0[row] * np.einsum("...k,...k->...", r, E[a, 2])
+                value = np.abs(numerator / np.einsum("...k,...k->...", r, Nk[a, 2]))
+                value[np.isinf(best[row])] = np.inf
                 value[~(w0 > 0)] = np.nan
-                out[i0:i1] = value
-                out_arg[i0:i1] = arg
+                out[row, i0:i1] = value
+                out_arg[row, i0:i1] = a
 
     _run_blocks(work, _blocks(nq, npix))
-    return max_dx, max_dy, arg_x, arg_y
+    return out[0], out[1], out_arg[0], out_arg[1]
 
 
 def _linear_scan(N0, L, p, q, delta: float):
@@ -936,19 +936,24 @@ class ErrorField:
                "frame": list(self.frame), "rect": list(self.rect), "quad": self.quad.tolist(),
                "calibration_quad": self.calibration_quad.tolist()}  # fmt: skip
         for c in ("x", "y"):
-            value = self.max_error(c)
-            out[f"max_error_{c}"] = value if np.isfinite(value) else None
-            out[f"max_finite_error_{c}"] = self.max_finite_error(c)
+            out[f"max_error_{c}"] = _number(self.max_error(c))
+            out[f"max_finite_error_{c}"] = _number(self.max_finite_error(c))
             out[f"argmax_pixel_{c}"] = list(self.argmax_pixel(c))
             out[f"worst_vector_{c}"] = self.worst_vector(c)
-        out["center_error"] = list(self.center_error)
+        out["center_error"] = [_number(v) for v in self.center_error]
         out["unbounded_fraction"] = self.unbounded_fraction
         for c in ("x", "y"):
             s = summarize(self._values(c), self.grid, self.frame, threshold=threshold)
-            out[f"summary_{c}"] = {k: (v if np.isfinite(v) else None) for k, v in s.items()}
+            out[f"summary_{c}"] = {k: _number(v) for k, v in s.items()}
         out["threshold"] = threshold
         out.update(self.notes)
         return out
+
+
+def _number(value: float) -> float | None:
+    """A float for JSON: None when infinite or NaN (no finite bound, or no floor)."""
+    value = float(value)
+    return value if np.isfinite(value) else None
 
 
 def error_field(quad, frame, *, delta: float = 1.0, rect=None, method: str = "exact",

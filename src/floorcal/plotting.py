@@ -210,7 +210,11 @@ def plot_error_histogram(values, *, ax=None, unit: str = "cm", label: str = "flo
     values = np.asarray(values, dtype=float).ravel()
     values = values[np.isfinite(values)]
     levels = field_levels(values)
-    edges = np.unique(np.concatenate([[min(levels[0], values.min())], levels, [values.max()]]))
+    low, high = values.min(), values.max()
+    # Bins between the contour levels, clipped to the data (no empty slivers at the ends).
+    tolerance = 1e-9 * max(high - low, abs(high))
+    inner = levels[(levels > low + tolerance) & (levels < high - tolerance)]
+    edges = np.concatenate([[low], inner, [high]]) if high > low else np.array([low, low + 1.0])
     counts, edges = np.histogram(values, bins=edges)
     ax.bar(np.arange(len(counts)), counts / counts.sum(), width=0.9, color="tab:blue")
     ax.set_xticks(np.arange(len(counts)))
@@ -220,5 +224,151 @@ def plot_error_histogram(values, *, ax=None, unit: str = "cm", label: str = "flo
     ax.set_ylabel("relative frequency")
     if title:
         ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+# -- error analysis (bounds) --
+
+
+def _millimetre(unit: str) -> float:
+    """One millimetre in the floor unit `unit`."""
+    from .units import METRES_PER_UNIT
+
+    return 1e-3 / METRES_PER_UNIT[unit]
+
+
+def error_levels(values, unit: str = "cm", max_levels: int = 40) -> np.ndarray:
+    """Contour levels in the paper's style for a floor-error field.
+
+    1 mm steps (2, 5, 10 mm ... when that would give more than `max_levels` lines) where
+    the finite errors span less than a factor 30, as for full-frame calibration; else
+    1-2-5 steps per decade (:func:`field_levels`), for errors that reach metres and
+    kilometres.
+    """
+    values = np.asarray(values, dtype=float)
+    finite = values[np.isfinite(values) & (values > 0)]
+    if finite.size == 0:
+        return np.array([0.0, 1.0])
+    low, high = np.percentile(finite, 0.5), finite.max()
+    if high > 30 * low:
+        return field_levels(finite)
+    step = _millimetre(unit)
+    for factor in (2, 2.5, 2) * 6:
+        if (high - low) / step <= max_levels:
+            break
+        step *= factor
+    return np.arange(np.floor(low / step) * step, high + step, step)
+
+
+def plot_error_field(field, *, coordinates=("x", "y"), levels=None, box=None):
+    """The paper's MaxErX / MaxErY maps: filled contours with isolines, one per panel.
+
+    Parameters
+    ----------
+    field : floorcal.ErrorField
+    coordinates : sequence of {"x", "y"}
+    levels : array, optional
+        Contour levels for every panel (default: :func:`error_levels` of each).
+    box : floorcal.BoxWorstCase, optional
+        Marks the pixels where the box maximum was searched: a dot where it is a vertex,
+        a cross where it beats every vertex.
+
+    Pixels with no finite bound (some perturbed calibration sees no floor there) are
+    hatched; the largest error is starred with its sign vector.
+    """
+    import matplotlib.patches as mpatches
+
+    fig, axes = _figure(len(coordinates), width=5.6, height=4.6)
+    full = tuple(field.rect) == (0.0, 0.0, *map(float, field.frame))
+    for ax, c in zip(axes, coordinates):
+        values = field.max_dx if c == "x" else field.max_dy
+        finite = np.where(np.isfinite(values), values, np.nan)
+        panel_levels = error_levels(finite, field.unit) if levels is None else levels
+        vector = field.worst_vector(c)
+        worst = field.max_error(c)
+        where = field.argmax_pixel(c)
+        told = "unbounded" if not np.isfinite(worst) else f"{worst:.3g} {field.unit}"
+        title = f"MaxEr{c.upper()} ({field.method}, +-{field.delta:g} {field.unit}): max {told}"
+        if vector >= 0 and np.isfinite(worst):
+            title += f", vector {vector}"
+        plot_field(values, field.grid, field.frame, ax=ax, levels=panel_levels, unit=field.unit,
+                   title=title, label=f"|d{c}|", rect=None if full else field.rect, H=field.map)
+        unbounded = np.isinf(values)
+        if unbounded.any():
+            ax.contourf(field.grid[..., 0], field.grid[..., 1], unbounded.astype(float), levels=[0.5, 1.5],
+                        colors="none", hatches=["////"])
+            ax.contour(field.grid[..., 0], field.grid[..., 1], unbounded.astype(float), levels=[0.5],
+                       colors="tab:red", linewidths=1.0)
+            handles, labels = ax.get_legend_handles_labels()
+            handles.append(mpatches.Patch(facecolor="none", edgecolor="k", hatch="////"))
+            labels.append("no bound: a perturbed horizon")
+            ax.legend(handles, labels, loc="lower right", fontsize=7)
+        elif np.isfinite(worst):
+            ax.plot(*where, marker="*", color="w", markeredgecolor="k", markersize=12, clip_on=False)
+        if box is not None:
+            beats = ~box.at_vertex[:, 0 if c == "x" else 1]
+            ax.plot(box.pixels[~beats, 0], box.pixels[~beats, 1], ".", color="w", markeredgecolor="k",
+                    markersize=5, label="box max = vertex max")
+            if beats.any():
+                ax.plot(box.pixels[beats, 0], box.pixels[beats, 1], "x", color="tab:red", markersize=6,
+                        label="box max > vertex max")
+            ax.legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_error_histograms(field, *, coordinates=("x", "y")):
+    """Relative frequencies of the error sizes over the frame, one panel per coordinate."""
+    fig, axes = _figure(len(coordinates), width=4.6, height=3.6)
+    for ax, c in zip(axes, coordinates):
+        values = field.max_dx if c == "x" else field.max_dy
+        share = np.mean(np.isinf(values))
+        title = f"|d{c}| over the frame ({field.method})"
+        if share > 0:
+            title += f"; {100 * share:.1f}% unbounded, not shown"
+        plot_error_histogram(values, ax=ax, unit=field.unit, label=f"|d{c}|", title=title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_rectangle_scan(scan, *, coordinate: str = "x"):
+    """Worst and centre errors of calibration rectangles against their area and place.
+
+    Left: the largest error over the frame; right: the error at the frame's centre.
+    Colour: the rectangle's vertical place (top, middle, bottom); marker: its shape
+    (wide, square in frame proportions, tall). Unbounded fields sit on the top edge.
+    """
+    c = 0 if coordinate == "x" else 1
+    fig, (worst, centre) = _figure(2, width=5.2, height=4.0)
+    area = scan.layout[:, 0] * scan.layout[:, 1]
+    rows = scan.layout[:, 3]
+    places = sorted(set(rows))
+    colours = {j: col for j, col in zip(places, ("tab:blue", "tab:green", "tab:red", "tab:purple", "tab:brown"))}
+    names = {places[0]: "top", places[-1]: "bottom"} if len(places) > 1 else {places[0]: "middle"}
+    shape = np.sign(scan.layout[:, 0] - scan.layout[:, 1])
+    markers = {1.0: ">", 0.0: "s", -1.0: "^"}
+    finite = scan.max_error[:, c][np.isfinite(scan.max_error[:, c])]
+    ceiling = 10 * (finite.max() if finite.size else 1.0)
+    for j in places:
+        for s, marker in markers.items():
+            pick = (rows == j) & (shape == s)
+            if not pick.any():
+                continue
+            label = f"{names.get(j, 'middle')}, {dict(((1.0, 'wide'), (0.0, 'square'), (-1.0, 'tall')))[s]}"
+            values = np.where(np.isfinite(scan.max_error[pick, c]), scan.max_error[pick, c], ceiling)
+            worst.scatter(area[pick], values, color=colours[j], marker=marker, s=28, label=label)
+            centre.scatter(area[pick], scan.center_error[pick, c], color=colours[j], marker=marker, s=28)
+    worst.axhline(ceiling, color="0.5", lw=0.8, ls=":")
+    worst.text(area.min(), ceiling, " unbounded", va="bottom", fontsize=7, color="0.4")
+    for ax, what in ((worst, f"largest |d{coordinate}| over the frame"),
+                     (centre, f"|d{coordinate}| at the frame centre")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("rectangle area / frame area")
+        ax.set_ylabel(f"{what} [{scan.unit}]")
+        ax.grid(True, which="both", lw=0.3, color="0.85")
+    worst.set_title(f"calibration errors +-{scan.delta:g} {scan.unit} ({scan.method})", fontsize=10)
+    worst.legend(fontsize=6, loc="upper right", ncol=2)
     fig.tight_layout()
     return fig

@@ -10,10 +10,10 @@ from __future__ import annotations
 import sys
 
 from ..errors import FloorcalError
-from . import exact
+from . import bounds, exact
 from ._common import OneLineParser, VertexHelpFormatter
 
-SUBCOMMANDS = [exact]
+SUBCOMMANDS = [exact, bounds]
 
 DESCRIPTION = """\
 Calibrate a floor-facing camera: the projective map between floor (x forward, y to the
