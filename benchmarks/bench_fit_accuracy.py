@@ -74,8 +74,13 @@ def worked_example_camera():
 
 
 def random_camera(rng):
-    camera = Camera.random(rng)
-    return camera.floor_map(), tuple(float(v) for v in camera.size)
+    """A random realistic floor camera (floorcal.synthetic.Camera.random) whose whole frame
+    sees the floor (redrawn otherwise: some see the horizon)."""
+    while True:
+        camera = Camera.random(rng)
+        H, (P, Q) = camera.floor_map(), camera.size
+        if H.sees_floor(np.array([[0, 0], [P, 0], [0, Q], [P, Q]], float)).all():
+            return H, (float(P), float(Q))
 
 
 def grid_points(H: ProjectiveMap, frame, spacing: float, offset=(0.0, 0.0), top: float = 0.2):
@@ -346,6 +351,7 @@ def main(argv=None) -> int:
         methods = CLEAN_METHODS if out == 0 else outlier_methods()
         report = run_setting(camera, count, sp, sf, out, trials, seed=1000 + k, methods=methods)
         reports.append(report)
+        write(args.out, reports)
         cover = report.get("coverage95", {})
         line = (f"{camera:>14} N~{report['n_mean']:5.0f} px {sp:3.1f} floor {sf:3.1f} out {out:3.1f} "
                 f"T={trials:4d} crb {report['bound_rms']:.3g} | "
@@ -353,16 +359,20 @@ def main(argv=None) -> int:
                 + (f" | cover {cover['mean']:.3f}+-{cover['ci95_halfwidth']:.3f}" if cover else "")
                 + (f" | fc/cv2 {report['floorcal_over_cv2']['ratio']:.3f}" if "floorcal_over_cv2" in report else ""))
         print(line, flush=True)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def write(path, reports) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     document = {
-        "description": __doc__.split("\n\n")[1].replace("\n", " "),
+        "description": " ".join(__doc__.split("\n\n")[1:5]).replace("\n", " "),
         "wrong_model_sigmas": WRONG_MODEL_SIGMAS,
+        "skimage_trials": SKIMAGE_TRIALS,
         "python": sys.version.split()[0], "opencv": cv2.__version__,
         "settings": reports,
     }
-    Path(args.out).write_text(json.dumps(document, indent=1))
-    print(f"wrote {args.out}")
-    return 0
+    Path(path).write_text(json.dumps(document, indent=1))
 
 
 if __name__ == "__main__":

@@ -97,8 +97,12 @@ def _checked_covariance(values, n: int, name: str, unit: str) -> np.ndarray | No
     return values
 
 
-def _check_spread(points: np.ndarray, what: str) -> None:
-    """Raise if two points coincide or all of them lie (nearly) on one line."""
+def _check_spread(points: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """Raise if two points coincide or all of them lie (nearly) on one line.
+
+    Returns the centroid, the centred points and their scatter (s00, s01, s11), which
+    the fit's normalization reuses.
+    """
     ordered = np.sort(points.view(np.complex128).ravel())  # lexicographic: x, then y
     if (ordered[1:] == ordered[:-1]).any():
         order = np.lexsort((points[:, 1], points[:, 0]))
@@ -109,7 +113,8 @@ def _check_spread(points: np.ndarray, what: str) -> None:
             f"{what} {i} and {j} are the same point ({x:g}, {y:g}): remove the duplicate "
             "(each pair must be a different point)"
         )
-    centred = points - points.sum(axis=0) / len(points)
+    centroid = points.sum(axis=0) / len(points)
+    centred = points - centroid
     (a, b), (_, c) = (centred.T @ centred).tolist()
     half = math.hypot(0.5 * (a - c), b)
     # Smallest over largest eigenvalue of the scatter matrix, in closed form.
@@ -118,6 +123,7 @@ def _check_spread(points: np.ndarray, what: str) -> None:
             f"all {what} lie on one line (or nearly): a projective map is not determined "
             "across it; use points spread over an area, four of them with no three on a line"
         )
+    return centroid, centred, (a, b, c)
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,8 +167,9 @@ class Correspondences:
         n = len(floor_xy)
         if n < MIN_POINTS:
             raise InputError(f"a fit needs at least {MIN_POINTS} point pairs, got {n}")
-        _check_spread(floor_xy, "floor points")
-        _check_spread(image_pq, "pixels")
+        # Kept for the fit's normalization (not part of the value).
+        object.__setattr__(self, "_spread", (_check_spread(floor_xy, "floor points"),
+                                             _check_spread(image_pq, "pixels")))
         cov_px = _checked_covariance(self.cov_px, n, "cov_px", "px")
         cov_floor = _checked_covariance(self.cov_floor, n, "cov_floor", "floor units")
         floor_xy.flags.writeable = False

@@ -91,7 +91,7 @@ _RANSAC_MIN_SAMPLES, _RANSAC_MAX_SAMPLES, _RANSAC_BATCH = 64, 4000, 64
 # Samples with a triangle this small (whitened coordinates: the points have unit
 # spread) are too close to collinear to give a useful map.
 _MIN_SAMPLE_AREA = 1e-3
-_LO_ROUNDS = 5
+_LO_ROUNDS = 3
 
 # casadi evaluates the residuals over blocks of this many points (a block's function is
 # expanded to scalar operations once; blocks are mapped), and fields over at most this
@@ -105,13 +105,14 @@ _CHUNK = 16384
 
 @lru_cache(maxsize=None)
 def _point_function(with_x: bool):
-    """casadi function of one point: (theta, x, p, l) -> (r, J^T[, A^T]).
+    """casadi function of one point: (theta, x, p, l) -> ([J r]^T[, A^T]).
 
     r = L (f(theta, x) - p) is the whitened residual of the projective map
     f = ((a1 x + b1 y + c1) / (a x + b y + 1), (a2 x + b2 y + c2) / (a x + b y + 1)),
     L = [[l0, 0], [l1, l2]] the whitening of the point's noise, J = dr/dtheta (2x8) and
-    A = dr/dx (2x2). The outputs are transposed so that, read in casadi's column-major
-    order, J and A come out row by row.
+    A = dr/dx (2x2). [J r] is 2x9, so that one matrix product of the stacked rows gives
+    J^T J, J^T r and r^T r together. The outputs are transposed so that, read in casadi's
+    column-major order, they come out row by row.
     """
     import casadi as ca
 
@@ -124,7 +125,7 @@ def _point_function(with_x: bool):
                    theta[3] * x[0] + theta[4] * x[1] + theta[5]) / depth
     e = f - p
     r = ca.vertcat(l[0] * e[0], l[1] * e[0] + l[2] * e[1])
-    outputs = [r, ca.jacobian(r, theta).T]
+    outputs = [ca.horzcat(ca.jacobian(r, theta), r).T]
     if with_x:
         outputs.append(ca.jacobian(r, x).T)
     return ca.Function("point_x" if with_x else "point", [theta, x, p, l],
@@ -139,7 +140,7 @@ def _block_function(with_x: bool, shared: bool):
     point = _point_function(with_x)
     theta = ca.SX.sym("theta", 8, 1 if shared else _BLOCK)
     inputs = [ca.SX.sym(name, size, _BLOCK) for name, size in (("x", 2), ("p", 2), ("l", 3))]
-    outputs = point.map(_BLOCK)(ca.repmat(theta, 1, _BLOCK) if shared else theta, *inputs)
+    outputs = point.map(_BLOCK).call([ca.repmat(theta, 1, _BLOCK) if shared else theta, *inputs])
     return ca.Function("block", [theta, *inputs], [ca.densify(o) for o in outputs])
 
 
@@ -207,23 +208,21 @@ class _Kernel:
         return other
 
     def __call__(self, theta: np.ndarray, x: np.ndarray | None = None):
-        """(r (P, 2), J (P, 2, 8)[, A (P, 2, 2)]) at `theta`, for points `x` (P, 2) if given."""
+        """[J r] (P, 2, 9)[, A (P, 2, 2)] at `theta`, for points `x` (P, 2) if given."""
         buffer, evaluate = _buffer(self.function)
-        r = np.empty((self.padded, 2))
-        J = np.empty((self.padded, 2, 8))
+        Jr = np.empty((self.padded, 2, 9))
         buffer.set_arg(0, memoryview(theta))
         buffer.set_arg(1, memoryview(self.x if x is None else x))
         buffer.set_arg(2, memoryview(self.p))
         buffer.set_arg(3, memoryview(self.l))
-        buffer.set_res(0, memoryview(r))
-        buffer.set_res(1, memoryview(J))
+        buffer.set_res(0, memoryview(Jr))
         if self.with_x:
             A = np.empty((self.padded, 2, 2))
-            buffer.set_res(2, memoryview(A))
+            buffer.set_res(1, memoryview(A))
             evaluate()
-            return r, J, A
+            return Jr, A
         evaluate()
-        return r, J
+        return (Jr,)
 
 
 def _evaluate(theta: np.ndarray, x: np.ndarray, p: np.ndarray, l: np.ndarray, with_x: bool = True):
@@ -234,7 +233,7 @@ def _evaluate(theta: np.ndarray, x: np.ndarray, p: np.ndarray, l: np.ndarray, wi
     """
     n = len(x)
     shared = theta.ndim == 1
-    r, J = np.empty((n, 2)), np.empty((n, 2, 8))
+    Jr = np.empty((n, 2, 9))
     A = np.empty((n, 2, 2)) if with_x else None
     for start in range(0, n, _CHUNK):
         stop = min(start + _CHUNK, n)
@@ -243,31 +242,31 @@ def _evaluate(theta: np.ndarray, x: np.ndarray, p: np.ndarray, l: np.ndarray, wi
         parts = [_pad(x[start:stop], padded), _pad(p[start:stop], padded),
                  _pad(np.asarray(l[start:stop]), padded, 0.0)]
         head = np.ascontiguousarray(theta, dtype=float) if shared else _pad(theta[start:stop], padded)
-        outputs = [np.empty((padded, 2)), np.empty((padded, 2, 8))]
+        outputs = [np.empty((padded, 2, 9))]
         if with_x:
             outputs.append(np.empty((padded, 2, 2)))
         _run(_mapped_function(with_x, shared, blocks), [head, *parts], outputs)
-        r[start:stop], J[start:stop] = outputs[0][: stop - start], outputs[1][: stop - start]
+        Jr[start:stop] = outputs[0][: stop - start]
         if with_x:
-            A[start:stop] = outputs[2][: stop - start]
+            A[start:stop] = outputs[1][: stop - start]
+    r, J = Jr[..., 8], Jr[..., :8]
     return (r, J, A) if with_x else (r, J)
 
 
 # -- small numpy helpers -------------------------------------------------------------
 
 
-def _whiten(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Affine whitening of (N, 2) points: T (3, 3) and the points after it.
+def _whiten(spread) -> tuple[np.ndarray, np.ndarray]:
+    """Affine whitening of N points: T (3, 3) and the points after it.
 
-    W is the inverse Cholesky factor of the points' covariance (W C W^T = I): the
-    conditioning of :func:`floorcal.exact.normalize_points` (which differs from it by a
-    rotation) in closed form, at a fraction of its cost. Centring first keeps the digits
-    that W @ x - W @ centroid would cancel.
+    `spread` is (centroid, centred points, scatter (s00, s01, s11)), as the validation of
+    the correspondences computed it. W is the inverse Cholesky factor of the points'
+    covariance (W C W^T = I): the conditioning of :func:`floorcal.exact.normalize_points`
+    (which differs from it by a rotation) in closed form, at a fraction of its cost.
+    Centring first keeps the digits that W @ x - W @ centroid would cancel.
     """
-    n = len(points)
-    centroid = points.sum(axis=0) / n
-    centred = points - centroid
-    (s00, s01), (_, s11) = (centred.T @ centred).tolist()
+    centroid, centred, (s00, s01, s11) = spread
+    n = len(centred)
     l00 = 1.0 / math.sqrt(s00 / n)
     l11 = 1.0 / math.sqrt((s11 - s01 * s01 / s00) / n)
     l10 = -s01 / s00 * l11
@@ -445,8 +444,8 @@ class _Problem:
 
     def __init__(self, corr: Correspondences):
         self.n = corr.n
-        self.T_floor, self.xy = _whiten(corr.floor_xy)
-        self.T_image, self.pq = _whiten(corr.image_pq)
+        self.T_floor, self.xy = _whiten(corr._spread[0])
+        self.T_image, self.pq = _whiten(corr._spread[1])
         Wf, Wi = self.T_floor[:2, :2], self.T_image[:2, :2]
         cov_px = corr.cov_px
         if cov_px is None and corr.cov_floor is None:
@@ -497,22 +496,23 @@ class _Problem:
         of the other sign than most of them) get infinity.
         """
         image, depth = _batch_apply(H, self.xy)
-        e = image - self.pq
-        if self.cov_floor is None:
-            C = self.cov_px
-        else:
+        e0, e1 = image[..., 0] - self.pq[:, 0], image[..., 1] - self.pq[:, 1]
+        c00 = c01 = c11 = 0.0
+        if self.cov_px is not None:
+            c00, c01, c11 = self.cov_px[:, 0, 0], self.cov_px[:, 0, 1], self.cov_px[:, 1, 1]
+        if self.cov_floor is not None:
+            # A = dH(x)/dx = [[a, b], [c, d]], and C += A cov_floor A^T, elementwise.
             with np.errstate(divide="ignore", invalid="ignore"):
-                A = np.empty(e.shape[:2] + (2, 2))
-                for i in range(2):
-                    for j in range(2):
-                        A[..., i, j] = (H[:, 3 * i + j, None] - image[..., i] * H[:, 6 + j, None]) / depth
-                C = A @ self.cov_floor @ np.swapaxes(A, -1, -2)
-            if self.cov_px is not None:
-                C = C + self.cov_px
-        det = C[..., 0, 0] * C[..., 1, 1] - C[..., 0, 1] ** 2
+                a = (H[:, 0, None] - image[..., 0] * H[:, 6, None]) / depth
+                b = (H[:, 1, None] - image[..., 0] * H[:, 7, None]) / depth
+                c = (H[:, 3, None] - image[..., 1] * H[:, 6, None]) / depth
+                d = (H[:, 4, None] - image[..., 1] * H[:, 7, None]) / depth
+            f00, f01, f11 = self.cov_floor[:, 0, 0], self.cov_floor[:, 0, 1], self.cov_floor[:, 1, 1]
+            c00 = c00 + a * a * f00 + 2 * a * b * f01 + b * b * f11
+            c01 = c01 + a * c * f00 + (a * d + b * c) * f01 + b * d * f11
+            c11 = c11 + c * c * f00 + 2 * c * d * f01 + d * d * f11
         with np.errstate(divide="ignore", invalid="ignore"):
-            z = (C[..., 1, 1] * e[..., 0] ** 2 - 2 * C[..., 0, 1] * e[..., 0] * e[..., 1]
-                 + C[..., 0, 0] * e[..., 1] ** 2) / det
+            z = (c11 * e0 * e0 - 2 * c01 * e0 * e1 + c00 * e1 * e1) / (c00 * c11 - c01 * c01)
         sign = np.where(depth.sum(axis=1, keepdims=True) >= 0, 1.0, -1.0)
         z[~(depth * sign > 0) | ~np.isfinite(z)] = np.inf
         return z
@@ -526,8 +526,13 @@ def _transform(cov: np.ndarray, W: np.ndarray) -> np.ndarray:
 
 
 def _whitening_of(cov: np.ndarray) -> np.ndarray:
+    """:func:`_whitening`, computed once when all the covariances are one (broadcast)."""
     if cov.strides[0] == 0:
-        return np.broadcast_to(_whitening(cov[:1])[0], (len(cov), 3))
+        (s00, s01), (_, s11) = cov[0].tolist()
+        c00 = math.sqrt(s00)
+        c10 = s01 / c00
+        c11 = math.sqrt(s11 - c10 * c10)
+        return np.broadcast_to(np.array([1.0 / c00, -c10 / (c00 * c11), 1.0 / c11]), (len(cov), 3))
     return _whitening(cov)
 
 
@@ -542,7 +547,7 @@ class _State:
 
     theta: np.ndarray
     X: np.ndarray | None
-    z: np.ndarray
+    z: np.ndarray | None
     cost: float
     gradient: np.ndarray
     information: np.ndarray
@@ -552,18 +557,20 @@ class _State:
 
 
 def _reduced_terms(kernel: _Kernel, theta, loss, scale2):
-    r, J = kernel(theta)
+    """(z or None, cost, gradient, Gauss-Newton matrix, pieces) of a reduced model.
+
+    For the linear loss one product of the stacked [J r] rows gives J^T J, J^T r and the
+    cost r^T r; the per-point z are left to the caller (None)."""
+    (Jr,) = kernel(theta)
+    M = Jr.reshape(-1, 9)
+    if loss == "linear":
+        G = M.T @ M
+        return None, float(G[8, 8]) / scale2, G[:8, 8] / scale2, G[:8, :8] / scale2, (Jr,)
+    r = Jr[..., 8]
     z = (r[:, 0] ** 2 + r[:, 1] ** 2) / scale2
     rho, w = _rho(loss, z)
-    Jf = J.reshape(-1, 8)
-    if w is None:
-        information = Jf.T @ Jf
-        gradient = Jf.T @ r.reshape(-1)
-    else:
-        Jw = Jf * np.repeat(w, 2)[:, None]
-        information = Jw.T @ Jf
-        gradient = Jw.T @ r.reshape(-1)
-    return z, float(rho.sum()), gradient / scale2, information / scale2, (J,)
+    G = (M * np.repeat(w, 2)[:, None]).T @ M
+    return z, float(rho.sum()), G[:8, 8] / scale2, G[:8, :8] / scale2, (Jr,)
 
 
 def _gold_terms(problem: _Problem, kernel: _Kernel, theta, X, loss, scale2):
@@ -574,7 +581,8 @@ def _gold_terms(problem: _Problem, kernel: _Kernel, theta, X, loss, scale2):
     eliminating dX_i leaves S = sum w (J^T J - W V^-1 W^T) and
     g = sum w (J^T r - W V^-1 g_x) for the eight parameters.
     """
-    r, J, A = kernel(theta, X)
+    Jr, A = kernel(theta, X)
+    r, J = Jr[..., 8], Jr[..., :8]
     L = problem.L_floor
     d = X - problem.xy_padded
     rf0 = L[:, 0, 0] * d[:, 0]
@@ -664,6 +672,9 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
             lam *= 10.0
         state.iterations += 1
         if not accepted:
+            if state.z is None:  # the linear loss's terms leave z to the end
+                r = state.pieces[0][..., 8]
+                state.z = (r[:, 0] ** 2 + r[:, 1] ** 2) / scale2
             return state
         if state.iterations >= MAX_ITERATIONS:
             raise ConvergenceError(
@@ -1333,7 +1344,7 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
         weight = np.zeros(state.z.shape)
         weight[:n] = inliers
         w2 = np.repeat(weight, 2)[:, None]
-        J = state.pieces[0].reshape(-1, 8)
+        J = state.pieces[0][..., :8].reshape(-1, 8)
         information = (J * w2).T @ J
         if problem.model == "both":
             ET, WT = state.pieces[1].reshape(-1, 8), state.pieces[2].reshape(-1, 8)

@@ -409,3 +409,64 @@ def plot_uncertainty_field(field, fit=None, *, ax=None, levels=None, unit: str =
         ax.set_ylim(field.frame[1], 0)
         ax.legend(loc="lower right", fontsize=7)
     return fig
+
+
+def plot_study_panels(fields, grid, frame, titles, points=None, *, unit: str = "cm",
+                      label: str = "floor error", H: ProjectiveMap | None = None):
+    """Error fields side by side on one colour scale, each with its calibration pixels.
+
+    Parameters
+    ----------
+    fields : list of (nq, np) arrays, floor units
+    grid : (nq, np, 2) array, pixels
+    frame : (P, Q)
+    titles : list of str
+    points : list of (N, 2) arrays of pixels or None, optional
+        The calibration points of each panel (white dots).
+    """
+    fig, axes = _figure(len(fields), width=4.3, height=3.7)
+    levels = field_levels(*fields)
+    points = points if points is not None else [None] * len(fields)
+    for ax, values, title, pixels in zip(axes, fields, titles, points):
+        plot_field(values, grid, frame, ax=ax, levels=levels, unit=unit, title=title, label=label, H=H)
+        if pixels is not None:
+            ax.plot(*np.asarray(pixels).T, "o", ms=3, mfc="white", mec="k", mew=0.5, clip_on=False)
+            ax.set_xlim(0, frame[0])
+            ax.set_ylim(frame[1], 0)
+    fig.tight_layout()
+    return fig
+
+
+def plot_error_growth(rows, references, *, unit: str = "cm"):
+    """Floor error against the number of calibration points, one line per grid spacing.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Each with "n", "spacing", "max_error", "center_error" and "kind" ("whole grid" is
+        drawn as a star at the end of its spacing's line).
+    references : dict
+        Label -> (max_error, center_error) of reference calibrations (horizontal lines).
+    """
+    fig, axes = _figure(2, width=5.2, height=4.0)
+    colours = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+    for ax, key, what in zip(axes, ("max_error", "center_error"),
+                             ("largest, lower 80% of the frame", "at the frame centre")):
+        spacings = sorted({r["spacing"] for r in rows}, reverse=True)
+        for colour, spacing in zip(colours, spacings):
+            mine = sorted((r for r in rows if r["spacing"] == spacing), key=lambda r: r["n"])
+            ax.plot([r["n"] for r in mine], [r[key] for r in mine], "o-", color=colour, ms=4,
+                    label=f"{spacing:g} {unit} grid: centred patches, then the whole grid")
+            whole = [r for r in mine if r["kind"] == "whole grid"]
+            ax.plot([r["n"] for r in whole], [r[key] for r in whole], "*", color=colour, ms=12)
+        for (name, values), style in zip(references.items(), ("--", ":")):
+            ax.axhline(values[0 if key == "max_error" else 1], color="k", ls=style, lw=1, label=name)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("calibration points N")
+        ax.set_ylabel(f"floor error [{unit}]")
+        ax.set_title(what, fontsize=10)
+        ax.grid(True, which="both", lw=0.3, color="0.85")
+    axes[0].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    return fig
