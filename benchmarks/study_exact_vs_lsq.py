@@ -45,7 +45,14 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_fit_accuracy import random_camera, test_pixels  # noqa: E402
 
-from floorcal import cramer_rao_bound, error_field, exact_map, fit_points, worked_example  # noqa: E402
+from floorcal import (  # noqa: E402
+    DegenerateGeometryError,
+    cramer_rao_bound,
+    error_field,
+    exact_map,
+    fit_points,
+    worked_example,
+)
 from floorcal.fields import summarize  # noqa: E402
 
 RESULTS = Path(__file__).with_name("results") / "study_exact_vs_lsq.json"
@@ -218,7 +225,10 @@ def random_camera_study(cameras: int, rng, step: float = 4.0) -> dict:
             xy = configs.get(name)
             if xy is None or len(xy) < 4:
                 continue
-            s = summary(grid_field(H, frame, xy, grid), grid, frame)
+            try:
+                s = summary(grid_field(H, frame, xy, grid), grid, frame)
+            except DegenerateGeometryError:  # e.g. four corners, three on one grid line
+                continue
             results[name].append(s)
             counts[name].append(len(xy))
             beats[name] += s["max_error"] < exact["max_error"]

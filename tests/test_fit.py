@@ -452,6 +452,9 @@ def test_cramer_rao_bound_input():
         cramer_rao_bound(H, [[200, 0], [300, 50], [250, -60], [400, 10]])
     with pytest.raises(InputError, match="behind the camera"):
         cramer_rao_bound(H, [[200, 0], [300, 50], [250, -60], [-400, 10]], sigma_px=1.0)
+    # Four corners of a grid, three on one line: no bound (the map is not determined).
+    with pytest.raises(DegenerateGeometryError, match="do not determine"):
+        cramer_rao_bound(H, [[200, 0], [200, 30], [200, 60], [230, 0]], sigma_px=1.0, sigma_floor=1.0)
 
 
 def test_convergence_error_carries_the_last_iterate(scene, monkeypatch):

@@ -1427,6 +1427,11 @@ def cramer_rao_bound(true_map: ProjectiveMap, floor_xy, *, sigma_px=None, sigma_
         Its ``floor_covariance`` and ``uncertainty_field`` give the bound for the floor
         point seen at any pixel.
 
+    Raises
+    ------
+    DegenerateGeometryError
+        The points do not determine the map (e.g. four with three on a line).
+
     Notes
     -----
     With independent Gaussian noise Cp_i on the pixels and Cf_i on the floor points,
@@ -1464,7 +1469,7 @@ def cramer_rao_bound(true_map: ProjectiveMap, floor_xy, *, sigma_px=None, sigma_
     if problem.cov_floor is not None:
         C = C + A @ problem.cov_floor @ np.swapaxes(A, -1, -2)
     information = (np.swapaxes(J, -1, -2) @ _inverse_2x2(C) @ J).sum(axis=0)
-    cov_n = np.linalg.inv(0.5 * (information + information.T))
+    cov_n = _inverse_spd(0.5 * (information + information.T))
     _, Phi, _ = _to_paper(theta_n, problem.T_image, problem.T_floor)
     covariance = Phi @ cov_n @ Phi.T
     return CramerRaoBound(true_map, corr.floor_xy, 0.5 * (covariance + covariance.T),
