@@ -413,6 +413,7 @@ def test_result_is_frozen_and_keeps_its_inputs(scene):
     np.testing.assert_array_equal(fit.correspondences.floor_xy, xy)
     assert fit.correspondences.cov_px.shape == (len(xy), 2, 2)
     assert fit.convergence.iterations >= 1 and fit.convergence.evaluations >= 1
+    assert 0 <= fit.convergence.predicted_decrease <= STEP_TOL
     assert fit.rms_residual_px < 1e-6 and fit.n_inliers == len(xy)
 
 

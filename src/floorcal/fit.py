@@ -554,6 +554,7 @@ class _State:
     pieces: tuple
     iterations: int = 0
     evaluations: int = 1
+    decrease: float = math.inf  # predicted by the last step computed
 
 
 def _reduced_terms(kernel: _Kernel, theta, loss, scale2):
@@ -655,6 +656,7 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
                 lam *= 10.0
                 continue
             decrease = -2.0 * (gradient @ step) - step @ (information @ step)
+            state.decrease = decrease
             if not decrease > tolerance:  # also stops on NaN
                 break
             trial_X = None
@@ -961,6 +963,10 @@ class Convergence:
     gradient_norm : float
         Norm of the cost's gradient with respect to the solver's normalized parameters
         (dimensionless), at the end.
+    predicted_decrease : float
+        How much one more Gauss-Newton step would lower the cost (in noise variances):
+        below STEP_TOL at convergence, i.e. the estimate is within about
+        sqrt(STEP_TOL) = 1% of a standard deviation of the minimum.
     robust_init : bool
         Whether the start came from the robust initialization (RANSAC) rather than the
         normalized DLT.
@@ -970,6 +976,7 @@ class Convergence:
     evaluations: int
     cost: float
     gradient_norm: float
+    predicted_decrease: float
     robust_init: bool
 
 
@@ -1369,7 +1376,8 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
         noise_scale=math.sqrt(scale2) if math.isfinite(scale2) else math.nan,
         scale_estimated=estimate,
         convergence=Convergence(state.iterations, state.evaluations, state.cost * rescale,
-                                float(np.linalg.norm(state.gradient)) * 2.0 * rescale, robust),
+                                float(np.linalg.norm(state.gradient)) * 2.0 * rescale,
+                                max(float(state.decrease), 0.0) * rescale, robust),
         _theta_n=theta_f, _cov_n=0.5 * (cov_n + cov_n.T), _T_floor=problem.T_floor,
         _T_image=problem.T_image, _front_n=front_n, _X_n=X_n if problem.model == "both" else None,
     )

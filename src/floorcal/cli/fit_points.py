@@ -127,7 +127,8 @@ def run(args) -> int:
             "scale_estimated": fit.scale_estimated,
             "convergence": {"iterations": fit.convergence.iterations,
                             "cost": fit.convergence.cost,
-                            "gradient_norm": fit.convergence.gradient_norm},
+                            "gradient_norm": fit.convergence.gradient_norm,
+                            "predicted_decrease": fit.convergence.predicted_decrease},
             "frame": list(frame),
         }
         if out is not None:
@@ -148,7 +149,8 @@ def run(args) -> int:
         listed = ", ".join(str(i) for i in outliers[:20]) + (" ..." if len(outliers) > 20 else "")
         print(f"  outliers (rows, from 0): {listed}")
     print(f"  solver: {fit.convergence.iterations} iterations, final cost "
-          f"{fit.convergence.cost:.6g} (about {2 * fit.n_inliers - 8} expected)")
+          f"{fit.convergence.cost:.6g} (about {2 * fit.n_inliers - 8} expected), gradient norm "
+          f"{fit.convergence.gradient_norm:.3g}, next step would gain {fit.convergence.predicted_decrease:.2g}")
     print(format_map(fit.map, unit, frame=frame, std=None if np.isnan(std).any() else std))
     centre = (frame[0] / 2, frame[1] / 2)
     C = fit.floor_covariance(centre)
