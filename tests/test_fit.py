@@ -48,6 +48,18 @@ SETTINGS = [
 ]
 
 
+def parameter_derivative(theta: np.ndarray, function) -> np.ndarray:
+    """d function(map) / d theta (rows: the function's outputs) by central differences."""
+    columns = []
+    for k in range(8):
+        h = 1e-6 * max(abs(theta[k]), 1e-3)
+        up, down = theta.copy(), theta.copy()
+        up[k] += h
+        down[k] -= h
+        columns.append((function(ProjectiveMap.from_vector(up)) - function(ProjectiveMap.from_vector(down))) / (2 * h))
+    return np.column_stack(columns)
+
+
 def floor_grid(H: ProjectiveMap, frame, spacing: float | None = None, margin: float = 0.1,
                count: int = 40):
     """A square floor grid of `spacing` (default: about `count` points), the points the
@@ -127,13 +139,7 @@ def test_cramer_rao_bound_against_finite_differences(scene):
     theta = H.as_vector()
     F = np.zeros((8, 8))
     for x, p in zip(xy, pq):
-        J = np.empty((2, 8))
-        for k in range(8):
-            h = 1e-6 * max(abs(theta[k]), 1e-3)
-            up, down = theta.copy(), theta.copy()
-            up[k] += h
-            down[k] -= h
-            J[:, k] = (ProjectiveMap.from_vector(up).to_image(x) - ProjectiveMap.from_vector(down).to_image(x)) / (2 * h)
+        J = parameter_derivative(theta, lambda H_: H_.to_image(x))
         A = np.column_stack([(H.to_image(x + d) - H.to_image(x - d)) / 2e-4 for d in np.eye(2) * 1e-4])
         F += J.T @ np.linalg.inv(sp**2 * np.eye(2) + sf**2 * A @ A.T) @ J
     bound = cramer_rao_bound(H, xy, sigma_px=sp, sigma_floor=sf)
@@ -148,13 +154,7 @@ def test_floor_covariance_is_the_propagation_of_the_parameter_covariance(scene):
     theta = fit.map.as_vector()
     pixels = np.array([[20.0, 40.0], [88.0, 72.0], [150.0, 130.0]])
     for pixel, C in zip(pixels, fit.floor_covariance(pixels)):
-        G = np.empty((2, 8))
-        for k in range(8):
-            h = 1e-6 * max(abs(theta[k]), 1e-3)
-            up, down = theta.copy(), theta.copy()
-            up[k] += h
-            down[k] -= h
-            G[:, k] = (ProjectiveMap.from_vector(up).to_floor(pixel) - ProjectiveMap.from_vector(down).to_floor(pixel)) / (2 * h)
+        G = parameter_derivative(theta, lambda H_: H_.to_floor(pixel))
         np.testing.assert_allclose(C, G @ fit.covariance @ G.T, rtol=RTOL_FD)
     # Beyond the horizon there is no floor point, hence no covariance.
     assert np.isnan(fit.floor_covariance([88.0, -200.0])).all()

@@ -31,15 +31,20 @@ MIN_ASPECT = 1e-3
 SYMMETRY_RTOL = 1e-6
 
 
+def _floats(values, name: str) -> np.ndarray:
+    """`values` as a float array, or InputError naming the argument."""
+    try:
+        return np.asarray(values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name} must be a number or an array of numbers, got {values!r:.60}") from exc
+
+
 def _sigma_as_covariance(sigma, n: int, name: str, unit: str):
     """The covariance a noise argument stands for: None (exact), a scalar or (N,) standard
     deviations (turned into sigma^2 * I), or 2x2 / (N, 2, 2) covariances (passed on)."""
     if sigma is None:
         return None
-    try:
-        values = np.array(sigma, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{name} must be a number or an array of numbers, got {sigma!r:.60}") from exc
+    values = _floats(sigma, name)
     if values.ndim == 0:
         if values == 0:
             return None
@@ -58,10 +63,7 @@ def _checked_covariance(values, n: int, name: str, unit: str) -> np.ndarray | No
     """`values` as read-only (N, 2, 2) symmetric positive definite covariances, or None."""
     if values is None:
         return None
-    try:
-        values = np.asarray(values, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{name} must be an array of numbers, got {values!r:.60}") from exc
+    values = _floats(values, name)
     if values.shape == (2, 2):
         values = np.broadcast_to(values, (n, 2, 2))
     if values.shape != (n, 2, 2):

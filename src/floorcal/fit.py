@@ -92,6 +92,9 @@ _RANSAC_MIN_SAMPLES, _RANSAC_MAX_SAMPLES, _RANSAC_BATCH = 64, 4000, 64
 # spread) are too close to collinear to give a useful map.
 _MIN_SAMPLE_AREA = 1e-3
 _LO_ROUNDS = 3
+# Gauss-Newton steps per round of local optimization: enough to settle the inliers; the
+# final fit converges from there.
+_LO_STEPS = 2
 
 # casadi evaluates the residuals over blocks of this many points (a block's function is
 # expanded to scalar operations once; blocks are mapped), and fields over at most this
@@ -315,14 +318,13 @@ def _inverse_spd(M: np.ndarray) -> np.ndarray:
     most a factor of 8^2), and must stay below _MAX_CONDITION.
     """
     scale = 1.0 / np.sqrt(np.abs(np.diagonal(M)) + 1e-300)
-    scaled = M * scale[:, None] * scale
+    scaled = M * np.outer(scale, scale)  # only its lower triangle is read
     # Cholesky solve against the identity: LAPACK's dpotri would be as exact, but
     # OpenBLAS runs it on worker threads that take milliseconds to wake on a busy machine.
     _, inverse, info = _lapack().dposv(scaled, np.eye(8), lower=1)
     if info != 0 or not 8.0 * np.trace(inverse) < _MAX_CONDITION:
         raise DegenerateGeometryError(_UNDETERMINED)
-    inverse = 0.5 * (inverse + inverse.T)
-    return inverse * scale[:, None] * scale
+    return 0.5 * (inverse + inverse.T) * np.outer(scale, scale)
 
 
 def _rho(loss: str, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -620,14 +622,16 @@ def _gold_terms(problem: _Problem, kernel: _Kernel, theta, X, loss, scale2):
 
 
 def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relative: bool,
-           kernel: _Kernel | None = None, X: np.ndarray | None = None) -> _State:
+           kernel: _Kernel | None = None, X: np.ndarray | None = None,
+           steps: int | None = None) -> _State:
     """Minimize sum_i rho(z_i) from `theta` (and, Gold Standard, true floor points X).
 
     Gauss-Newton steps of the weighted problem (IRLS weights rho'(z)) with Marquardt
     damping of the eight parameters; the Gold Standard's true floor points are
     eliminated from each step exactly and updated by back-substitution. Stops when the
     next step would lower the cost by less than STEP_TOL noise variances (`relative`:
-    the noise variance is the current residual variance, for an unknown noise scale).
+    the noise variance is the current residual variance, for an unknown noise scale), or
+    after `steps` accepted steps if given (a refinement that need not converge).
     """
     kernel = problem.kernel if kernel is None else kernel
     gold = problem.model == "both"
@@ -673,7 +677,7 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
                 break
             lam *= 10.0
         state.iterations += 1
-        if not accepted:
+        if not accepted or (steps is not None and state.iterations >= steps):
             if state.z is None:  # the linear loss's terms leave z to the end
                 r = state.pieces[0][..., 8]
                 state.z = (r[:, 0] ** 2 + r[:, 1] ** 2) / scale2
@@ -792,7 +796,8 @@ def _ransac(problem: _Problem, scale2: float | None, rng: np.random.Generator):
     for _ in range(_LO_ROUNDS):
         if inliers.sum() < 5:
             break
-        state = _solve(problem, theta, "linear", s2, False, kernel=problem.kernel.masked(inliers))
+        state = _solve(problem, theta, "linear", s2, False, kernel=problem.kernel.masked(inliers),
+                       steps=_LO_STEPS)
         theta = state.theta
         z = problem.score(problem.to_forward(theta)[None])[0]
         if estimated:
@@ -1358,7 +1363,6 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
             information = information - (ET * w2).T @ WT
     else:  # all points, weight 1: the solver's own matrix
         information = state.information * solver_scale2
-    information = 0.5 * (information + information.T)
     factor = scale2 / _EFFICIENCY[loss] if robust else scale2
     cov_solved = _inverse_spd(information) * factor
     if problem.forward:
@@ -1376,9 +1380,9 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
         noise_scale=math.sqrt(scale2) if math.isfinite(scale2) else math.nan,
         scale_estimated=estimate,
         convergence=Convergence(state.iterations, state.evaluations, state.cost * rescale,
-                                float(np.linalg.norm(state.gradient)) * 2.0 * rescale,
+                                math.sqrt(state.gradient @ state.gradient) * 2.0 * rescale,
                                 max(float(state.decrease), 0.0) * rescale, robust),
-        _theta_n=theta_f, _cov_n=0.5 * (cov_n + cov_n.T), _T_floor=problem.T_floor,
+        _theta_n=theta_f, _cov_n=cov_n, _T_floor=problem.T_floor,
         _T_image=problem.T_image, _front_n=front_n, _X_n=X_n if problem.model == "both" else None,
     )
 
