@@ -515,25 +515,31 @@ def _waves(coords: _Coords, key: int, salt: int, count: int, wavelengths, amplit
     return amplitude * value / np.sqrt(count / 2.0)
 
 
-def _grain(across, along, sig_across, phase_key, upm: float):
-    """Wood grain across `across` (floor units), wobbling slowly along `along`; relative.
+def _wave(phase_cycles):
+    """sin(2 pi phase) evaluated in float32 after reducing the phase (float64) mod 1."""
+    return np.sin((2.0 * np.pi) * np.mod(phase_cycles, 1.0).astype(np.float32))
 
-    Growth rings 2.5 to 6 mm apart and a finer figure, with a random phase per board
-    (phase_key, an (N,) float in [0, 1)).
+
+def _grain(across, along, sig_across, phase_key, upm: float):
+    """Wood grain across `across` (floor units), wobbling along `along`; relative, mean 0.
+
+    Growth rings about 4 mm apart whose spacing wanders (a frequency-modulated sinusoid),
+    a broader figure 1.7 cm across, and a slow wobble of the rings along the board; each
+    board has its own phases (phase_key, (N,) floats in [0, 1)). Both components are
+    attenuated by the footprint at their mean frequency.
     """
-    value = np.zeros_like(across)
-    wobble = 0.004 * upm * np.sin(2 * np.pi * (along / (0.35 * upm) + phase_key * 7.0))
-    for wavelength_m, amplitude, shift in ((0.0045, 0.06, 0.0), (0.0018, 0.025, 0.37), (0.011, 0.04, 0.71)):
-        f = 1.0 / (wavelength_m * upm * (0.8 + 0.4 * ((phase_key * 13.0 + shift) % 1.0)))
-        value += (
-            amplitude
-            * np.sin(2 * np.pi * (f * (across + wobble) + phase_key * 31.0 + shift))
-            * np.exp(-2 * np.pi**2 * f * f * sig_across * sig_across)
-        )
-    return value
+    u = across / upm  # metres
+    sig = sig_across / upm
+    wobble = 0.003 * _wave(along / (0.4 * upm) + 7.0 * phase_key)
+    rings = (u + wobble) / 0.004 + 0.8 * _wave(u / 0.013 + 5.0 * phase_key) + 31.0 * phase_key
+    figure = (u + 0.5 * wobble) / 0.017 + 11.0 * phase_key
+    return 0.05 * _wave(rings) * np.exp(-2.0 * np.pi**2 * (sig / 0.004) ** 2) + 0.04 * _wave(figure) * np.exp(
+        -2.0 * np.pi**2 * (sig / 0.017) ** 2
+    )
 
 
 def _tiles(c: _Coords, s: float, m: dict, key: int, upm: float):
+    """Square tiles of side s centred on the cells, grout lines on the lattice lines."""
     t, u = c.x / s, c.y / s
     st, su = c.sig(1.0, 0.0) / s, c.sig(0.0, 1.0) / s
     half = m["grout_width"] / (2.0 * s)
@@ -545,7 +551,7 @@ def _tiles(c: _Coords, s: float, m: dict, key: int, upm: float):
         for dj, wtj in ((-1, 1.0 - wj), (0, wj)):
             tone += wti * wtj * (_hash01(key, ki + di, kj + dj) - 0.5)
     tone = 1.0 + 2.0 * m["tile_variation"] * tone * _fade(np.maximum(st, su), 0.5)
-    tone *= 1.0 + _waves(c, key, 11, 6, (0.01 * upm, 0.08 * upm), 0.025)
+    tone *= 1.0 + _waves(c, key, 11, 6, (0.01 * upm, 0.08 * upm), 0.02)
     tile, grout_rgb = _linear(m["tile_colour"]), _linear(m["grout_colour"])
     albedo = (tone * (1.0 - grout))[:, None] * tile + grout[:, None] * grout_rgb
     return albedo, m["gloss"] * (1.0 - 0.8 * grout)
@@ -553,7 +559,11 @@ def _tiles(c: _Coords, s: float, m: dict, key: int, upm: float):
 
 def _parquet(c: _Coords, s: float, m: dict, key: int, upm: float):
     """Chessboard parquet: square blocks of `slats` parallel slats, the grain turning
-    90 degrees from block to block; joints only faintly darker."""
+    90 degrees from block to block (along x where i + j is even); joints faintly dark.
+
+    Each of the (up to) four blocks and two slats around a sample is evaluated only
+    where its filtered weight is not negligible.
+    """
     n = int(m["slats"])
     t, u = c.x / s, c.y / s
     st, su = c.sig(1.0, 0.0) / s, c.sig(0.0, 1.0) / s
@@ -569,34 +579,35 @@ def _parquet(c: _Coords, s: float, m: dict, key: int, upm: float):
     contrast = m["block_contrast"]
     for di, wti in ((-1, 1.0 - wi), (0, wi)):
         for dj, wtj in ((-1, 1.0 - wj), (0, wj)):
-            i, j = ki + di, kj + dj
+            idx = np.flatnonzero(wti * wtj > _ALPHA_EPS)
+            weight = (wti * wtj)[idx]
+            i, j = ki[idx] + di, kj[idx] + dj
             along_x = ((i + j) % 2) == 0  # grain along x: slats stacked in y
-            across = np.where(along_x, c.y, c.x)
-            along = np.where(along_x, c.x, c.y)
-            sig_across = np.where(along_x, su, st) * s
+            x, y = c.x[idx], c.y[idx]
+            across, along = np.where(along_x, y, x), np.where(along_x, x, y)
+            sig_across = np.where(along_x, su[idx], st[idx]) * s
             w = (across - np.where(along_x, j, i) * s) * (n / s)  # slat coordinate 0..n
             kb, wb = _split(w, sig_across * (n / s))
-            kb = np.clip(kb, 1, n - 1)
-            wb = np.where(np.round(w) == kb, wb, (w > kb).astype(float))
-            block = np.zeros_like(t)
+            inner = np.clip(kb, 1, n - 1)
+            wb = np.where(kb == inner, wb, (w > inner).astype(float))
+            block = np.zeros_like(w)
             for dk, wtk in ((-1, 1.0 - wb), (0, wb)):
-                k = kb + dk
-                phase = _hash01(key, i, j, k, 5)
-                tone = 1.0 + contrast * (2.0 * _hash01(key, i, j, 3) - 1.0) + 0.5 * contrast * (2 * phase - 1)
-                block += wtk * tone * (1.0 + _grain(across, along, sig_across, phase, upm))
+                sub = np.flatnonzero(wtk > _ALPHA_EPS)
+                phase = _hash01(key, i[sub], j[sub], inner[sub] + dk, 5)
+                tone = 1.0 + contrast * (2.0 * _hash01(key, i[sub], j[sub], 3) - 1.0) + 0.5 * contrast * (2 * phase - 1)
+                grain = _grain(across[sub], along[sub], sig_across[sub], phase, upm)
+                block[sub] += wtk[sub] * tone * (1.0 + grain)
             sheen = 1.0 + np.where(along_x, 0.5, -0.5) * contrast
-            weight = wti * wtj
-            value += weight * block * sheen
-            joints += weight * np.where(along_x, slat_y, slat_x)
-    fade = _fade(np.maximum(st, su), 0.5)
-    value = 1.0 + (value - 1.0) * fade
+            value[idx] += weight * block * sheen
+            joints[idx] += weight * np.where(along_x, slat_y[idx], slat_x[idx])
+    value = 1.0 + (value - 1.0) * _fade(np.maximum(st, su), 0.5)
     joint = 1.0 - (1.0 - lattice_x) * (1.0 - lattice_y) * (1.0 - joints)
     value *= 1.0 - m["joint_darkness"] * joint
     return value[:, None] * _linear(m["wood_colour"]), np.full_like(t, m["gloss"])
 
 
 def _planks(c: _Coords, s: float, m: dict, key: int, upm: float):
-    """Boards `s` wide along x with staggered end joints at random offsets: no lattice."""
+    """Boards s wide along x, with end joints at a random offset in each row: no lattice."""
     length = m["plank_length"]
     u = c.y / s
     su = c.sig(0.0, 1.0) / s
@@ -606,29 +617,33 @@ def _planks(c: _Coords, s: float, m: dict, key: int, upm: float):
     kj, wj = _split(u, su)
     value = np.zeros_like(u)
     for dj, wtj in ((-1, 1.0 - wj), (0, wj)):
-        j = kj + dj
-        w = (c.x - _hash01(key, j, 1) * length) / length
-        kk, wk = _split(w, sx / length)
-        row = np.zeros_like(u)
+        idx = np.flatnonzero(wtj > _ALPHA_EPS)
+        j = kj[idx] + dj
+        x, y, sxi = c.x[idx], c.y[idx], sx[idx]
+        w = (x - _hash01(key, j, 1) * length) / length
+        kk, wk = _split(w, sxi / length)
+        row = np.zeros_like(w)
         for dk, wtk in ((-1, 1.0 - wk), (0, wk)):
-            phase = _hash01(key, j, kk + dk, 2)
+            sub = np.flatnonzero(wtk > _ALPHA_EPS)
+            phase = _hash01(key, j[sub], kk[sub] + dk, 2)
             tone = 1.0 + 0.16 * (phase - 0.5)
-            row += wtk * tone * (1.0 + _grain(c.y, c.x, su * s, phase, upm))
-        row *= 1.0 - m["joint_darkness"] * _bands(w, sx / length, half / length)
-        value += wtj * row
+            row[sub] += wtk[sub] * tone * (1.0 + _grain(y[sub], x[sub], su[idx][sub] * s, phase, upm))
+        row *= 1.0 - m["joint_darkness"] * _bands(w, sxi / length, half / length)
+        value[idx] += wtj[idx] * row
     value = 1.0 + (value - 1.0) * _fade(su, 0.5)
     value *= 1.0 - m["joint_darkness"] * long_joints
     return value[:, None] * _linear(m["wood_colour"]), np.full_like(u, m["gloss"])
 
 
 def _concrete(c: _Coords, m: dict, key: int, upm: float):
-    value = 1.0 + _waves(c, key, 21, 8, (0.004 * upm, 0.3 * upm), 0.07)
-    return value[:, None] * _linear(m["colour"]), np.full_like(c.x, 0.15)
+    """A plain floor (concrete, linoleum): fine band-limited mottling."""
+    value = 1.0 + _waves(c, key, 21, 8, (0.002 * upm, 0.05 * upm), 0.05) + _waves(c, key, 22, 3, (0.2 * upm, 0.6 * upm), 0.03)
+    return value[:, None] * _linear(m["colour"]), np.full_like(c.x, m["gloss"])
 
 
 def _checkerboard(c: _Coords, s: float, m: dict, key: int, upm: float):
     """A printed board of squares (black where i + j is odd) on a white sheet with a
-    margin, lying on another floor (planks or concrete, turned at any angle)."""
+    margin, lying on another floor (planks, tiles or concrete, turned at any angle)."""
     board = m["board"]
     (nx, ny), (i0, j0), margin = board["squares"], board["origin"], board["margin"] / s
     t, u = c.x / s, c.y / s
@@ -639,17 +654,21 @@ def _checkerboard(c: _Coords, s: float, m: dict, key: int, upm: float):
     black = 0.5 * (in_x * in_y - _alternating(t, st, i0, i0 + nx) * _alternating(u, su, j0, j0 + ny))
     sheet = _box(t, i0 - margin, i0 + nx + margin, st) * _box(u, j0 - margin, j0 + ny + margin, su)
     floor = board["background"]
-    local = c.frame((0.0, 0.0), floor["angle_deg"])
-    if floor["kind"] == "planks":
-        bg, bg_gloss = _planks(local, floor["spacing"], floor, key ^ 0x5A5A, upm)
+    bg, bg_gloss = np.zeros((t.size, 3)), np.zeros_like(t)
+    idx = np.flatnonzero(sheet < 1.0 - _ALPHA_EPS)
+    local = c.take(idx).frame(floor.get("origin", (0.0, 0.0)), floor["angle_deg"])
+    if floor["kind"] == "concrete":
+        bg[idx], bg_gloss[idx] = _concrete(local, floor, key ^ 0x5A5A, upm)
     else:
-        bg, bg_gloss = _concrete(local, floor, key ^ 0x5A5A, upm)
+        bg[idx], bg_gloss[idx] = _MATERIALS[floor["kind"]](local, floor["spacing"], floor, key ^ 0x5A5A, upm)
     paper, ink = _linear(board["paper_colour"]), _linear(board["ink_colour"])
     albedo = (1.0 - sheet)[:, None] * bg + (sheet - black)[:, None] * paper + black[:, None] * ink
     return albedo, (1.0 - sheet) * bg_gloss + sheet * m["gloss"]
 
 
 _MATERIALS = {"tiles": _tiles, "parquet": _parquet, "checkerboard": _checkerboard, "planks": _planks}
+# The glossy reflections blur by the room's roughness times this, per floor.
+_ROUGHNESS = {"tiles": 1.0, "parquet": 2.5, "planks": 2.5, "checkerboard": 2.0}
 
 
 def _rug_albedo(c: _Coords, rug: dict, key: int, upm: float):
@@ -685,12 +704,13 @@ def _floor_homography(camera: Camera, z: float = 0.0) -> np.ndarray:
     return camera.K @ np.column_stack([R[:, 0], R[:, 1], R @ (np.array([0.0, 0.0, z]) - camera.centre)])
 
 
-def _view_samples(camera: Camera, max_depth: float, rows=(0.0, 1.0)) -> np.ndarray:
-    """Floor points seen at a grid of pixels (within a band of rows), nearer than max_depth."""
+def _view_samples(camera: Camera, max_depth: float, rows=(0.0, 1.0), columns=(0.05, 0.95)) -> np.ndarray:
+    """Floor points seen at a grid of pixels (fractions `rows`, `columns` of the frame),
+    nearer than max_depth."""
     width, height = camera.size
-    p, q = np.meshgrid(np.linspace(0.05, 0.95, 15) * (width - 1), np.linspace(*rows, 12) * (height - 1))
+    p, q = np.meshgrid(np.linspace(*columns, 15) * (width - 1), np.linspace(*rows, 12) * (height - 1))
     Hi = np.linalg.inv(_floor_homography(camera))
-    hom = np.stack([p.ravel(), q.ravel(), np.ones(p.size)]) .T @ Hi.T
+    hom = np.stack([p.ravel(), q.ravel(), np.ones(p.size)]).T @ Hi.T
     ok = hom[:, 2] > 1.0 / max_depth
     return hom[ok, :2] / hom[ok, 2:3]
 
@@ -723,8 +743,8 @@ def _wall_spec(camera: Camera, value, rng, upm: float):
         "normal": [float(v) for v in n],
         "offset": float(n @ foot + distance),
         "skirting": float(rng.uniform(0.05, 0.12) * upm),
-        "paint": [float(v) for v in rng.uniform([0.78, 0.76, 0.66], [0.95, 0.93, 0.88])],
-        "skirting_colour": [float(v) for v in rng.uniform([0.85, 0.85, 0.82], [0.97, 0.97, 0.95])],
+        "paint": _tinted(rng, 0.75, 0.95),
+        "skirting_colour": _tinted(rng, 0.3, 0.95),
     }
 
 
@@ -813,65 +833,89 @@ def _draw_lights(camera: Camera, rng, upm: float, samples) -> dict:
     }
 
 
-def _draw_material(pattern: str, spacing: float, rng, upm: float, camera: Camera, samples) -> dict:
-    woods = [[0.74, 0.55, 0.36], [0.62, 0.42, 0.25], [0.8, 0.66, 0.48], [0.45, 0.3, 0.19]]
+_TINTS = np.array([[1.0, 0.97, 0.9], [1.0, 1.0, 1.0], [0.95, 0.97, 1.0], [1.0, 0.96, 0.82]])
+_WOODS = np.array([[0.74, 0.55, 0.36], [0.62, 0.42, 0.25], [0.8, 0.66, 0.48], [0.45, 0.3, 0.19], [0.7, 0.6, 0.5]])
+
+
+def _tinted(rng, lo: float, hi: float) -> list:
+    """An sRGB colour of grey level in [lo, hi] with one of a few natural tints."""
+    colour = rng.uniform(lo, hi) * _TINTS[rng.integers(len(_TINTS))]
+    return [float(v) for v in np.clip(colour, 0.0, 1.0)]
+
+
+def _wood(rng) -> list:
+    return [float(v) for v in np.clip(_WOODS[rng.integers(len(_WOODS))] * rng.uniform(0.9, 1.1), 0.0, 1.0)]
+
+
+def _tile_material(rng, spacing: float, upm: float) -> dict:
+    """Light tiles with darker grout (sometimes nearly as light), or dark tiles with light grout."""
+    if rng.random() < 0.75:
+        tile = _tinted(rng, 0.72, 0.95)
+        grout = [float(v) for v in np.array(tile) * rng.uniform(0.45, 0.85)]
+    else:
+        tile = _tinted(rng, 0.2, 0.42)
+        grout = _tinted(rng, 0.62, 0.85)
+    return {
+        "grout_width": float(max(0.002 * upm, spacing * rng.uniform(0.012, 0.03))),
+        "tile_colour": tile,
+        "grout_colour": grout,
+        "tile_variation": float(rng.uniform(0.01, 0.05)),
+        "gloss": float(rng.uniform(0.5, 1.0)),
+    }
+
+
+def _plank_material(rng, spacing: float, upm: float) -> dict:
+    return {
+        "plank_length": float(spacing * rng.uniform(5.0, 9.0)),
+        "joint_width": float(rng.uniform(0.0008, 0.002) * upm),
+        "joint_darkness": float(rng.uniform(0.2, 0.5)),
+        "wood_colour": _wood(rng),
+        "gloss": float(rng.uniform(0.2, 0.6)),
+    }
+
+
+def _draw_material(pattern: str, spacing: float, rng, upm: float, camera: Camera) -> dict:
+    """The pattern's material options, drawn at random (realistic colours and sizes)."""
     if pattern == "tiles":
-        light = rng.random() < 0.75
-        tile = rng.uniform([0.78, 0.74, 0.66], [0.95, 0.93, 0.9]) if light else rng.uniform([0.2, 0.2, 0.2], [0.4, 0.36, 0.33])
-        grout = rng.uniform([0.35, 0.34, 0.32], [0.55, 0.52, 0.5]) if light else rng.uniform([0.7, 0.7, 0.68], [0.85, 0.84, 0.8])
-        return {
-            "grout_width": float(max(0.002 * upm, spacing * rng.uniform(0.012, 0.03))),
-            "tile_colour": [float(v) for v in tile],
-            "grout_colour": [float(v) for v in grout],
-            "tile_variation": float(rng.uniform(0.01, 0.05)),
-            "gloss": float(rng.uniform(0.5, 1.0)),
-        }
+        return _tile_material(rng, spacing, upm)
+    if pattern == "planks":
+        return _plank_material(rng, spacing, upm)
     if pattern == "parquet":
         return {
             "slats": int(rng.integers(3, 6)),
             "joint_width": float(rng.uniform(0.0005, 0.0015) * upm),
             "joint_darkness": float(rng.uniform(0.0, 0.25)),
-            "wood_colour": [float(v) for v in woods[rng.integers(len(woods))]],
+            "wood_colour": _wood(rng),
             "block_contrast": float(rng.uniform(0.02, 0.06)),
             "gloss": float(rng.uniform(0.2, 0.6)),
         }
-    if pattern == "planks":
-        return {
-            "plank_length": float(spacing * rng.uniform(5.0, 9.0)),
-            "joint_width": float(rng.uniform(0.0008, 0.002) * upm),
-            "joint_darkness": float(rng.uniform(0.2, 0.5)),
-            "wood_colour": [float(v) for v in woods[rng.integers(len(woods))]],
-            "gloss": float(rng.uniform(0.2, 0.6)),
-        }
-    # checkerboard: a board around a floor point seen near the middle of the image
+    # checkerboard: a board around a floor point seen in the middle of the image
     nx, ny = int(rng.integers(7, 13)), int(rng.integers(5, 10))
-    middle = _view_samples(camera, 50.0 * camera.height, rows=(0.3, 0.85))
+    middle = _view_samples(camera, 50.0 * camera.height, rows=(0.3, 0.85), columns=(0.2, 0.8))
     if len(middle) == 0:
-        middle = samples if len(samples) else np.array([[camera.x, camera.y]])
+        middle = np.array([[camera.x, camera.y]])
     centre = middle[rng.integers(len(middle))]
-    if rng.random() < 0.5:
-        background = {
-            "kind": "planks",
-            "spacing": float(rng.uniform(0.1, 0.2) * upm),
-            "angle_deg": float(rng.uniform(0.0, 180.0)),
-            "plank_length": float(rng.uniform(0.9, 1.5) * upm),
-            "joint_width": float(0.0015 * upm),
-            "joint_darkness": float(rng.uniform(0.2, 0.5)),
-            "wood_colour": [float(v) for v in woods[rng.integers(len(woods))]],
-            "gloss": float(rng.uniform(0.2, 0.6)),
-        }
+    kind = ("planks", "tiles", "concrete")[rng.integers(3)]
+    if kind == "planks":
+        size = rng.uniform(0.1, 0.2) * upm
+        background = {**_plank_material(rng, size, upm), "spacing": float(size)}
+    elif kind == "tiles":  # large, low-contrast tiles, like vinyl or stone
+        size = rng.uniform(0.25, 0.5) * upm
+        background = {**_tile_material(rng, size, upm), "spacing": float(size)}
+        background["grout_colour"] = [float(v) for v in np.array(background["tile_colour"]) * rng.uniform(0.7, 0.9)]
     else:
-        background = {
-            "kind": "concrete",
-            "angle_deg": 0.0,
-            "colour": [float(v) for v in rng.uniform([0.45, 0.44, 0.42], [0.7, 0.68, 0.66])],
-        }
+        background = {"colour": _tinted(rng, 0.4, 0.7), "gloss": float(rng.uniform(0.1, 0.5))}
+    background.update({
+        "kind": kind,
+        "angle_deg": float(rng.uniform(0.0, 180.0)),
+        "origin": [float(v) for v in rng.uniform(0.0, upm, 2)],
+    })
     return {
         "board": {
             "squares": [nx, ny],
             "origin": [int(np.round(centre[0] / spacing - nx / 2)), int(np.round(centre[1] / spacing - ny / 2))],
             "margin": float(spacing * rng.uniform(0.5, 1.2)),
-            "paper_colour": [float(v) for v in rng.uniform([0.88, 0.88, 0.86], [0.97, 0.97, 0.96])],
+            "paper_colour": _tinted(rng, 0.9, 0.97),
             "ink_colour": [float(v) for v in rng.uniform([0.04, 0.04, 0.06], [0.12, 0.12, 0.16])],
             "background": background,
         },
@@ -1036,7 +1080,7 @@ class _Scene:
         distance = np.sqrt(dx * dx + dy * dy + h * h)
         fresnel = _F0 + (1.0 - _F0) * (1.0 - h / distance) ** 5
         k = ceiling / h
-        spread = (self.lights["roughness"] * k * distance) ** 2
+        spread = (self.lights["roughness"] * _ROUGHNESS[self.pattern] * k * distance) ** 2
         sx = np.sqrt((1 + k) ** 2 * c.cxx + spread)
         sy = np.sqrt((1 + k) ** 2 * c.cyy + spread)
         cover = self._panels(c.x + k * dx, c.y + k * dy, sx, sy)
@@ -1331,7 +1375,7 @@ def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty
             opts[name] = given[name]
 
     samples = _view_samples(camera, 30.0 * camera.height, rows=(0.05, 1.0))
-    material = _draw_material(pattern, spacing, _rng(seed, "material"), upm, camera, samples)
+    material = _draw_material(pattern, spacing, _rng(seed, "material"), upm, camera)
     for name in _MATERIAL_OPTIONS[pattern]:
         opts[name] = given.get(name, material[name])
 
