@@ -313,3 +313,34 @@ def test_scene_suite_bad_arguments():
         scene_suite(0)
     with pytest.raises(InputError):
         scene_suite(5, size=(640,))
+
+
+# -- the bundled examples ----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def make_examples():
+    import importlib.util
+
+    from floorcal.datasets import data_path
+
+    spec = importlib.util.spec_from_file_location("make_examples", data_path("examples", "make_examples.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("name", ["tiles", "parquet", "checkerboard", "planks"])
+def test_bundled_examples_regenerate(make_examples, name):
+    from floorcal.datasets import data_path
+
+    path = data_path("examples", f"{name}.jpg")
+    bundled = Render.load(path)
+    fresh = make_examples.make(name)
+    assert path.stat().st_size < 150_000
+    assert bundled.options == fresh.options and bundled.camera == fresh.camera
+    for field in ("corners_pq", "corners_ij", "visible", "occluded", "step_px", "clearance_px"):
+        assert np.array_equal(getattr(bundled, field), getattr(fresh, field)), field
+    # Another OpenCV build may encode JPEG differently; the pixels must still agree closely.
+    assert np.abs(bundled.image.astype(float) - fresh.image.astype(float)).mean() < 0.5
+    assert (len(bundled.corners_pq) == 0) == (name == "planks")

@@ -668,7 +668,7 @@ def _checkerboard(c: _Coords, s: float, m: dict, key: int, upm: float):
 
 _MATERIALS = {"tiles": _tiles, "parquet": _parquet, "checkerboard": _checkerboard, "planks": _planks}
 # The glossy reflections blur by the room's roughness times this, per floor.
-_ROUGHNESS = {"tiles": 1.0, "parquet": 2.5, "planks": 2.5, "checkerboard": 2.0}
+_ROUGHNESS = {"tiles": 1.0, "parquet": 3.0, "planks": 3.0, "checkerboard": 2.0}
 
 
 def _rug_albedo(c: _Coords, rug: dict, key: int, upm: float):
@@ -822,11 +822,11 @@ def _draw_lights(camera: Camera, rng, upm: float, samples) -> dict:
     pool = centre + rng.normal(0.0, 0.3, 2) * reach
     return {
         "ceiling": float(max(2.6 * upm, camera.height + 0.6 * upm)),
-        "panel_period": float(rng.uniform(1.8, 3.0) * upm),
-        "panel_size": float(rng.uniform(0.5, 0.7) * upm),
-        "panel_offset": [float(v) for v in rng.uniform(0, 3.0 * upm, 2)],
+        "panel_period": float(rng.uniform(2.5, 5.0) * upm),
+        "panel_size": float(rng.uniform(0.3, 0.6) * upm),
+        "panel_offset": [float(v) for v in rng.uniform(0, 5.0 * upm, 2)],
         "panel_radiance": float(rng.uniform(6.0, 12.0)),
-        "roughness": float(rng.uniform(0.01, 0.06)),
+        "roughness": float(rng.uniform(0.005, 0.03)),
         "view_centre": [float(v) for v in centre],
         "ramp": [float(np.cos(angle) / reach), float(np.sin(angle) / reach)],
         "pool": [float(pool[0]), float(pool[1]), float(rng.uniform(0.4, 1.0) * reach)],
