@@ -344,3 +344,12 @@ def test_bundled_examples_regenerate(make_examples, name):
     # Another OpenCV build may encode JPEG differently; the pixels must still agree closely.
     assert np.abs(bundled.image.astype(float) - fresh.image.astype(float)).mean() < 0.5
     assert (len(bundled.corners_pq) == 0) == (name == "planks")
+
+
+def test_the_unit_scales_the_whole_scene():
+    """The same scene in metres and in centimetres: the same photo, the same corners."""
+    in_m = Camera(height=0.6, pitch_deg=58.0, focal_px=420.0, size=(320, 240), yaw_deg=23.0, roll_deg=4.0, x=0.013, y=0.007)
+    cm = render(CAMERA, "parquet", 20.0, unit="cm", difficulty="hard", seed=4)
+    m = render(in_m, "parquet", 0.2, unit="m", difficulty="hard", seed=4)
+    assert np.array_equal(cm.corners_ij, m.corners_ij) and np.allclose(cm.corners_pq, m.corners_pq, atol=1e-9)
+    assert np.abs(cm.image.astype(float) - m.image.astype(float)).mean() < 0.5

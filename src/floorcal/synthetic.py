@@ -1273,25 +1273,43 @@ class _Scene:
 
 
 def _photograph(radiance: np.ndarray, opts: dict, rng: np.random.Generator):
-    """Sensor and camera pipeline: linear radiance -> saved 8-bit image (and its JPEG)."""
+    """Sensor and camera pipeline: linear radiance -> saved 8-bit image (and its JPEG).
+
+    Exposure scales the radiance; the sensor collects ``full_well`` electrons from a
+    white surface at exposure 1, with shot noise (Gaussian, variance = signal) and read
+    noise (``read_noise`` electrons); the sRGB curve and 8-bit rounding follow (from a
+    table over 2^16 linear levels: its own rounding moves no value by 0.03 DN).
+    """
     signal = radiance * np.float32(opts["exposure"])
     if not opts["color"]:
         signal = signal @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
-    if opts["full_well"] is not None:
-        electrons = np.maximum(signal, 0.0) * np.float32(opts["full_well"])
-        noise = np.sqrt(electrons + np.float32(opts["read_noise"]) ** 2)
-        electrons += noise * rng.standard_normal(electrons.shape, dtype=np.float32)
-        signal = electrons / np.float32(opts["full_well"])
-    image = np.round(_srgb(signal) * 255.0).astype(np.uint8)
+    if opts["full_well"] is not None:  # in place: fresh 12 MP arrays cost more than the arithmetic
+        full_well = np.float32(opts["full_well"])
+        np.maximum(signal, np.float32(0.0), out=signal)
+        signal *= full_well  # electrons
+        noise = rng.standard_normal(signal.shape, dtype=np.float32)
+        spread = signal + np.float32(opts["read_noise"]) ** 2
+        np.sqrt(spread, out=spread)
+        noise *= spread
+        signal += noise
+        signal /= full_well
+    signal *= np.float32(_LUT_SIZE - 1)
+    signal += np.float32(0.5)
+    np.clip(signal, 0.0, _LUT_SIZE - 1, out=signal)
+    image = _SRGB_LUT[signal.astype(np.uint16)]
     if opts["jpeg_quality"] is None:
         return image, None
     import cv2
 
-    bgr = image if image.ndim == 2 else image[..., ::-1]
+    bgr = image if image.ndim == 2 else np.ascontiguousarray(image[..., ::-1])
     ok, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(opts["jpeg_quality"])])
     if not ok:  # pragma: no cover - OpenCV fails only on broken builds
         raise InputError("OpenCV could not encode the image as JPEG")
     return _decode(encoded.tobytes(), color=image.ndim == 3), encoded.tobytes()
+
+
+_LUT_SIZE = 1 << 16
+_SRGB_LUT = np.round(_srgb(np.arange(_LUT_SIZE) / (_LUT_SIZE - 1.0)) * 255.0).astype(np.uint8)
 
 
 def _decode(data: bytes, color: bool) -> np.ndarray:
@@ -1380,7 +1398,17 @@ def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty
         opts[name] = given.get(name, material[name])
 
     rng = _rng(seed, "wall")
-    opts["wall"] = _wall_spec(camera, given["wall"], rng, upm) if "wall" in given else _draw_wall(camera, rng, upm, wall_chance)
+    if "wall" in given:
+        opts["wall"] = _wall_spec(camera, given["wall"], rng, upm)
+    else:
+        opts["wall"] = _draw_wall(camera, rng, upm, wall_chance)
+        if opts["wall"] is not None and pattern == "checkerboard":  # a drawn wall stands behind the board
+            board = opts["board"]
+            (nx, ny), (i0, j0), margin = board["squares"], board["origin"], board["margin"]
+            sheet = np.array([[i0, j0], [i0 + nx, j0], [i0, j0 + ny], [i0 + nx, j0 + ny]]) * spacing
+            sheet = sheet + np.array([[-1, -1], [1, -1], [-1, 1], [1, 1]]) * margin
+            reach = float((sheet @ np.array(opts["wall"]["normal"])).max() + 0.3 * upm)
+            opts["wall"]["offset"] = max(opts["wall"]["offset"], reach)
     if opts["wall"] is not None and len(samples):
         wall_n, wall_c = np.array(opts["wall"]["normal"]), opts["wall"]["offset"]
         samples = samples[samples @ wall_n < wall_c - 0.3 * upm]
@@ -1428,6 +1456,13 @@ def _check_scene(camera, pattern, spacing, unit, difficulty, seed) -> tuple:
 
 
 # -- the result --------------------------------------------------------------------------
+
+
+def _json_value(value):
+    """NumPy scalars and arrays in user-given options, for json.dumps."""
+    if isinstance(value, (np.ndarray, np.generic)):
+        return value.tolist()
+    raise TypeError(f"options hold a {type(value).__name__}, which JSON cannot store")
 
 _FORMAT = "floorcal-render-1"
 
@@ -1564,7 +1599,7 @@ class Render:
             path.write_bytes(data.tobytes())
         else:
             path.write_bytes(self.encoded)
-        sidecar.write_text(json.dumps(self.truth(), indent=1) + "\n")
+        sidecar.write_text(json.dumps(self.truth(), indent=1, default=_json_value) + "\n")
         return sidecar
 
     @classmethod
