@@ -29,9 +29,9 @@ EXAMPLES = {
     # 20 cm chessboard parquet, a chair's legs in view.
     "parquet": ("parquet", 20.0, dict(height=120.0, pitch_deg=55.0, yaw_deg=-31.0, roll_deg=1.5, x=4.0, y=9.0), 3,
                 dict(wall=None, furniture=1, rug=False)),
-    # A board of 4 cm squares lying on another floor.
+    # A board of 9 x 7 squares of 4 cm lying on another floor, all in view.
     "checkerboard": ("checkerboard", 4.0, dict(height=95.0, pitch_deg=58.0, yaw_deg=12.0, roll_deg=-3.0, x=1.0, y=2.5), 5,
-                     dict(wall=None, furniture=0)),
+                     dict(wall=None, furniture=0, board={"squares": [9, 7], "origin": [10, 0]})),
     # 15 cm planks with staggered joints: no grid, floorcal must refuse.
     "planks": ("planks", 15.0, dict(height=130.0, pitch_deg=50.0, yaw_deg=8.0, roll_deg=0.5, x=0.0, y=4.0), 2,
                dict(wall=380.0, furniture=0, rug=False)),

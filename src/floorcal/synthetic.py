@@ -891,7 +891,7 @@ def _draw_material(pattern: str, spacing: float, rng, upm: float, camera: Camera
         }
     # checkerboard: a board around a floor point seen in the middle of the image
     nx, ny = int(rng.integers(7, 13)), int(rng.integers(5, 10))
-    middle = _view_samples(camera, 50.0 * camera.height, rows=(0.3, 0.85), columns=(0.2, 0.8))
+    middle = _view_samples(camera, 50.0 * camera.height, rows=(0.45, 0.9), columns=(0.2, 0.8))
     if len(middle) == 0:
         middle = np.array([[camera.x, camera.y]])
     centre = middle[rng.integers(len(middle))]
@@ -1396,6 +1396,8 @@ def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty
     material = _draw_material(pattern, spacing, _rng(seed, "material"), upm, camera)
     for name in _MATERIAL_OPTIONS[pattern]:
         opts[name] = given.get(name, material[name])
+    if pattern == "checkerboard" and isinstance(given.get("board"), dict):  # a partial board: the rest drawn
+        opts["board"] = {**material["board"], **given["board"]}
 
     rng = _rng(seed, "wall")
     if "wall" in given:
@@ -1764,13 +1766,13 @@ def ground_truth(camera: Camera, pattern: str = "tiles", spacing: float = 30.0, 
     return {**_Scene(camera, pattern, spacing, unit, seed, opts).truth(), "options": opts}
 
 
-# Spacings (cm) and camera poses of the scene suite. Poses: height (cm), pitch below the
+# Spacings (cm; checkerboard squares follow the camera height) and camera poses of the
+# scene suite. Poses: height (cm), pitch below the
 # horizontal (deg), horizontal field of view (deg), largest roll (deg); "hard" looks low
 # and far, with the horizon often in view.
 _SUITE_SPACINGS = {
     "tiles": (20.0, 30.0, 40.0, 60.0),
     "parquet": (15.0, 20.0, 25.0, 30.0),
-    "checkerboard": (2.5, 3.0, 4.0, 5.0),
     "planks": (10.0, 15.0, 20.0),
 }
 _SUITE_POSES = {
@@ -1821,10 +1823,14 @@ def scene_suite(n: int = 60, seed: int = 0, size=(640, 480)) -> list:
         pattern, difficulty = PATTERNS[k % 4], DIFFICULTIES[(k // 4) % 3]
         heights, pitches, fovs, roll = _SUITE_POSES[difficulty]
         while True:
-            spacing = float(rng.choice(_SUITE_SPACINGS[pattern]))
+            camera_height = float(rng.uniform(*heights))
+            if pattern == "checkerboard":  # a board sized for the camera's height: 2 to 8 cm squares
+                spacing = float(np.clip(np.round(2.0 * camera_height / rng.uniform(20.0, 35.0)) / 2.0, 2.0, 8.0))
+            else:
+                spacing = float(rng.choice(_SUITE_SPACINGS[pattern]))
             fov = np.radians(rng.uniform(*fovs))
             pose = {
-                "height": float(rng.uniform(*heights)),
+                "height": camera_height,
                 "pitch_deg": float(rng.uniform(*pitches)),
                 "yaw_deg": float(rng.uniform(0.0, 360.0)),
                 "roll_deg": float(rng.uniform(-roll, roll)),
