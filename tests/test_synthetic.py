@@ -353,3 +353,16 @@ def test_the_unit_scales_the_whole_scene():
     m = render(in_m, "parquet", 0.2, unit="m", difficulty="hard", seed=4)
     assert np.array_equal(cm.corners_ij, m.corners_ij) and np.allclose(cm.corners_pq, m.corners_pq, atol=1e-9)
     assert np.abs(cm.image.astype(float) - m.image.astype(float)).mean() < 0.5
+
+
+def test_plot_render(easy_board):
+    import matplotlib.pyplot as plt
+
+    from floorcal.plotting import plot_render
+
+    fig = plot_render(easy_board)
+    ax = fig.axes[0]
+    labels = ax.get_legend_handles_labels()[1]
+    assert labels == [f"visible ({int(easy_board.visible.sum())})"]
+    assert ax.get_title() == "checkerboard, 3 cm, easy"
+    plt.close(fig)

@@ -1633,14 +1633,26 @@ class Render:
             difficulty=record["difficulty"],
             seed=record["seed"],
             options=record["options"],
-            corners_pq=np.array(corners["pq"], dtype=float).reshape(-1, 2),
-            corners_ij=np.array(corners["ij"], dtype=np.int64).reshape(-1, 2),
-            visible=np.array(corners["visible"], dtype=bool),
-            occluded=np.array(corners["occluded"], dtype=bool),
-            step_px=np.array(corners["step_px"], dtype=float),
-            clearance_px=np.array(corners["clearance_px"], dtype=float),
             encoded=data if path.suffix.lower() in (".jpg", ".jpeg") else None,
+            **_corner_fields({
+                "pq": np.array(corners["pq"], dtype=float).reshape(-1, 2),
+                "ij": np.array(corners["ij"], dtype=np.int64).reshape(-1, 2),
+                **{key: np.array(corners[key], dtype=bool) for key in ("visible", "occluded")},
+                **{key: np.array(corners[key], dtype=float) for key in ("step_px", "clearance_px")},
+            }),
         )
+
+
+def _corner_fields(truth: dict) -> dict:
+    """Render's corner attributes from a truth dict (keys as _Scene.truth returns them)."""
+    return {
+        "corners_pq": truth["pq"],
+        "corners_ij": truth["ij"],
+        "visible": truth["visible"],
+        "occluded": truth["occluded"],
+        "step_px": truth["step_px"],
+        "clearance_px": truth["clearance_px"],
+    }
 
 
 # -- the public functions ----------------------------------------------------------------
@@ -1744,13 +1756,8 @@ def render(
         difficulty=difficulty,
         seed=seed,
         options=opts,
-        corners_pq=truth["pq"],
-        corners_ij=truth["ij"],
-        visible=truth["visible"],
-        occluded=truth["occluded"],
-        step_px=truth["step_px"],
-        clearance_px=truth["clearance_px"],
         encoded=encoded,
+        **_corner_fields(truth),
     )
 
 
