@@ -6,7 +6,15 @@ import pytest
 from scipy import ndimage, optimize
 
 from floorcal import InputError
-from floorcal.synthetic import DIFFICULTIES, PATTERNS, Camera, Render, ground_truth, render, scene_suite
+from floorcal.synthetic import (
+    DIFFICULTIES,
+    PATTERNS,
+    Camera,
+    Render,
+    ground_truth,
+    render,
+    scene_suite,
+)
 
 # The map is evaluated in float64 on values up to ~1e4 px: agreement to 1e-9 px leaves
 # six orders of magnitude of headroom.
@@ -18,7 +26,16 @@ ATOL_SYMMETRY_PX = 0.02
 # up to ~0.05 px; with 0.9 px of optical blur its error falls to ~0.025 px.
 ATOL_SUBPIX_PX = 0.05
 
-CAMERA = Camera(height=60.0, pitch_deg=58.0, focal_px=420.0, size=(320, 240), yaw_deg=23.0, roll_deg=4.0, x=1.3, y=0.7)
+CAMERA = Camera(
+    height=60.0,
+    pitch_deg=58.0,
+    focal_px=420.0,
+    size=(320, 240),
+    yaw_deg=23.0,
+    roll_deg=4.0,
+    x=1.3,
+    y=0.7,
+)
 
 
 def symmetry_centre(gray, start, radius=3.0):
@@ -33,12 +50,18 @@ def symmetry_centre(gray, start, radius=3.0):
     d = d[(np.hypot(*d.T) <= radius) & ((d[:, 0] > 0) | ((d[:, 0] == 0) & (d[:, 1] > 0)))]
 
     def cost(c):
-        a = ndimage.map_coordinates(coef, [c[1] + d[:, 1], c[0] + d[:, 0]], order=3, prefilter=False)
-        b = ndimage.map_coordinates(coef, [c[1] - d[:, 1], c[0] - d[:, 0]], order=3, prefilter=False)
+        a = ndimage.map_coordinates(
+            coef, [c[1] + d[:, 1], c[0] + d[:, 0]], order=3, prefilter=False
+        )
+        b = ndimage.map_coordinates(
+            coef, [c[1] - d[:, 1], c[0] - d[:, 0]], order=3, prefilter=False
+        )
         return np.sum((a - b) ** 2)
 
     bounds = [(start[0] - 1, start[0] + 1), (start[1] - 1, start[1] + 1)]
-    return optimize.minimize(cost, start, method="L-BFGS-B", bounds=bounds, options={"ftol": 1e-15, "gtol": 1e-12}).x
+    return optimize.minimize(
+        cost, start, method="L-BFGS-B", bounds=bounds, options={"ftol": 1e-15, "gtol": 1e-12}
+    ).x
 
 
 def gray(r):
@@ -59,22 +82,37 @@ def test_checkerboard_corners_are_the_symmetry_centres(easy_board):
     assert chosen.sum() >= 20
     image = gray(r)
     rng = np.random.default_rng(1)
-    found = np.array([symmetry_centre(image, pq + rng.uniform(-0.5, 0.5, 2)) for pq in r.corners_pq[chosen]])
+    found = np.array(
+        [symmetry_centre(image, pq + rng.uniform(-0.5, 0.5, 2)) for pq in r.corners_pq[chosen]]
+    )
     error = np.linalg.norm(found - r.corners_pq[chosen], axis=1)
     assert error.max() < ATOL_SYMMETRY_PX
 
 
 def test_corner_subpix_lands_on_the_truth():
-    r = render(CAMERA, "checkerboard", 3.0, difficulty="easy", seed=5, wall=None, optics_blur_px=0.9)
+    r = render(
+        CAMERA, "checkerboard", 3.0, difficulty="easy", seed=5, wall=None, optics_blur_px=0.9
+    )
     chosen = r.visible & (r.clearance_px > 6)
     start = (r.corners_pq[chosen] + 0.4).astype(np.float32).reshape(-1, 1, 2)
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 200, 1e-5)
-    found = cv2.cornerSubPix(gray(r).astype(np.float32), start, (5, 5), (-1, -1), criteria).reshape(-1, 2)
+    found = cv2.cornerSubPix(gray(r).astype(np.float32), start, (5, 5), (-1, -1), criteria).reshape(
+        -1, 2
+    )
     assert np.abs(found - r.corners_pq[chosen]).max() < ATOL_SUBPIX_PX
 
 
 def test_grout_crosses_are_centred_on_the_truth():
-    r = render(CAMERA, "tiles", 12.0, difficulty="easy", seed=2, wall=None, tile_variation=0.0, grout_width=0.8)
+    r = render(
+        CAMERA,
+        "tiles",
+        12.0,
+        difficulty="easy",
+        seed=2,
+        wall=None,
+        tile_variation=0.0,
+        grout_width=0.8,
+    )
     chosen = r.visible & (r.clearance_px > 6)
     assert chosen.sum() >= 10
     image = gray(r)
@@ -86,7 +124,9 @@ def test_grout_crosses_are_centred_on_the_truth():
 
 def test_supersampled_reference_agrees(easy_board):
     """The analytic prefilter against 3 x 3 supersampling of the same scene."""
-    reference = render(CAMERA, "checkerboard", 3.0, difficulty="easy", seed=5, wall=None, supersample=3)
+    reference = render(
+        CAMERA, "checkerboard", 3.0, difficulty="easy", seed=5, wall=None, supersample=3
+    )
     difference = np.abs(reference.image.astype(float) - easy_board.image.astype(float))
     assert difference.mean() < 0.1  # DN
     assert difference.max() <= 8  # DN, at the board's corners where the two filters differ most
@@ -133,7 +173,14 @@ def test_planks_have_no_lattice():
 def test_corners_beyond_the_wall_are_hidden_and_show_the_wall():
     blue = [0.1, 0.2, 0.9]
     camera = Camera(height=100.0, pitch_deg=35.0, focal_px=300.0, size=(320, 240), yaw_deg=10.0)
-    r = render(camera, "tiles", 30.0, difficulty="easy", seed=1, wall={"normal": [1, 0], "offset": 350.0, "paint": blue})
+    r = render(
+        camera,
+        "tiles",
+        30.0,
+        difficulty="easy",
+        seed=1,
+        wall={"normal": [1, 0], "offset": 350.0, "paint": blue},
+    )
     beyond = r.corners_xy[:, 0] >= 350.0
     assert beyond.sum() >= 5 and (~beyond).sum() >= 5
     assert not r.visible[beyond].any()
@@ -147,10 +194,27 @@ def test_corners_beyond_the_wall_are_hidden_and_show_the_wall():
 def test_occluded_corners_are_covered():
     green, red = [0.05, 0.8, 0.1], [0.85, 0.05, 0.05]
     camera = Camera(height=110.0, pitch_deg=60.0, focal_px=300.0, size=(320, 240), x=3.0, y=-4.0)
-    chair = {"kind": "chair", "centre": [150.0, 0.0], "angle_deg": 20.0, "width": 45.0, "depth": 45.0,
-             "height": 45.0, "leg_width": 4.0, "round": False, "colour": green}
-    rug = {"centre": [90.0, -50.0], "size": [80.0, 50.0], "angle_deg": 30.0, "colour": red, "border_colour": red}
-    r = render(camera, "tiles", 20.0, difficulty="easy", seed=2, wall=None, furniture=[chair], rug=rug)
+    chair = {
+        "kind": "chair",
+        "centre": [150.0, 0.0],
+        "angle_deg": 20.0,
+        "width": 45.0,
+        "depth": 45.0,
+        "height": 45.0,
+        "leg_width": 4.0,
+        "round": False,
+        "colour": green,
+    }
+    rug = {
+        "centre": [90.0, -50.0],
+        "size": [80.0, 50.0],
+        "angle_deg": 30.0,
+        "colour": red,
+        "border_colour": red,
+    }
+    r = render(
+        camera, "tiles", 20.0, difficulty="easy", seed=2, wall=None, furniture=[chair], rug=rug
+    )
     deep = r.occluded & (r.clearance_px < -3)
     assert deep.sum() >= 4
     assert not r.visible[r.occluded].any()
@@ -160,11 +224,15 @@ def test_occluded_corners_are_covered():
     assert coloured.all()
     # Under the rug: the floor rectangle itself.
     angle = np.radians(30.0)
-    local = (r.corners_xy - [90.0, -50.0]) @ np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    local = (r.corners_xy - [90.0, -50.0]) @ np.array(
+        [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
+    )
     under = (np.abs(local[:, 0]) < 40.0) & (np.abs(local[:, 1]) < 25.0)
     assert under.any() and r.occluded[under].all()
     # Nothing is occluded without them.
-    bare = ground_truth(camera, "tiles", 20.0, difficulty="easy", seed=2, wall=None, furniture=[], rug=False)
+    bare = ground_truth(
+        camera, "tiles", 20.0, difficulty="easy", seed=2, wall=None, furniture=[], rug=False
+    )
     assert not bare["occluded"].any()
 
 
@@ -194,14 +262,19 @@ def test_seeds_reproduce_bit_for_bit():
 def test_fixing_one_part_keeps_the_others():
     a = render(CAMERA, "tiles", 20.0, difficulty="hard", seed=3)
     b = render(CAMERA, "tiles", 20.0, difficulty="hard", seed=3, jpeg_quality=95)
-    assert a.options["furniture"] == b.options["furniture"] and a.options["lights"] == b.options["lights"]
+    assert (
+        a.options["furniture"] == b.options["furniture"]
+        and a.options["lights"] == b.options["lights"]
+    )
 
 
 @pytest.mark.parametrize("pattern", PATTERNS)
 @pytest.mark.parametrize("difficulty", DIFFICULTIES)
 def test_image_type_and_shape(pattern, difficulty):
     camera = Camera(height=80.0, pitch_deg=45.0, focal_px=120.0, size=(96, 64), yaw_deg=33.0)
-    r = render(camera, pattern, 4.0 if pattern == "checkerboard" else 25.0, difficulty=difficulty, seed=0)
+    r = render(
+        camera, pattern, 4.0 if pattern == "checkerboard" else 25.0, difficulty=difficulty, seed=0
+    )
     assert r.image.shape == (64, 96, 3) and r.image.dtype == np.uint8
     assert not r.image.flags.writeable and not r.corners_pq.flags.writeable
     assert r.corners_ij.dtype.kind == "i" and r.visible.dtype == bool and r.occluded.dtype == bool
@@ -224,7 +297,14 @@ def test_difficulty_degrades_the_image(easy_board):
 
 @pytest.mark.parametrize("suffix", [".jpg", ".png"])
 def test_save_and_load(tmp_path, suffix):
-    r = render(CAMERA, "checkerboard", 3.0, difficulty="moderate", seed=8, jpeg_quality=None if suffix == ".png" else 90)
+    r = render(
+        CAMERA,
+        "checkerboard",
+        3.0,
+        difficulty="moderate",
+        seed=8,
+        jpeg_quality=None if suffix == ".png" else 90,
+    )
     path = tmp_path / f"board{suffix}"
     sidecar = r.save(path)
     assert sidecar == tmp_path / "board.json"
@@ -324,7 +404,9 @@ def make_examples():
 
     from floorcal.datasets import data_path
 
-    spec = importlib.util.spec_from_file_location("make_examples", data_path("examples", "make_examples.py"))
+    spec = importlib.util.spec_from_file_location(
+        "make_examples", data_path("examples", "make_examples.py")
+    )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -348,10 +430,21 @@ def test_bundled_examples_regenerate(make_examples, name):
 
 def test_the_unit_scales_the_whole_scene():
     """The same scene in metres and in centimetres: the same photo, the same corners."""
-    in_m = Camera(height=0.6, pitch_deg=58.0, focal_px=420.0, size=(320, 240), yaw_deg=23.0, roll_deg=4.0, x=0.013, y=0.007)
+    in_m = Camera(
+        height=0.6,
+        pitch_deg=58.0,
+        focal_px=420.0,
+        size=(320, 240),
+        yaw_deg=23.0,
+        roll_deg=4.0,
+        x=0.013,
+        y=0.007,
+    )
     cm = render(CAMERA, "parquet", 20.0, unit="cm", difficulty="hard", seed=4)
     m = render(in_m, "parquet", 0.2, unit="m", difficulty="hard", seed=4)
-    assert np.array_equal(cm.corners_ij, m.corners_ij) and np.allclose(cm.corners_pq, m.corners_pq, atol=1e-9)
+    assert np.array_equal(cm.corners_ij, m.corners_ij) and np.allclose(
+        cm.corners_pq, m.corners_pq, atol=1e-9
+    )
     assert np.abs(cm.image.astype(float) - m.image.astype(float)).mean() < 0.5
 
 

@@ -60,7 +60,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -199,18 +199,36 @@ DIFFICULTIES = ("easy", "moderate", "hard")
 # exposure 1 (None: no sensor noise), read_noise is in electrons.
 _PHOTOMETRY = {
     "easy": {
-        "optics_blur_px": 0.3, "defocus_px": 0.0, "vignetting": 0.0, "lighting": 0.05,
-        "highlights": 0.0, "exposure": 1.0, "full_well": None, "read_noise": 0.0,
+        "optics_blur_px": 0.3,
+        "defocus_px": 0.0,
+        "vignetting": 0.0,
+        "lighting": 0.05,
+        "highlights": 0.0,
+        "exposure": 1.0,
+        "full_well": None,
+        "read_noise": 0.0,
         "jpeg_quality": None,
     },
     "moderate": {
-        "optics_blur_px": 0.45, "defocus_px": 0.6, "vignetting": 0.3, "lighting": 0.3,
-        "highlights": 0.6, "exposure": 0.85, "full_well": 2500.0, "read_noise": 3.0,
+        "optics_blur_px": 0.45,
+        "defocus_px": 0.6,
+        "vignetting": 0.3,
+        "lighting": 0.3,
+        "highlights": 0.6,
+        "exposure": 0.85,
+        "full_well": 2500.0,
+        "read_noise": 3.0,
         "jpeg_quality": 90,
     },
     "hard": {
-        "optics_blur_px": 0.6, "defocus_px": 1.4, "vignetting": 0.6, "lighting": 0.5,
-        "highlights": 1.0, "exposure": 0.45, "full_well": 600.0, "read_noise": 5.0,
+        "optics_blur_px": 0.6,
+        "defocus_px": 1.4,
+        "vignetting": 0.6,
+        "lighting": 0.5,
+        "highlights": 1.0,
+        "exposure": 0.45,
+        "full_well": 600.0,
+        "read_noise": 5.0,
         "jpeg_quality": 75,
     },
 }
@@ -233,7 +251,15 @@ _MATERIAL_OPTIONS = {
 
 # Independent random streams, one per part of the scene: fixing one part in **options
 # leaves the others as they were.
-_STREAMS = {"material": 1, "wall": 2, "furniture": 3, "rug": 4, "lights": 5, "noise": 6, "texture": 7}
+_STREAMS = {
+    "material": 1,
+    "wall": 2,
+    "furniture": 3,
+    "rug": 4,
+    "lights": 5,
+    "noise": 6,
+    "texture": 7,
+}
 
 # Lattice corners whose neighbouring grid lines come closer than this in the image are
 # not listed at all (near the horizon there are infinitely many).
@@ -533,9 +559,9 @@ def _grain(across, along, sig_across, phase_key, upm: float):
     wobble = 0.003 * _wave(along / (0.4 * upm) + 7.0 * phase_key)
     rings = (u + wobble) / 0.004 + 0.8 * _wave(u / 0.013 + 5.0 * phase_key) + 31.0 * phase_key
     figure = (u + 0.5 * wobble) / 0.017 + 11.0 * phase_key
-    return 0.05 * _wave(rings) * np.exp(-2.0 * np.pi**2 * (sig / 0.004) ** 2) + 0.04 * _wave(figure) * np.exp(
-        -2.0 * np.pi**2 * (sig / 0.017) ** 2
-    )
+    return 0.05 * _wave(rings) * np.exp(-2.0 * np.pi**2 * (sig / 0.004) ** 2) + 0.04 * _wave(
+        figure
+    ) * np.exp(-2.0 * np.pi**2 * (sig / 0.017) ** 2)
 
 
 def _tiles(c: _Coords, s: float, m: dict, key: int, upm: float):
@@ -594,7 +620,11 @@ def _parquet(c: _Coords, s: float, m: dict, key: int, upm: float):
             for dk, wtk in ((-1, 1.0 - wb), (0, wb)):
                 sub = np.flatnonzero(wtk > _ALPHA_EPS)
                 phase = _hash01(key, i[sub], j[sub], inner[sub] + dk, 5)
-                tone = 1.0 + contrast * (2.0 * _hash01(key, i[sub], j[sub], 3) - 1.0) + 0.5 * contrast * (2 * phase - 1)
+                tone = (
+                    1.0
+                    + contrast * (2.0 * _hash01(key, i[sub], j[sub], 3) - 1.0)
+                    + 0.5 * contrast * (2 * phase - 1)
+                )
                 grain = _grain(across[sub], along[sub], sig_across[sub], phase, upm)
                 block[sub] += wtk[sub] * tone * (1.0 + grain)
             sheen = 1.0 + np.where(along_x, 0.5, -0.5) * contrast
@@ -627,7 +657,9 @@ def _planks(c: _Coords, s: float, m: dict, key: int, upm: float):
             sub = np.flatnonzero(wtk > _ALPHA_EPS)
             phase = _hash01(key, j[sub], kk[sub] + dk, 2)
             tone = 1.0 + 0.16 * (phase - 0.5)
-            row[sub] += wtk[sub] * tone * (1.0 + _grain(y[sub], x[sub], su[idx][sub] * s, phase, upm))
+            row[sub] += (
+                wtk[sub] * tone * (1.0 + _grain(y[sub], x[sub], su[idx][sub] * s, phase, upm))
+            )
         row *= 1.0 - m["joint_darkness"] * _bands(w, sxi / length, half / length)
         value[idx] += wtj[idx] * row
     value = 1.0 + (value - 1.0) * _fade(su, 0.5)
@@ -637,7 +669,11 @@ def _planks(c: _Coords, s: float, m: dict, key: int, upm: float):
 
 def _concrete(c: _Coords, m: dict, key: int, upm: float):
     """A plain floor (concrete, linoleum): fine band-limited mottling."""
-    value = 1.0 + _waves(c, key, 21, 8, (0.002 * upm, 0.05 * upm), 0.05) + _waves(c, key, 22, 3, (0.2 * upm, 0.6 * upm), 0.03)
+    value = (
+        1.0
+        + _waves(c, key, 21, 8, (0.002 * upm, 0.05 * upm), 0.05)
+        + _waves(c, key, 22, 3, (0.2 * upm, 0.6 * upm), 0.03)
+    )
     return value[:, None] * _linear(m["colour"]), np.full_like(c.x, m["gloss"])
 
 
@@ -651,7 +687,9 @@ def _checkerboard(c: _Coords, s: float, m: dict, key: int, upm: float):
     # Black = (in_x in_y - a_x a_y) / 2 with a the windowed square waves: both terms are
     # separable, so each factor is filtered on its own.
     in_x, in_y = _box(t, i0, i0 + nx, st), _box(u, j0, j0 + ny, su)
-    black = 0.5 * (in_x * in_y - _alternating(t, st, i0, i0 + nx) * _alternating(u, su, j0, j0 + ny))
+    black = 0.5 * (
+        in_x * in_y - _alternating(t, st, i0, i0 + nx) * _alternating(u, su, j0, j0 + ny)
+    )
     sheet = _box(t, i0 - margin, i0 + nx + margin, st) * _box(u, j0 - margin, j0 + ny + margin, su)
     floor = board["background"]
     bg, bg_gloss = np.zeros((t.size, 3)), np.zeros_like(t)
@@ -660,13 +698,20 @@ def _checkerboard(c: _Coords, s: float, m: dict, key: int, upm: float):
     if floor["kind"] == "concrete":
         bg[idx], bg_gloss[idx] = _concrete(local, floor, key ^ 0x5A5A, upm)
     else:
-        bg[idx], bg_gloss[idx] = _MATERIALS[floor["kind"]](local, floor["spacing"], floor, key ^ 0x5A5A, upm)
+        bg[idx], bg_gloss[idx] = _MATERIALS[floor["kind"]](
+            local, floor["spacing"], floor, key ^ 0x5A5A, upm
+        )
     paper, ink = _linear(board["paper_colour"]), _linear(board["ink_colour"])
     albedo = (1.0 - sheet)[:, None] * bg + (sheet - black)[:, None] * paper + black[:, None] * ink
     return albedo, (1.0 - sheet) * bg_gloss + sheet * m["gloss"]
 
 
-_MATERIALS = {"tiles": _tiles, "parquet": _parquet, "checkerboard": _checkerboard, "planks": _planks}
+_MATERIALS = {
+    "tiles": _tiles,
+    "parquet": _parquet,
+    "checkerboard": _checkerboard,
+    "planks": _planks,
+}
 # The glossy reflections blur by the room's roughness times this, per floor.
 _ROUGHNESS = {"tiles": 1.0, "parquet": 3.0, "planks": 3.0, "checkerboard": 2.0}
 
@@ -680,10 +725,9 @@ def _rug_albedo(c: _Coords, rug: dict, key: int, upm: float):
     e = 0.09 * min(a, b)
     inner = _box(local.x, -a / 2 + e, a / 2 - e, su) * _box(local.y, -b / 2 + e, b / 2 - e, sv)
     weave = 1.0 + _waves(local, key, 31, 6, (0.003 * upm, 0.2 * upm), 0.12)
-    albedo = (
-        (cover - inner)[:, None] * _linear(rug["border_colour"])
-        + (inner * weave)[:, None] * _linear(rug["colour"])
-    )
+    albedo = (cover - inner)[:, None] * _linear(rug["border_colour"]) + (inner * weave)[
+        :, None
+    ] * _linear(rug["colour"])
     return cover, albedo
 
 
@@ -701,14 +745,20 @@ def _lattice_axis(camera: Camera) -> np.ndarray:
 def _floor_homography(camera: Camera, z: float = 0.0) -> np.ndarray:
     """H with depth * (p, q, 1) = H (x, y, 1) for points (x, y, z) of a horizontal plane."""
     R = camera.R_camera_floor
-    return camera.K @ np.column_stack([R[:, 0], R[:, 1], R @ (np.array([0.0, 0.0, z]) - camera.centre)])
+    return camera.K @ np.column_stack(
+        [R[:, 0], R[:, 1], R @ (np.array([0.0, 0.0, z]) - camera.centre)]
+    )
 
 
-def _view_samples(camera: Camera, max_depth: float, rows=(0.0, 1.0), columns=(0.05, 0.95)) -> np.ndarray:
+def _view_samples(
+    camera: Camera, max_depth: float, rows=(0.0, 1.0), columns=(0.05, 0.95)
+) -> np.ndarray:
     """Floor points seen at a grid of pixels (fractions `rows`, `columns` of the frame),
     nearer than max_depth."""
     width, height = camera.size
-    p, q = np.meshgrid(np.linspace(*columns, 15) * (width - 1), np.linspace(*rows, 12) * (height - 1))
+    p, q = np.meshgrid(
+        np.linspace(*columns, 15) * (width - 1), np.linspace(*rows, 12) * (height - 1)
+    )
     Hi = np.linalg.inv(_floor_homography(camera))
     hom = np.stack([p.ravel(), q.ravel(), np.ones(p.size)]).T @ Hi.T
     ok = hom[:, 2] > 1.0 / max_depth
@@ -727,16 +777,24 @@ def _wall_spec(camera: Camera, value, rng, upm: float):
                 "offset": float(value["offset"]),
                 "skirting": float(value.get("skirting", 0.08 * upm)),
                 "paint": [float(v) for v in value.get("paint", (0.86, 0.84, 0.76))],
-                "skirting_colour": [float(v) for v in value.get("skirting_colour", (0.93, 0.93, 0.9))],
+                "skirting_colour": [
+                    float(v) for v in value.get("skirting_colour", (0.93, 0.93, 0.9))
+                ],
             }
         except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"wall must be a distance or a dict with 'normal' and 'offset': {exc}") from exc
+            raise InputError(
+                f"wall must be a distance or a dict with 'normal' and 'offset': {exc}"
+            ) from exc
         normal = np.array(wall["normal"])
         if normal.shape != (2,) or not np.isfinite(normal).all() or np.hypot(*normal) == 0:
-            raise InputError(f"wall normal must be two finite numbers, not both zero, got {wall['normal']}")
+            raise InputError(
+                f"wall normal must be two finite numbers, not both zero, got {wall['normal']}"
+            )
         wall["normal"] = list(normal / np.hypot(*normal))
         if np.dot(wall["normal"], foot) >= wall["offset"]:
-            raise InputError("the wall stands behind the camera: the camera must be on the side normal . xy < offset")
+            raise InputError(
+                "the wall stands behind the camera: the camera must be on the side normal . xy < offset"
+            )
         return wall
     distance = as_positive(value, "wall distance")
     return {
@@ -772,40 +830,51 @@ def _draw_furniture(camera: Camera, rng, upm: float, count_range, samples) -> li
         return pieces
     for _ in range(rng.integers(count_range[0], count_range[1] + 1)):
         centre = samples[rng.integers(len(samples))]
-        colour = [float(v) for v in rng.choice([[0.25, 0.16, 0.1], [0.12, 0.12, 0.13], [0.9, 0.9, 0.88], [0.55, 0.4, 0.26]])]
+        colour = [
+            float(v)
+            for v in rng.choice(
+                [[0.25, 0.16, 0.1], [0.12, 0.12, 0.13], [0.9, 0.9, 0.88], [0.55, 0.4, 0.26]]
+            )
+        ]
         if rng.random() < 0.7:
             size = rng.uniform(0.38, 0.48) * upm
-            pieces.append({
-                "kind": "chair",
-                "centre": [float(v) for v in centre],
-                "angle_deg": float(rng.uniform(0, 90)),
-                "width": float(size),
-                "depth": float(size * rng.uniform(0.9, 1.1)),
-                "height": float(rng.uniform(0.42, 0.48) * upm),
-                "leg_width": float(rng.uniform(0.025, 0.045) * upm),
-                "round": bool(rng.random() < 0.5),
-                "colour": colour,
-            })
+            pieces.append(
+                {
+                    "kind": "chair",
+                    "centre": [float(v) for v in centre],
+                    "angle_deg": float(rng.uniform(0, 90)),
+                    "width": float(size),
+                    "depth": float(size * rng.uniform(0.9, 1.1)),
+                    "height": float(rng.uniform(0.42, 0.48) * upm),
+                    "leg_width": float(rng.uniform(0.025, 0.045) * upm),
+                    "round": bool(rng.random() < 0.5),
+                    "colour": colour,
+                }
+            )
         else:
-            pieces.append({
-                "kind": "pole",
-                "centre": [float(v) for v in centre],
-                "radius": float(rng.uniform(0.012, 0.02) * upm),
-                "height": float(1.5 * upm),
-                "foot_radius": float(rng.uniform(0.12, 0.16) * upm),
-                "colour": colour,
-            })
+            pieces.append(
+                {
+                    "kind": "pole",
+                    "centre": [float(v) for v in centre],
+                    "radius": float(rng.uniform(0.012, 0.02) * upm),
+                    "height": float(1.5 * upm),
+                    "foot_radius": float(rng.uniform(0.12, 0.16) * upm),
+                    "colour": colour,
+                }
+            )
     return pieces
 
 
 def _draw_rug(camera: Camera, rng, upm: float, chance: float, samples):
     if rng.random() >= chance or len(samples) == 0:
         return None
-    colours = rng.choice([
-        [[0.55, 0.12, 0.1], [0.88, 0.8, 0.62]],
-        [[0.2, 0.28, 0.45], [0.75, 0.72, 0.66]],
-        [[0.45, 0.45, 0.42], [0.2, 0.2, 0.2]],
-    ])
+    colours = rng.choice(
+        [
+            [[0.55, 0.12, 0.1], [0.88, 0.8, 0.62]],
+            [[0.2, 0.28, 0.45], [0.75, 0.72, 0.66]],
+            [[0.45, 0.45, 0.42], [0.2, 0.2, 0.2]],
+        ]
+    )
     return {
         "centre": [float(v) for v in samples[rng.integers(len(samples))]],
         "size": [float(rng.uniform(0.6, 1.4) * upm), float(rng.uniform(0.4, 0.9) * upm)],
@@ -834,7 +903,9 @@ def _draw_lights(camera: Camera, rng, upm: float, samples) -> dict:
 
 
 _TINTS = np.array([[1.0, 0.97, 0.9], [1.0, 1.0, 1.0], [0.95, 0.97, 1.0], [1.0, 0.96, 0.82]])
-_WOODS = np.array([[0.74, 0.55, 0.36], [0.62, 0.42, 0.25], [0.8, 0.66, 0.48], [0.45, 0.3, 0.19], [0.7, 0.6, 0.5]])
+_WOODS = np.array(
+    [[0.74, 0.55, 0.36], [0.62, 0.42, 0.25], [0.8, 0.66, 0.48], [0.45, 0.3, 0.19], [0.7, 0.6, 0.5]]
+)
 
 
 def _tinted(rng, lo: float, hi: float) -> list:
@@ -844,7 +915,10 @@ def _tinted(rng, lo: float, hi: float) -> list:
 
 
 def _wood(rng) -> list:
-    return [float(v) for v in np.clip(_WOODS[rng.integers(len(_WOODS))] * rng.uniform(0.9, 1.1), 0.0, 1.0)]
+    return [
+        float(v)
+        for v in np.clip(_WOODS[rng.integers(len(_WOODS))] * rng.uniform(0.9, 1.1), 0.0, 1.0)
+    ]
 
 
 def _tile_material(rng, spacing: float, upm: float) -> dict:
@@ -902,18 +976,25 @@ def _draw_material(pattern: str, spacing: float, rng, upm: float, camera: Camera
     elif kind == "tiles":  # large, low-contrast tiles, like vinyl or stone
         size = rng.uniform(0.25, 0.5) * upm
         background = {**_tile_material(rng, size, upm), "spacing": float(size)}
-        background["grout_colour"] = [float(v) for v in np.array(background["tile_colour"]) * rng.uniform(0.7, 0.9)]
+        background["grout_colour"] = [
+            float(v) for v in np.array(background["tile_colour"]) * rng.uniform(0.7, 0.9)
+        ]
     else:
         background = {"colour": _tinted(rng, 0.4, 0.7), "gloss": float(rng.uniform(0.1, 0.5))}
-    background.update({
-        "kind": kind,
-        "angle_deg": float(rng.uniform(0.0, 180.0)),
-        "origin": [float(v) for v in rng.uniform(0.0, upm, 2)],
-    })
+    background.update(
+        {
+            "kind": kind,
+            "angle_deg": float(rng.uniform(0.0, 180.0)),
+            "origin": [float(v) for v in rng.uniform(0.0, upm, 2)],
+        }
+    )
     return {
         "board": {
             "squares": [nx, ny],
-            "origin": [int(np.round(centre[0] / spacing - nx / 2)), int(np.round(centre[1] / spacing - ny / 2))],
+            "origin": [
+                int(np.round(centre[0] / spacing - nx / 2)),
+                int(np.round(centre[1] / spacing - ny / 2)),
+            ],
             "margin": float(spacing * rng.uniform(0.5, 1.2)),
             "paper_colour": _tinted(rng, 0.9, 0.97),
             "ink_colour": [float(v) for v in rng.uniform([0.04, 0.04, 0.06], [0.12, 0.12, 0.16])],
@@ -968,7 +1049,10 @@ def _furniture_prisms(camera: Camera, pieces: list, lighting: float) -> list:
         if piece["kind"] == "pole":
             disc = centre + piece["foot_radius"] * _circle(24)
             rod = centre + piece["radius"] * _circle(16)
-            parts = [("leg", disc, 0.0, 0.02 * piece["height"] / 1.5, 0.8), ("leg", rod, 0.0, piece["height"], 1.0)]
+            parts = [
+                ("leg", disc, 0.0, 0.02 * piece["height"] / 1.5, 0.8),
+                ("leg", rod, 0.0, piece["height"], 1.0),
+            ]
             seat_first = False
         elif piece["kind"] == "chair":
             angle = np.radians(piece["angle_deg"])
@@ -989,7 +1073,9 @@ def _furniture_prisms(camera: Camera, pieces: list, lighting: float) -> list:
             raise InputError(f"unknown furniture kind {piece['kind']!r}; use 'chair' or 'pole'")
         legs, seats = [], []
         for role, footprint, z0, z1, shade in parts:
-            prism = _prism(camera, footprint, z0, z1, piece["colour"], shade * (1.0 - 0.3 * lighting))
+            prism = _prism(
+                camera, footprint, z0, z1, piece["colour"], shade * (1.0 - 0.3 * lighting)
+            )
             if prism is not None:
                 (legs if role == "leg" else seats).append(prism)
         if piece["kind"] == "chair":
@@ -1009,7 +1095,9 @@ def _circle(n: int) -> np.ndarray:
 class _Scene:
     """Everything :func:`render` needs, precomputed from the camera and the options."""
 
-    def __init__(self, camera: Camera, pattern: str, spacing: float, unit: str, seed: int, opts: dict):
+    def __init__(
+        self, camera: Camera, pattern: str, spacing: float, unit: str, seed: int, opts: dict
+    ):
         self.camera, self.pattern, self.spacing, self.opts = camera, pattern, spacing, opts
         self.upm = 1.0 / METRES_PER_UNIT[unit]
         self.key = int(_rng(seed, "texture").integers(1 << 62))
@@ -1065,7 +1153,9 @@ class _Scene:
         lights = self.lights
         period, half = lights["panel_period"], 0.5 * lights["panel_size"] / lights["panel_period"]
         ox, oy = lights["panel_offset"]
-        return _bands((x - ox) / period, sx / period, half) * _bands((y - oy) / period, sy / period, half)
+        return _bands((x - ox) / period, sx / period, half) * _bands(
+            (y - oy) / period, sy / period, half
+        )
 
     def _reflection(self, c: _Coords) -> np.ndarray:
         """Radiance of the ceiling panels mirrored by a glossy floor, per unit gloss.
@@ -1104,14 +1194,22 @@ class _Scene:
         albedo = (1.0 - skirting)[:, None] * _linear(wall["paint"]) + skirting[:, None] * _linear(
             wall["skirting_colour"]
         )
-        albedo *= (1.0 + _waves(c, self.key, 41, 4, (0.05 * self.upm, 0.6 * self.upm), 0.015))[:, None]
+        albedo *= (1.0 + _waves(c, self.key, 41, 4, (0.05 * self.upm, 0.6 * self.upm), 0.015))[
+            :, None
+        ]
         xy = self.wall_origin[:, None] + self.wall_along[:, None] * c.x
-        light = 0.8 * self._light(xy[0], xy[1]) * (1.0 - 0.15 * np.clip(z / self.lights["ceiling"], 0, 1))
+        light = (
+            0.8
+            * self._light(xy[0], xy[1])
+            * (1.0 - 0.15 * np.clip(z / self.lights["ceiling"], 0, 1))
+        )
         return _phi((self.lights["ceiling"] - z) / sz), albedo * light[:, None]
 
     def _ceiling(self, c: _Coords) -> np.ndarray:
         panels = self._panels(c.x, c.y, c.sig(1.0, 0.0), c.sig(0.0, 1.0))
-        return (0.45 + (self.lights["panel_radiance"] - 0.45) * panels)[:, None] * np.array([0.62, 0.62, 0.6])
+        return (0.45 + (self.lights["panel_radiance"] - 0.45) * panels)[:, None] * np.array(
+            [0.62, 0.62, 0.6]
+        )
 
     def _shade(self, p, q, var_px: float) -> np.ndarray:
         """Linear radiance (N, 3) seen at pixel samples (N,) through a PSF of var_px."""
@@ -1131,7 +1229,9 @@ class _Scene:
             index, wall_radiance = index[under], wall_radiance[under]
         index_c = np.flatnonzero((1.0 - a_floor) * (1.0 - a_wall) > _ALPHA_EPS)
         if index_c.size:
-            ceiling = _View(self.Hi_ceiling, p[index_c], q[index_c], var_px, opts["defocus_px"], self.w_focus)
+            ceiling = _View(
+                self.Hi_ceiling, p[index_c], q[index_c], var_px, opts["defocus_px"], self.w_focus
+            )
             front = ceiling.front
             radiance[index_c[front]] = self._ceiling(ceiling.coords.take(front))
         if self.wall is not None and index.size:
@@ -1140,7 +1240,9 @@ class _Scene:
         index_f = np.flatnonzero(a_floor > _ALPHA_EPS)
         if index_f.size:
             alpha = a_floor[index_f, None]
-            radiance[index_f] = (1.0 - alpha) * radiance[index_f] + alpha * self._floor(floor.coords.take(index_f))
+            radiance[index_f] = (1.0 - alpha) * radiance[index_f] + alpha * self._floor(
+                floor.coords.take(index_f)
+            )
         for prism in self.prisms:
             sigma = np.sqrt(var_px + self._defocus_var(prism.depth))
             lo, hi = prism.hull.min(axis=0) - 5 * sigma, prism.hull.max(axis=0) + 5 * sigma
@@ -1150,7 +1252,9 @@ class _Scene:
             alpha = np.ones(index.size)
             for a, b, c in prism.edges:
                 alpha *= _phi((a * p[index] + b * q[index] + c) / sigma)
-            radiance[index] = (1.0 - alpha[:, None]) * radiance[index] + alpha[:, None] * prism.colour
+            radiance[index] = (1.0 - alpha[:, None]) * radiance[index] + alpha[
+                :, None
+            ] * prism.colour
         return radiance
 
     def radiance(self) -> np.ndarray:
@@ -1193,8 +1297,12 @@ class _Scene:
             return empty
         # A lattice cell's image has area f^2 h s^2 / depth^3 px^2, and the two families of
         # grid lines can be step_px apart only where that area is >= step_px^2.
-        max_depth = (camera.focal_px**2 * camera.height * s * s / _MIN_LISTED_STEP_PX**2) ** (1.0 / 3.0)
-        frame = np.array([[0.0, 0.0], [width - 1.0, 0.0], [width - 1.0, height - 1.0], [0.0, height - 1.0]])
+        max_depth = (camera.focal_px**2 * camera.height * s * s / _MIN_LISTED_STEP_PX**2) ** (
+            1.0 / 3.0
+        )
+        frame = np.array(
+            [[0.0, 0.0], [width - 1.0, 0.0], [width - 1.0, height - 1.0], [0.0, height - 1.0]]
+        )
         region = _clip_polygon(frame, self.Hi[2] - np.array([0.0, 0.0, 1.0 / max_depth]))
         if len(region) < 3:
             return empty
@@ -1213,7 +1321,9 @@ class _Scene:
             raise InputError(
                 f"the frame sees about {count} lattice corners; use a larger spacing or a smaller image"
             )
-        ii, jj = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij")
+        ii, jj = np.meshgrid(
+            np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij"
+        )
         ij = np.column_stack([ii.ravel(), jj.ravel()])
         xy = ij * s
         hom = np.column_stack([xy, np.ones(len(xy))]) @ self.H.T
@@ -1236,7 +1346,9 @@ class _Scene:
         keep = step >= _MIN_LISTED_STEP_PX
         ij, xy, pq, step = ij[keep], xy[keep], pq[keep], step[keep]
         hom_pq = np.column_stack([pq, np.ones(len(pq))])
-        clearance = np.minimum.reduce([pq[:, 0], width - 1 - pq[:, 0], pq[:, 1], height - 1 - pq[:, 1]])
+        clearance = np.minimum.reduce(
+            [pq[:, 0], width - 1 - pq[:, 0], pq[:, 1], height - 1 - pq[:, 1]]
+        )
         clearance = np.minimum(clearance, hom_pq @ self.horizon)
         beyond = np.zeros(len(ij), dtype=bool)
         if self.wall is not None:
@@ -1255,12 +1367,17 @@ class _Scene:
             local = (xy - rug["centre"]) @ rot
             a, b = rug["size"]
             occluded |= (np.abs(local[:, 0]) < a / 2) & (np.abs(local[:, 1]) < b / 2)
-            outline = rug["centre"] + (np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * [a / 2, b / 2]) @ rot.T
+            outline = (
+                rug["centre"]
+                + (np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * [a / 2, b / 2]) @ rot.T
+            )
             near = 1e-3 * camera.height
             outline = _clip_polygon(outline, self.H[2] - np.array([0.0, 0.0, near]))
             if len(outline) >= 3:
                 hom_rug = np.column_stack([outline, np.ones(len(outline))]) @ self.H.T
-                clearance = np.minimum(clearance, _signed_distance(pq, hom_rug[:, :2] / hom_rug[:, 2:3]))
+                clearance = np.minimum(
+                    clearance, _signed_distance(pq, hom_rug[:, :2] / hom_rug[:, 2:3])
+                )
         visible = ~beyond & ~occluded & (step >= self.opts["min_step_px"])
         return {
             "ij": ij.astype(np.int64),
@@ -1340,44 +1457,82 @@ def _check_options(opts: dict, pattern: str) -> None:
     if not isinstance(opts["color"], (bool, np.bool_)):
         raise InputError(f"color must be True or False, got {opts['color']!r}")
     supersample = opts["supersample"]
-    if isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer)) or not 1 <= supersample <= 16:
+    if (
+        isinstance(supersample, bool)
+        or not isinstance(supersample, (int, np.integer))
+        or not 1 <= supersample <= 16
+    ):
         raise InputError(f"supersample must be an integer from 1 to 16, got {supersample!r}")
-    for name in ("min_step_px", "optics_blur_px", "defocus_px", "vignetting", "lighting", "highlights", "read_noise"):
+    for name in (
+        "min_step_px",
+        "optics_blur_px",
+        "defocus_px",
+        "vignetting",
+        "lighting",
+        "highlights",
+        "read_noise",
+    ):
         value = opts[name]
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not np.isfinite(value) or value < 0:
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float, np.number))
+            or not np.isfinite(value)
+            or value < 0
+        ):
             raise InputError(f"{name} must be a finite number >= 0, got {value!r}")
     opts["exposure"] = as_positive(opts["exposure"], "exposure")
     if opts["full_well"] is not None:
         opts["full_well"] = as_positive(opts["full_well"], "full_well")
     quality = opts["jpeg_quality"]
-    if quality is not None and (isinstance(quality, bool) or not isinstance(quality, (int, np.integer)) or not 1 <= quality <= 100):
-        raise InputError(f"jpeg_quality must be None (no JPEG) or an integer from 1 to 100, got {quality!r}")
+    if quality is not None and (
+        isinstance(quality, bool)
+        or not isinstance(quality, (int, np.integer))
+        or not 1 <= quality <= 100
+    ):
+        raise InputError(
+            f"jpeg_quality must be None (no JPEG) or an integer from 1 to 100, got {quality!r}"
+        )
     for name in ("tile_colour", "grout_colour", "wood_colour"):
         if name in opts:
             opts[name] = _check_colour(opts[name], name)
     for name in ("grout_width", "joint_width", "plank_length"):
         if name in opts:
             opts[name] = as_positive(opts[name], name)
-    if pattern == "parquet" and (not isinstance(opts["slats"], (int, np.integer)) or opts["slats"] < 2):
+    if pattern == "parquet" and (
+        not isinstance(opts["slats"], (int, np.integer)) or opts["slats"] < 2
+    ):
         raise InputError(f"slats must be an integer >= 2, got {opts['slats']!r}")
     if pattern == "checkerboard":
         try:
             nx, ny = (int(v) for v in opts["board"]["squares"])
             i0, j0 = (int(v) for v in opts["board"]["origin"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"board must give 'squares' (nx, ny) and 'origin' (i0, j0): {exc}") from exc
+            raise InputError(
+                f"board must give 'squares' (nx, ny) and 'origin' (i0, j0): {exc}"
+            ) from exc
         if nx < 2 or ny < 2:
             raise InputError(f"the board needs at least 2 x 2 squares, got {nx} x {ny}")
     if opts["rug"] is not None:
-        if not isinstance(opts["rug"], dict) or not {"centre", "size", "angle_deg"} <= set(opts["rug"]):
-            raise InputError("rug must be None, True, False or a dict with 'centre', 'size' and 'angle_deg'")
+        if not isinstance(opts["rug"], dict) or not {"centre", "size", "angle_deg"} <= set(
+            opts["rug"]
+        ):
+            raise InputError(
+                "rug must be None, True, False or a dict with 'centre', 'size' and 'angle_deg'"
+            )
     if not isinstance(opts["furniture"], list):
         raise InputError("furniture must be a number of pieces or a list of piece dicts")
 
 
-def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty: str, seed: int, given: dict) -> dict:
+def _resolve(
+    camera: Camera, pattern: str, spacing: float, unit: str, difficulty: str, seed: int, given: dict
+) -> dict:
     """Every option of a render, from `given` or else drawn from the seed."""
-    known = set(_GENERAL_OPTIONS) | set(_PHOTOMETRY[difficulty]) | set(_SCENE_OPTIONS) | set(_MATERIAL_OPTIONS[pattern])
+    known = (
+        set(_GENERAL_OPTIONS)
+        | set(_PHOTOMETRY[difficulty])
+        | set(_SCENE_OPTIONS)
+        | set(_MATERIAL_OPTIONS[pattern])
+    )
     unknown = sorted(set(given) - known)
     if unknown:
         raise InputError(
@@ -1396,7 +1551,9 @@ def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty
     material = _draw_material(pattern, spacing, _rng(seed, "material"), upm, camera)
     for name in _MATERIAL_OPTIONS[pattern]:
         opts[name] = given.get(name, material[name])
-    if pattern == "checkerboard" and isinstance(given.get("board"), dict):  # a partial board: the rest drawn
+    if pattern == "checkerboard" and isinstance(
+        given.get("board"), dict
+    ):  # a partial board: the rest drawn
         opts["board"] = {**material["board"], **given["board"]}
 
     rng = _rng(seed, "wall")
@@ -1404,7 +1561,9 @@ def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty
         opts["wall"] = _wall_spec(camera, given["wall"], rng, upm)
     else:
         opts["wall"] = _draw_wall(camera, rng, upm, wall_chance)
-        if opts["wall"] is not None and pattern == "checkerboard":  # a drawn wall stands behind the board
+        if (
+            opts["wall"] is not None and pattern == "checkerboard"
+        ):  # a drawn wall stands behind the board
             board = opts["board"]
             (nx, ny), (i0, j0), margin = board["squares"], board["origin"], board["margin"]
             sheet = np.array([[i0, j0], [i0 + nx, j0], [i0, j0 + ny], [i0 + nx, j0 + ny]]) * spacing
@@ -1420,7 +1579,9 @@ def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty
     if furniture is None or isinstance(furniture, (bool, int, np.integer)):
         count = furniture_range if furniture is None else (int(furniture), int(furniture))
         if count[0] < 0:
-            raise InputError(f"furniture must be a number of pieces >= 0 or a list of pieces, got {furniture!r}")
+            raise InputError(
+                f"furniture must be a number of pieces >= 0 or a list of pieces, got {furniture!r}"
+            )
         furniture = _draw_furniture(camera, rng, upm, count, samples)
     opts["furniture"] = furniture
 
@@ -1428,12 +1589,18 @@ def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty
     rug = given.get("rug", None)
     if rug is None or isinstance(rug, bool):
         chance = rug_chance if rug is None else float(rug)
-        rug = _draw_rug(camera, rng, upm, 0.0 if pattern == "checkerboard" and rug is None else chance, samples)
+        rug = _draw_rug(
+            camera, rng, upm, 0.0 if pattern == "checkerboard" and rug is None else chance, samples
+        )
     elif rug is False:
         rug = None
     opts["rug"] = rug
 
-    opts["lights"] = given["lights"] if "lights" in given else _draw_lights(camera, _rng(seed, "lights"), upm, samples)
+    opts["lights"] = (
+        given["lights"]
+        if "lights" in given
+        else _draw_lights(camera, _rng(seed, "lights"), upm, samples)
+    )
     _check_options(opts, pattern)
     return opts
 
@@ -1450,8 +1617,15 @@ def _check_scene(camera, pattern, spacing, unit, difficulty, seed) -> tuple:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"seed must be an integer >= 0, got {seed!r}")
     width, height = camera.size
-    if not (isinstance(width, (int, np.integer)) and isinstance(height, (int, np.integer)) and width >= 8 and height >= 8):
-        raise InputError(f"camera size must be two integers >= 8 (width, height), got {camera.size!r}")
+    if not (
+        isinstance(width, (int, np.integer))
+        and isinstance(height, (int, np.integer))
+        and width >= 8
+        and height >= 8
+    ):
+        raise InputError(
+            f"camera size must be two integers >= 8 (width, height), got {camera.size!r}"
+        )
     for name in ("height", "focal_px"):
         as_positive(getattr(camera, name), f"camera {name}")
     return spacing, unit, int(seed)
@@ -1465,6 +1639,7 @@ def _json_value(value):
     if isinstance(value, (np.ndarray, np.generic)):
         return value.tolist()
     raise TypeError(f"options hold a {type(value).__name__}, which JSON cannot store")
+
 
 _FORMAT = "floorcal-render-1"
 
@@ -1531,7 +1706,15 @@ class Render:
     encoded: bytes | None = None
 
     def __post_init__(self):
-        for name in ("image", "corners_pq", "corners_ij", "visible", "occluded", "step_px", "clearance_px"):
+        for name in (
+            "image",
+            "corners_pq",
+            "corners_ij",
+            "visible",
+            "occluded",
+            "step_px",
+            "clearance_px",
+        ):
             array = np.array(getattr(self, name))
             array.flags.writeable = False
             object.__setattr__(self, name, array)
@@ -1588,14 +1771,18 @@ class Render:
         if suffix not in (".png", ".jpg", ".jpeg"):
             raise InputError(f"save as .png, .jpg or .jpeg, not {path.name!r}")
         if suffix != ".png" and self.encoded is None:
-            raise InputError("this render is not JPEG-compressed: save it as .png, or render with jpeg_quality=...")
+            raise InputError(
+                "this render is not JPEG-compressed: save it as .png, or render with jpeg_quality=..."
+            )
         for target in (path, sidecar):
             if target.exists() and not overwrite:
                 raise InputError(f"{target} exists; pass overwrite=True to replace it")
         if suffix == ".png":
             import cv2
 
-            ok, data = cv2.imencode(".png", self.image if self.image.ndim == 2 else self.image[..., ::-1])
+            ok, data = cv2.imencode(
+                ".png", self.image if self.image.ndim == 2 else self.image[..., ::-1]
+            )
             if not ok:  # pragma: no cover
                 raise InputError("OpenCV could not encode the image as PNG")
             path.write_bytes(data.tobytes())
@@ -1616,11 +1803,18 @@ class Render:
         except json.JSONDecodeError as exc:
             raise InputError(f"{sidecar} is not valid JSON: {exc}") from exc
         if record.get("format") != _FORMAT:
-            raise InputError(f"{sidecar} is not a floorcal render ground truth (format {_FORMAT!r})")
+            raise InputError(
+                f"{sidecar} is not a floorcal render ground truth (format {_FORMAT!r})"
+            )
         data = path.read_bytes()
         image = _decode(data, color=len(record["image_shape"]) == 3)
-        if hashlib.sha256(np.ascontiguousarray(image).tobytes()).hexdigest() != record["image_sha256"]:
-            raise InputError(f"{path.name} does not match its ground truth {sidecar.name} (pixels differ)")
+        if (
+            hashlib.sha256(np.ascontiguousarray(image).tobytes()).hexdigest()
+            != record["image_sha256"]
+        ):
+            raise InputError(
+                f"{path.name} does not match its ground truth {sidecar.name} (pixels differ)"
+            )
         camera = Camera(**{**record["camera"], "size": tuple(record["camera"]["size"])})
         corners = record["corners"]
         return cls(
@@ -1634,12 +1828,17 @@ class Render:
             seed=record["seed"],
             options=record["options"],
             encoded=data if path.suffix.lower() in (".jpg", ".jpeg") else None,
-            **_corner_fields({
-                "pq": np.array(corners["pq"], dtype=float).reshape(-1, 2),
-                "ij": np.array(corners["ij"], dtype=np.int64).reshape(-1, 2),
-                **{key: np.array(corners[key], dtype=bool) for key in ("visible", "occluded")},
-                **{key: np.array(corners[key], dtype=float) for key in ("step_px", "clearance_px")},
-            }),
+            **_corner_fields(
+                {
+                    "pq": np.array(corners["pq"], dtype=float).reshape(-1, 2),
+                    "ij": np.array(corners["ij"], dtype=np.int64).reshape(-1, 2),
+                    **{key: np.array(corners[key], dtype=bool) for key in ("visible", "occluded")},
+                    **{
+                        key: np.array(corners[key], dtype=float)
+                        for key in ("step_px", "clearance_px")
+                    },
+                }
+            ),
         )
 
 
@@ -1761,8 +1960,16 @@ def render(
     )
 
 
-def ground_truth(camera: Camera, pattern: str = "tiles", spacing: float = 30.0, *, unit: str = "cm",
-                 difficulty: str = "moderate", seed: int = 0, **options) -> dict:
+def ground_truth(
+    camera: Camera,
+    pattern: str = "tiles",
+    spacing: float = 30.0,
+    *,
+    unit: str = "cm",
+    difficulty: str = "moderate",
+    seed: int = 0,
+    **options,
+) -> dict:
     """The corners :func:`render` would list, without drawing the image (fast).
 
     Returns a dict with "ij", "pq", "visible", "occluded", "step_px", "clearance_px"
@@ -1831,8 +2038,12 @@ def scene_suite(n: int = 60, seed: int = 0, size=(640, 480)) -> list:
         heights, pitches, fovs, roll = _SUITE_POSES[difficulty]
         while True:
             camera_height = float(rng.uniform(*heights))
-            if pattern == "checkerboard":  # a board sized for the camera's height: 2 to 8 cm squares
-                spacing = float(np.clip(np.round(2.0 * camera_height / rng.uniform(20.0, 35.0)) / 2.0, 2.0, 8.0))
+            if (
+                pattern == "checkerboard"
+            ):  # a board sized for the camera's height: 2 to 8 cm squares
+                spacing = float(
+                    np.clip(np.round(2.0 * camera_height / rng.uniform(20.0, 35.0)) / 2.0, 2.0, 8.0)
+                )
             else:
                 spacing = float(rng.choice(_SUITE_SPACINGS[pattern]))
             fov = np.radians(rng.uniform(*fovs))
@@ -1852,7 +2063,13 @@ def scene_suite(n: int = 60, seed: int = 0, size=(640, 480)) -> list:
             if truth["visible"].sum() >= _SUITE_MIN_VISIBLE:
                 break
         camera = Camera(focal_px=width / 2.0 / np.tan(fov / 2.0), size=(width, height), **pose)
-        kwargs = {"camera": camera, "pattern": pattern, "spacing": spacing, "unit": "cm",
-                  "difficulty": difficulty, "seed": scene_seed}
+        kwargs = {
+            "camera": camera,
+            "pattern": pattern,
+            "spacing": spacing,
+            "unit": "cm",
+            "difficulty": difficulty,
+            "seed": scene_seed,
+        }
         suite.append((f"{k:02d}-{pattern}-{difficulty}", kwargs))
     return suite
