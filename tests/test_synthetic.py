@@ -459,3 +459,24 @@ def test_plot_render(easy_board):
     assert labels == [f"visible ({int(easy_board.visible.sum())})"]
     assert ax.get_title() == "checkerboard, 3 cm, easy"
     plt.close(fig)
+
+
+def test_missing_grout_segments():
+    """Missing grout leaves plain tile where a segment should be, and corners without
+    two of their four segments are not visible."""
+    camera = Camera(height=100.0, pitch_deg=89.0, focal_px=300.0, size=(320, 240), yaw_deg=0.0)
+    full = render(camera, "tiles", 20.0, difficulty="easy", seed=3, wall=None, furniture=[])
+    gappy = render(
+        camera, "tiles", 20.0, difficulty="easy", seed=3, wall=None, furniture=[], missing_grout=0.6
+    )
+    assert np.array_equal(full.corners_ij, gappy.corners_ij) and full.visible.all()
+    assert 0 < gappy.visible.sum() < full.visible.sum()
+    # Midpoints of the segments x = i*s between corners (i, j) and (i, j + 1): grout or tile.
+    difference = np.abs(gray(full) - gray(gappy))
+    ij = {tuple(v): pq for v, pq in zip(full.corners_ij, full.corners_pq)}
+    changed = []
+    for (i, j), pq in ij.items():
+        if (i, j + 1) in ij:
+            p, q = np.round((pq + ij[(i, j + 1)]) / 2).astype(int)
+            changed.append(difference[q, p] > 20)
+    assert 0.3 < np.mean(changed) < 0.9  # about 60 % of the segments are gone

@@ -243,7 +243,14 @@ _SCENE_PRESETS = {
 _GENERAL_OPTIONS = {"color": True, "supersample": 1, "min_step_px": 3.0}
 _SCENE_OPTIONS = ("wall", "furniture", "rug", "lights")
 _MATERIAL_OPTIONS = {
-    "tiles": ("grout_width", "tile_colour", "grout_colour", "tile_variation", "gloss"),
+    "tiles": (
+        "grout_width",
+        "tile_colour",
+        "grout_colour",
+        "tile_variation",
+        "missing_grout",
+        "gloss",
+    ),
     "parquet": ("slats", "joint_width", "joint_darkness", "wood_colour", "block_contrast", "gloss"),
     "checkerboard": ("board", "gloss"),
     "planks": ("plank_length", "joint_width", "joint_darkness", "wood_colour", "gloss"),
@@ -564,14 +571,37 @@ def _grain(across, along, sig_across, phase_key, upm: float):
     ) * np.exp(-2.0 * np.pi**2 * (sig / 0.017) ** 2)
 
 
+def _grout_drawn(key: int, line, cell, axis: int, missing: float) -> np.ndarray:
+    """1.0 where the grout segment of lattice line `line` (x = line*s for axis 0, y = line*s
+    for axis 1) along cell `cell` is drawn, 0.0 where it is missing."""
+    if missing <= 0:
+        return np.ones(np.shape(line))
+    return (_hash01(key, line, cell, 17 + axis) >= missing).astype(float)
+
+
 def _tiles(c: _Coords, s: float, m: dict, key: int, upm: float):
-    """Square tiles of side s centred on the cells, grout lines on the lattice lines."""
+    """Square tiles of side s centred on the cells, grout lines on the lattice lines.
+
+    A fraction ``missing_grout`` of the grout segments (one tile side each) is not drawn,
+    as where tiles were refilled or the grout wore off; a segment fades in and out over
+    the footprint at its ends.
+    """
     t, u = c.x / s, c.y / s
     st, su = c.sig(1.0, 0.0) / s, c.sig(0.0, 1.0) / s
     half = m["grout_width"] / (2.0 * s)
-    grout = 1.0 - (1.0 - _bands(t, st, half)) * (1.0 - _bands(u, su, half))
     ki, wi = _split(t, st)
     kj, wj = _split(u, su)
+    band_x, band_y = _bands(t, st, half), _bands(u, su, half)
+    missing = m.get("missing_grout", 0.0)
+    if missing > 0:
+        line_x, line_y = np.round(t).astype(np.int64), np.round(u).astype(np.int64)
+        band_x *= (1 - wj) * _grout_drawn(key, line_x, kj - 1, 0, missing) + wj * _grout_drawn(
+            key, line_x, kj, 0, missing
+        )
+        band_y *= (1 - wi) * _grout_drawn(key, line_y, ki - 1, 1, missing) + wi * _grout_drawn(
+            key, line_y, ki, 1, missing
+        )
+    grout = 1.0 - (1.0 - band_x) * (1.0 - band_y)
     tone = np.zeros_like(t)
     for di, wti in ((-1, 1.0 - wi), (0, wi)):
         for dj, wtj in ((-1, 1.0 - wj), (0, wj)):
@@ -902,6 +932,8 @@ def _draw_lights(camera: Camera, rng, upm: float, samples) -> dict:
     }
 
 
+# Largest fraction of grout segments missing, by difficulty (half the scenes have none).
+_MISSING_GROUT = {"easy": 0.0, "moderate": 0.08, "hard": 0.2}
 _TINTS = np.array([[1.0, 0.97, 0.9], [1.0, 1.0, 1.0], [0.95, 0.97, 1.0], [1.0, 0.96, 0.82]])
 _WOODS = np.array(
     [[0.74, 0.55, 0.36], [0.62, 0.42, 0.25], [0.8, 0.66, 0.48], [0.45, 0.3, 0.19], [0.7, 0.6, 0.5]]
@@ -921,7 +953,7 @@ def _wood(rng) -> list:
     ]
 
 
-def _tile_material(rng, spacing: float, upm: float) -> dict:
+def _tile_material(rng, spacing: float, upm: float, difficulty: str = "easy") -> dict:
     """Light tiles with darker grout (sometimes nearly as light), or dark tiles with light grout."""
     if rng.random() < 0.75:
         tile = _tinted(rng, 0.72, 0.95)
@@ -935,6 +967,9 @@ def _tile_material(rng, spacing: float, upm: float) -> dict:
         "grout_colour": grout,
         "tile_variation": float(rng.uniform(0.01, 0.05)),
         "gloss": float(rng.uniform(0.5, 1.0)),
+        "missing_grout": float(
+            _MISSING_GROUT[difficulty] * rng.uniform(0.2, 1.0) * (rng.random() < 0.5)
+        ),
     }
 
 
@@ -948,10 +983,12 @@ def _plank_material(rng, spacing: float, upm: float) -> dict:
     }
 
 
-def _draw_material(pattern: str, spacing: float, rng, upm: float, camera: Camera) -> dict:
+def _draw_material(
+    pattern: str, spacing: float, rng, upm: float, camera: Camera, difficulty: str
+) -> dict:
     """The pattern's material options, drawn at random (realistic colours and sizes)."""
     if pattern == "tiles":
-        return _tile_material(rng, spacing, upm)
+        return _tile_material(rng, spacing, upm, difficulty)
     if pattern == "planks":
         return _plank_material(rng, spacing, upm)
     if pattern == "parquet":
@@ -1379,6 +1416,14 @@ class _Scene:
                     clearance, _signed_distance(pq, hom_rug[:, :2] / hom_rug[:, 2:3])
                 )
         visible = ~beyond & ~occluded & (step >= self.opts["min_step_px"])
+        missing = self.opts.get("missing_grout", 0.0) if self.pattern == "tiles" else 0.0
+        if missing > 0:  # a corner needs two of its four grout segments to be seen
+            i, j = ij.T
+            drawn = sum(
+                _grout_drawn(self.key, line, cell, axis, missing)
+                for line, cell, axis in ((i, j - 1, 0), (i, j, 0), (j, i - 1, 1), (j, i, 1))
+            )
+            visible &= drawn >= 2
         return {
             "ij": ij.astype(np.int64),
             "pq": pq,
@@ -1495,6 +1540,14 @@ def _check_options(opts: dict, pattern: str) -> None:
     for name in ("tile_colour", "grout_colour", "wood_colour"):
         if name in opts:
             opts[name] = _check_colour(opts[name], name)
+    if "missing_grout" in opts:
+        value = opts["missing_grout"]
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float, np.number))
+            or not 0 <= value < 1
+        ):
+            raise InputError(f"missing_grout must be a fraction in [0, 1), got {value!r}")
     for name in ("grout_width", "joint_width", "plank_length"):
         if name in opts:
             opts[name] = as_positive(opts[name], name)
@@ -1548,7 +1601,7 @@ def _resolve(
             opts[name] = given[name]
 
     samples = _view_samples(camera, 30.0 * camera.height, rows=(0.05, 1.0))
-    material = _draw_material(pattern, spacing, _rng(seed, "material"), upm, camera)
+    material = _draw_material(pattern, spacing, _rng(seed, "material"), upm, camera, difficulty)
     for name in _MATERIAL_OPTIONS[pattern]:
         opts[name] = given.get(name, material[name])
     if pattern == "checkerboard" and isinstance(
@@ -1674,8 +1727,9 @@ class Render:
     corners_ij : (N, 2) int ndarray
         Lattice index; corner (i, j) is the floor point (i*spacing, j*spacing).
     visible : (N,) bool ndarray
-        On the floor before the wall, not occluded, and with its neighbouring grid lines
-        at least ``options["min_step_px"]`` away in the image (a detector can resolve it).
+        On the floor before the wall, not occluded, with its neighbouring grid lines at
+        least ``options["min_step_px"]`` away in the image (a detector can resolve it),
+        and, for tiles, at least two of its four grout segments drawn.
     occluded : (N,) bool ndarray
         Covered by furniture (inside its silhouette) or under the rug.
     step_px : (N,) float ndarray, pixels
@@ -1913,7 +1967,8 @@ def render(
           "border_colour"}``.
         - ``lights``: the room's lighting (see a resolved ``Render.options``).
         - Pattern materials: tiles ``grout_width``, ``tile_colour``, ``grout_colour``
-          (sRGB in [0, 1]), ``tile_variation``, ``gloss``; parquet ``slats``,
+          (sRGB in [0, 1]), ``tile_variation``, ``missing_grout`` (the fraction of grout
+          segments, one tile side each, not drawn), ``gloss``; parquet ``slats``,
           ``joint_width``, ``joint_darkness``, ``wood_colour``, ``block_contrast``,
           ``gloss``; checkerboard ``board`` (``{"squares": (nx, ny), "origin": (i0,
           j0), "margin", "paper_colour", "ink_colour", "background"}``: squares
