@@ -251,7 +251,15 @@ _MATERIAL_OPTIONS = {
         "missing_grout",
         "gloss",
     ),
-    "parquet": ("slats", "joint_width", "joint_darkness", "wood_colour", "block_contrast", "gloss"),
+    "parquet": (
+        "slats",
+        "joint_width",
+        "joint_darkness",
+        "wood_colour",
+        "block_contrast",
+        "sheen",
+        "gloss",
+    ),
     "checkerboard": ("board", "gloss"),
     "planks": ("plank_length", "joint_width", "joint_darkness", "wood_colour", "gloss"),
 }
@@ -434,8 +442,10 @@ class _View:
         x, y = X * inv, Y * inv
         xp, xq = (Hi[0, 0] - x * Hi[2, 0]) * inv, (Hi[0, 1] - x * Hi[2, 1]) * inv
         yp, yq = (Hi[1, 0] - y * Hi[2, 0]) * inv, (Hi[1, 1] - y * Hi[2, 1]) * inv
-        # Thin-lens defocus: blur proportional to |1/depth - 1/focus depth|.
-        defocus = defocus_px * np.minimum(np.abs(1.0 - self.w / w_focus), 3.0)
+        # Thin-lens defocus: blur proportional to |1/depth - 1/focus depth|, defocus_px at
+        # infinite depth; nearer than half the focus depth it is held at defocus_px too
+        # (phones stop down or refocus rather than blur the near floor further).
+        defocus = defocus_px * np.minimum(np.abs(1.0 - self.w / w_focus), 1.0)
         self.var = var_px + defocus * defocus
         self.sigma = np.sqrt(self.var)
         big = np.where(self.front, 0.0, 1e30)  # behind the camera: a footprint so wide
@@ -617,6 +627,10 @@ def _parquet(c: _Coords, s: float, m: dict, key: int, upm: float):
     """Chessboard parquet: square blocks of `slats` parallel slats, the grain turning
     90 degrees from block to block (along x where i + j is even); joints faintly dark.
 
+    Blocks differ in tone by +-block_contrast at random, and by +-sheen with the grain's
+    direction (wood reflects differently along and across its grain): from afar that
+    sheen is what shows the chessboard.
+
     Each of the (up to) four blocks and two slats around a sample is evaluated only
     where its filtered weight is not negligible.
     """
@@ -657,7 +671,7 @@ def _parquet(c: _Coords, s: float, m: dict, key: int, upm: float):
                 )
                 grain = _grain(across[sub], along[sub], sig_across[sub], phase, upm)
                 block[sub] += wtk[sub] * tone * (1.0 + grain)
-            sheen = 1.0 + np.where(along_x, 0.5, -0.5) * contrast
+            sheen = 1.0 + np.where(along_x, 1.0, -1.0) * m["sheen"]
             value[idx] += weight * block * sheen
             joints[idx] += weight * np.where(along_x, slat_y[idx], slat_x[idx])
     value = 1.0 + (value - 1.0) * _fade(np.maximum(st, su), 0.5)
@@ -998,6 +1012,7 @@ def _draw_material(
             "joint_darkness": float(rng.uniform(0.0, 0.25)),
             "wood_colour": _wood(rng),
             "block_contrast": float(rng.uniform(0.02, 0.06)),
+            "sheen": float(rng.uniform(0.03, 0.1) * rng.choice([-1.0, 1.0])),
             "gloss": float(rng.uniform(0.2, 0.6)),
         }
     # checkerboard: a board around a floor point seen in the middle of the image
@@ -1161,7 +1176,7 @@ class _Scene:
     # -- shading -------------------------------------------------------------------
 
     def _defocus_var(self, depth: float) -> float:
-        blur = self.opts["defocus_px"] * min(abs(1.0 - 1.0 / (depth * self.w_focus)), 3.0)
+        blur = self.opts["defocus_px"] * min(abs(1.0 - 1.0 / (depth * self.w_focus)), 1.0)
         return blur * blur
 
     def _light(self, x, y) -> np.ndarray:
@@ -1966,15 +1981,19 @@ def render(
         - ``rug``: True/False, or ``{"centre", "size", "angle_deg", "colour",
           "border_colour"}``.
         - ``lights``: the room's lighting (see a resolved ``Render.options``).
-        - Pattern materials: tiles ``grout_width``, ``tile_colour``, ``grout_colour``
-          (sRGB in [0, 1]), ``tile_variation``, ``missing_grout`` (the fraction of grout
-          segments, one tile side each, not drawn), ``gloss``; parquet ``slats``,
-          ``joint_width``, ``joint_darkness``, ``wood_colour``, ``block_contrast``,
-          ``gloss``; checkerboard ``board`` (``{"squares": (nx, ny), "origin": (i0,
-          j0), "margin", "paper_colour", "ink_colour", "background"}``: squares
-          i0 <= i < i0 + nx, black where i + j is odd), ``gloss``; planks
-          ``plank_length``, ``joint_width``, ``joint_darkness``, ``wood_colour``,
-          ``gloss``.
+        - Pattern materials (a partial ``board`` dict keeps the drawn values of the rest):
+
+          - tiles: ``grout_width``, ``tile_colour``, ``grout_colour`` (sRGB in [0, 1]),
+            ``tile_variation``, ``missing_grout`` (the fraction of grout segments, one
+            tile side each, not drawn), ``gloss``;
+          - parquet: ``slats``, ``joint_width``, ``joint_darkness``, ``wood_colour``,
+            ``block_contrast``, ``sheen`` (the relative tone difference of the two grain
+            directions), ``gloss``;
+          - checkerboard: ``board`` (``{"squares": (nx, ny), "origin": (i0, j0),
+            "margin", "paper_colour", "ink_colour", "background"}``: squares
+            i0 <= i < i0 + nx, j0 <= j < j0 + ny, black where i + j is odd), ``gloss``;
+          - planks: ``plank_length``, ``joint_width``, ``joint_darkness``,
+            ``wood_colour``, ``gloss``.
 
     Returns
     -------
