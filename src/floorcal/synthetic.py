@@ -298,9 +298,14 @@ def _rng(seed: int, stream: str) -> np.random.Generator:
 
 
 def _phi(z):
-    """The standard normal CDF to 2e-4, exactly odd-symmetric: _phi(-z) == 1 - _phi(z)."""
-    z = np.asarray(z, dtype=np.float64)
-    return 0.5 + 0.5 * np.tanh(0.7978845608028654 * (z + 0.044715 * z * z * z))
+    """The standard normal CDF to 2e-4, odd-symmetric: _phi(-z) == 1 - _phi(z).
+
+    A tanh formula in float32 (float64 tanh is slower than the rest of a render).
+    """
+    z = np.asarray(z, dtype=np.float32)
+    return 0.5 + 0.5 * np.tanh(
+        np.float32(0.7978845608028654) * (z + np.float32(0.044715) * z * z * z)
+    )
 
 
 def _fade(sig, frequency):
@@ -551,8 +556,8 @@ def _waves(coords: _Coords, key: int, salt: int, count: int, wavelengths, amplit
         nx, ny = np.cos(angle), np.sin(angle)
         f = 1.0 / rng.uniform(*wavelengths)
         sig = coords.sig(nx, ny)
-        phase = rng.uniform(0.0, 2 * np.pi)
-        value += np.sin(2 * np.pi * f * (nx * coords.x + ny * coords.y) + phase) * np.exp(
+        phase = rng.uniform(0.0, 1.0)
+        value += _wave(f * (nx * coords.x + ny * coords.y) + phase) * np.exp(
             -2 * np.pi**2 * f * f * sig * sig
         )
     return amplitude * value / np.sqrt(count / 2.0)
@@ -731,8 +736,11 @@ def _checkerboard(c: _Coords, s: float, m: dict, key: int, upm: float):
     # Black = (in_x in_y - a_x a_y) / 2 with a the windowed square waves: both terms are
     # separable, so each factor is filtered on its own.
     in_x, in_y = _box(t, i0, i0 + nx, st), _box(u, j0, j0 + ny, su)
-    black = 0.5 * (
-        in_x * in_y - _alternating(t, st, i0, i0 + nx) * _alternating(u, su, j0, j0 + ny)
+    black = np.zeros_like(t)
+    on = np.flatnonzero(in_x * in_y > _ALPHA_EPS)  # the squares, most often a small part
+    black[on] = 0.5 * (
+        in_x[on] * in_y[on]
+        - _alternating(t[on], st[on], i0, i0 + nx) * _alternating(u[on], su[on], j0, j0 + ny)
     )
     sheet = _box(t, i0 - margin, i0 + nx + margin, st) * _box(u, j0 - margin, j0 + ny + margin, su)
     floor = board["background"]
@@ -761,15 +769,18 @@ _ROUGHNESS = {"tiles": 1.0, "parquet": 3.0, "planks": 3.0, "checkerboard": 2.0}
 
 
 def _rug_albedo(c: _Coords, rug: dict, key: int, upm: float):
-    """Coverage and albedo of a rug: a woven field inside a border band."""
+    """Coverage (N,) and albedo (N, 3) of a rug: a woven field inside a border band."""
     local = c.frame(rug["centre"], rug["angle_deg"])
     a, b = rug["size"]
     su, sv = local.sig(1.0, 0.0), local.sig(0.0, 1.0)
     cover = _box(local.x, -a / 2, a / 2, su) * _box(local.y, -b / 2, b / 2, sv)
+    albedo = np.zeros((c.x.size, 3))
+    on = np.flatnonzero(cover > _ALPHA_EPS)
+    local, su, sv = local.take(on), su[on], sv[on]
     e = 0.09 * min(a, b)
     inner = _box(local.x, -a / 2 + e, a / 2 - e, su) * _box(local.y, -b / 2 + e, b / 2 - e, sv)
     weave = 1.0 + _waves(local, key, 31, 6, (0.003 * upm, 0.2 * upm), 0.12)
-    albedo = (cover - inner)[:, None] * _linear(rug["border_colour"]) + (inner * weave)[
+    albedo[on] = (cover[on] - inner)[:, None] * _linear(rug["border_colour"]) + (inner * weave)[
         :, None
     ] * _linear(rug["colour"])
     return cover, albedo
@@ -1274,11 +1285,10 @@ class _Scene:
         radiance = np.full((p.size, 3), 0.3)
         a_wall = np.zeros_like(p)
         if self.wall is not None:
-            wall = _View(self.Hi_wall, p, q, var_px, opts["defocus_px"], self.w_focus)
-            index = np.flatnonzero(wall.front & (a_floor < 1.0 - _ALPHA_EPS))
-            a_wall[index], wall_radiance = self._wall(wall.coords.take(index))
-            under = (1.0 - a_floor[index]) > _ALPHA_EPS
-            index, wall_radiance = index[under], wall_radiance[under]
+            index = np.flatnonzero(a_floor < 1.0 - _ALPHA_EPS)
+            wall = _View(self.Hi_wall, p[index], q[index], var_px, opts["defocus_px"], self.w_focus)
+            index = index[wall.front]
+            a_wall[index], wall_radiance = self._wall(wall.coords.take(wall.front))
         index_c = np.flatnonzero((1.0 - a_floor) * (1.0 - a_wall) > _ALPHA_EPS)
         if index_c.size:
             ceiling = _View(
