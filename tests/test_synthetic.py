@@ -1,5 +1,7 @@
 """The synthetic floor renderer: its ground truth checked against its own images."""
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -430,16 +432,7 @@ def test_bundled_examples_regenerate(make_examples, name):
 
 def test_the_unit_scales_the_whole_scene():
     """The same scene in metres and in centimetres: the same photo, the same corners."""
-    in_m = Camera(
-        height=0.6,
-        pitch_deg=58.0,
-        focal_px=420.0,
-        size=(320, 240),
-        yaw_deg=23.0,
-        roll_deg=4.0,
-        x=0.013,
-        y=0.007,
-    )
+    in_m = dataclasses.replace(CAMERA, height=0.6, x=0.013, y=0.007)
     cm = render(CAMERA, "parquet", 20.0, unit="cm", difficulty="hard", seed=4)
     m = render(in_m, "parquet", 0.2, unit="m", difficulty="hard", seed=4)
     assert np.array_equal(cm.corners_ij, m.corners_ij) and np.allclose(

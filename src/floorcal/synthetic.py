@@ -32,9 +32,9 @@ attenuated by exp(-2 pi^2 f^2 sigma^2). The edge's 50 % level lies exactly on th
 line, and the filtered pattern keeps the point symmetry of an X-corner, so saddle
 detectors centre on the truth. Where lattice lines come closer than the footprint (far
 rows near the horizon) the filtered pattern fades to its mean instead of aliasing.
-Phi is approximated to 2e-4 by an exactly odd-symmetric tanh formula (50 times faster
-than ``scipy.special.ndtr``). ``supersample=k`` also averages k x k sub-pixel samples,
-each filtered with the sub-pixel box; it serves as a brute-force reference.
+Phi is approximated to 2e-4 by an odd-symmetric tanh formula in float32 (many times
+faster than ``scipy.special.ndtr``). ``supersample=k`` also averages k x k sub-pixel
+samples, each filtered with the sub-pixel box; it serves as a brute-force reference.
 
 *Photometry.* Surfaces are Lambertian, lit by a smooth gradient (a window) and a lamp
 pool, with soft shadows under furniture; glossy floors also mirror the ceiling's light
@@ -42,7 +42,7 @@ panels, blurred by the surface's roughness and weighted by Schlick's Fresnel ter
 highlights grow at grazing angles and may saturate. The linear radiance then goes
 through vignetting (cos^4-like falloff), exposure, sensor noise (Gaussian approximation
 of shot noise plus read noise, in electrons), the sRGB curve, 8-bit quantization and,
-optionally, JPEG compression by OpenCV. The presets in :data:`DIFFICULTIES` set these:
+optionally, JPEG compression by OpenCV. The presets named in :data:`DIFFICULTIES` set these:
 "easy" is clean, "moderate" a decent phone photo, "hard" dim, noisy, blurred and
 strongly compressed; :func:`scene_suite` also gives "hard" scenes low, grazing views.
 
