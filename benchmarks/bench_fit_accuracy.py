@@ -363,16 +363,20 @@ def main(argv=None) -> int:
     return 0
 
 
-def write(path, reports) -> None:
+def save_json(path, document: dict) -> None:
+    """Write a benchmark's results (the folder made if need be)."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    document = {
+    Path(path).write_text(json.dumps(document, indent=1))
+
+
+def write(path, reports) -> None:
+    save_json(path, {
         "description": " ".join(__doc__.split("\n\n")[1:5]).replace("\n", " "),
         "wrong_model_sigmas": WRONG_MODEL_SIGMAS,
         "skimage_trials": SKIMAGE_TRIALS,
         "python": sys.version.split()[0], "opencv": cv2.__version__,
         "settings": reports,
-    }
-    Path(path).write_text(json.dumps(document, indent=1))
+    })
 
 
 if __name__ == "__main__":

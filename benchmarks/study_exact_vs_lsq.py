@@ -34,7 +34,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # see bench_fit_accuracy.py
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -43,7 +42,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_fit_accuracy import random_camera, test_pixels  # noqa: E402
+from bench_fit_accuracy import random_camera, save_json, test_pixels  # noqa: E402
 
 from floorcal import (  # noqa: E402
     DegenerateGeometryError,
@@ -268,8 +267,7 @@ def main(argv=None) -> int:
         "worked_example": example, "random_cameras": cameras,
         "seconds": time.perf_counter() - started,
     }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(document, indent=1))
+    save_json(args.out, document)
     print(f"wrote {args.out}")
     return 0
 

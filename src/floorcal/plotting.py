@@ -374,6 +374,50 @@ def plot_rectangle_scan(scan, *, coordinate: str = "x"):
     return fig
 
 
+# -- synthetic renders (floorcal.synthetic) ----------------------------------------------
+
+
+def plot_render(render, *, ax=None, title: str | None = None, marker_size: float = 14.0,
+                legend: bool = True):
+    """A synthetic render with its ground truth corners drawn over it.
+
+    Visible corners are green circles, occluded ones (under furniture or the rug) red,
+    the rest (beyond the wall, or grid lines too close to resolve) blue; the horizon is
+    dashed when it crosses the frame.
+
+    Parameters
+    ----------
+    render : floorcal.synthetic.Render
+    ax : matplotlib Axes, optional
+    """
+    if ax is None:
+        fig, (ax,) = _figure(1, width=6.4, height=5.0)
+    else:
+        fig = ax.figure
+    image = render.image
+    width, height = render.camera.size
+    ax.imshow(image, cmap="gray" if image.ndim == 2 else None, vmin=0, vmax=255,
+              interpolation="nearest", extent=(-0.5, width - 0.5, height - 0.5, -0.5))
+    hidden = ~render.visible & ~render.occluded
+    for mask, colour, label in ((render.visible, "lime", "visible"),
+                                (render.occluded, "red", "occluded"),
+                                (hidden, "deepskyblue", "beyond the wall or unresolved")):
+        if mask.any():
+            ax.scatter(*render.corners_pq[mask].T, s=marker_size, facecolors="none",
+                       edgecolors=colour, linewidths=0.8, label=f"{label} ({int(mask.sum())})")
+    if _horizon_top(render.floor_map, width) > 0:
+        draw_horizon(ax, render.floor_map, (0, width - 1))
+    ax.set_xlim(-0.5, width - 0.5)
+    ax.set_ylim(height - 0.5, -0.5)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if legend and ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="lower right", fontsize=7, framealpha=0.8)
+    ax.set_title(title if title is not None else
+                 f"{render.pattern}, {render.spacing:g} {render.unit}, {render.difficulty}", fontsize=9)
+    return fig
+
+
 # -- least squares (fit) -----------------------------------------------------------------
 
 
@@ -469,48 +513,4 @@ def plot_error_growth(rows, references, *, unit: str = "cm"):
         ax.grid(True, which="both", lw=0.3, color="0.85")
     axes[0].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
-    return fig
-
-
-# -- synthetic renders (floorcal.synthetic) ----------------------------------------------
-
-
-def plot_render(render, *, ax=None, title: str | None = None, marker_size: float = 14.0,
-                legend: bool = True):
-    """A synthetic render with its ground truth corners drawn over it.
-
-    Visible corners are green circles, occluded ones (under furniture or the rug) red,
-    the rest (beyond the wall, or grid lines too close to resolve) blue; the horizon is
-    dashed when it crosses the frame.
-
-    Parameters
-    ----------
-    render : floorcal.synthetic.Render
-    ax : matplotlib Axes, optional
-    """
-    if ax is None:
-        fig, (ax,) = _figure(1, width=6.4, height=5.0)
-    else:
-        fig = ax.figure
-    image = render.image
-    width, height = render.camera.size
-    ax.imshow(image, cmap="gray" if image.ndim == 2 else None, vmin=0, vmax=255,
-              interpolation="nearest", extent=(-0.5, width - 0.5, height - 0.5, -0.5))
-    hidden = ~render.visible & ~render.occluded
-    for mask, colour, label in ((render.visible, "lime", "visible"),
-                                (render.occluded, "red", "occluded"),
-                                (hidden, "deepskyblue", "beyond the wall or unresolved")):
-        if mask.any():
-            ax.scatter(*render.corners_pq[mask].T, s=marker_size, facecolors="none",
-                       edgecolors=colour, linewidths=0.8, label=f"{label} ({int(mask.sum())})")
-    if _horizon_top(render.floor_map, width) > 0:
-        draw_horizon(ax, render.floor_map, (0, width - 1))
-    ax.set_xlim(-0.5, width - 0.5)
-    ax.set_ylim(height - 0.5, -0.5)
-    ax.set_xticks([])
-    ax.set_yticks([])
-    if legend and ax.get_legend_handles_labels()[0]:
-        ax.legend(loc="lower right", fontsize=7, framealpha=0.8)
-    ax.set_title(title if title is not None else
-                 f"{render.pattern}, {render.spacing:g} {render.unit}, {render.difficulty}", fontsize=9)
     return fig
