@@ -163,6 +163,8 @@ def _buffer(function):
     cache = _BUFFERS.__dict__.setdefault("buffers", {})
     entry = cache.get(id(function))
     if entry is None or entry[0] is not function:
+        if len(cache) >= 256:  # bounded: a process may fit many sizes of point sets
+            cache.clear()
         entry = cache[id(function)] = (function, *function.buffer())
     return entry[1], entry[2]
 
@@ -214,8 +216,8 @@ class _Kernel:
         """[J r] (P, 2, 9)[, A (P, 2, 2)] at `theta`, for points `x` (P, 2) if given."""
         buffer, evaluate = _buffer(self.function)
         Jr = np.empty((self.padded, 2, 9))
-        buffer.set_arg(0, memoryview(theta))
-        buffer.set_arg(1, memoryview(self.x if x is None else x))
+        buffer.set_arg(0, memoryview(np.ascontiguousarray(theta)))
+        buffer.set_arg(1, memoryview(self.x if x is None else np.ascontiguousarray(x)))
         buffer.set_arg(2, memoryview(self.p))
         buffer.set_arg(3, memoryview(self.l))
         buffer.set_res(0, memoryview(Jr))
@@ -1222,9 +1224,10 @@ def fit_points(floor_xy, image_pq, *, sigma_px=None, sigma_floor=None, loss: str
         "linear" is least squares. "huber" and "cauchy" are robust: they act on each
         point's squared normalized residual z (in units of the noise scale) with the
         constants HUBER_K = 1.50 and CAUCHY_C = 2.55 (95% efficiency on Gaussian data),
-        and start from a robust initialization (RANSAC with local optimization) that
-        copes with well over 30% gross outliers. Prefer "cauchy" when there are many:
-        its influence falls off, Huber's only stops growing.
+        and start from a robust initialization (RANSAC with local optimization; with
+        30% gross outliers it found the right map in every benchmark trial). Prefer
+        "cauchy" for gross outliers: its influence falls off, Huber's only stops growing,
+        so Huber suits heavy-tailed noise rather than wrong matches.
     estimate_scale : bool, optional
         Multiply the stated noise by a factor estimated from the residuals. Default:
         only when no noise is stated (the pixels then share an unknown sigma).
