@@ -115,7 +115,7 @@ def _check_spread(points: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray
             f"{what} {i} and {j} are the same point ({x:g}, {y:g}): remove the duplicate "
             "(each pair must be a different point)"
         )
-    centroid = points.sum(axis=0) / len(points)
+    centroid = np.ones(len(points)) @ points / len(points)  # faster than sum(axis=0)
     centred = points - centroid
     (a, b), (_, c) = (centred.T @ centred).tolist()
     half = math.hypot(0.5 * (a - c), b)
