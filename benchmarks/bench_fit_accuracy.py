@@ -363,10 +363,22 @@ def main(argv=None) -> int:
     return 0
 
 
+def _finite(value):
+    """`value` with every non-finite float replaced by None (JSON has no inf or NaN)."""
+    if isinstance(value, dict):
+        return {key: _finite(v) for key, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def save_json(path, document: dict) -> None:
-    """Write a benchmark's results (the folder made if need be)."""
+    """Write a benchmark's results (the folder made if need be); non-finite numbers
+    become null."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(document, indent=1))
+    Path(path).write_text(json.dumps(_finite(document), indent=1, allow_nan=False))
 
 
 def write(path, reports) -> None:

@@ -154,6 +154,8 @@ def monte_carlo(H, frame, xy, trials: int, rng, exact: bool) -> dict:
     # The 95% bound of each coordinate's error, the worse of the two (no interpolation
     # between order statistics, which may be infinite).
     p95 = np.percentile(errors, 95, axis=0, method="inverted_cdf").max(axis=1)
+    # Infinite (null in the JSON) when in over 5% of the trials the fitted horizon came
+    # below a test pixel.
     return {"center": float(p95[0]), "max_test_pixels": float(p95[1:].max()), "trials": trials}
 
 
