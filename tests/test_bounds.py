@@ -16,6 +16,7 @@ from floorcal import (
     sign_vectors,
 )
 from floorcal.bounds import (
+    LINEAR_RTOL,
     NARROWING_VECTOR,
     SCAN_RTOL,
     WIDENING_VECTOR,
@@ -243,15 +244,15 @@ def test_l1_closed_form_equals_the_enumeration(trikol, linear):
     signs = sign_vectors()
     v = first_order_variations(trikol.quad, trikol.frame, 1.0 * signs, pixels=linear.grid)
     enumerated = np.abs(v.dfloor).max(axis=0)
-    np.testing.assert_allclose(linear.max_dx, enumerated[..., 0], rtol=1e-10)
-    np.testing.assert_allclose(linear.max_dy, enumerated[..., 1], rtol=1e-10)
+    np.testing.assert_allclose(linear.max_dx, enumerated[..., 0], rtol=LINEAR_RTOL)
+    np.testing.assert_allclose(linear.max_dy, enumerated[..., 1], rtol=LINEAR_RTOL)
     # The same vector, wherever the best one is not a near-tie (np.argmax takes the
     # smaller of a vector and its opposite, as the closed form does).
     for c, vectors in ((0, linear.worst_vector_x), (1, linear.worst_vector_y)):
         values = np.abs(v.dfloor[..., c])
         first = values.argmax(axis=0)
         top2 = np.sort(values, axis=0)[-3]  # [-1] and [-2] are a vector and its opposite
-        clear = (values.max(axis=0) - top2) > 1e-9
+        clear = (values.max(axis=0) - top2) > LINEAR_RTOL * values.max(axis=0)
         np.testing.assert_array_equal(vectors[clear], first[clear])
 
 
@@ -265,7 +266,7 @@ def test_sensitivity_row_gives_the_linear_error_of_any_vector(trikol):
 
 def test_error_field_is_linear_in_delta_to_first_order(trikol, linear):
     half = error_field(trikol.quad, trikol.frame, delta=0.5, method="linear")
-    np.testing.assert_allclose(half.max_dx, linear.max_dx / 2, rtol=1e-12)
+    np.testing.assert_allclose(half.max_dx, linear.max_dx / 2, rtol=LINEAR_RTOL)
 
 
 def test_error_field_result_keeps_its_inputs_and_is_read_only(trikol, exact):

@@ -58,6 +58,11 @@ METHODS = ("exact", "linear", "box", "majorant")
 # short of the true one by that much (measured: below 3e-6 on the worked example and on
 # random cameras, for errors of 1 mm to 1 cm; tests/test_bounds.py).
 SCAN_RTOL = 1e-5
+# The linearized field is evaluated in float32 too: its relative rounding, measured
+# against the float64 enumeration of the paper's first-order variations, is below 1e-6;
+# sensitivities that small relative to the row can get the wrong sign bit, which changes
+# the reported vector only between vectors that tie to that accuracy.
+LINEAR_RTOL = 1e-5
 # Pixels per block of work: large enough that numpy's per-call overhead and the
 # interpreter lock stay small beside the arithmetic (so two threads run nearly twice as
 # fast), small enough that a block's float32 buffers stay near the 2 MB L2 cache
@@ -696,6 +701,15 @@ def _run_blocks(work, blocks) -> None:
             pass
 
 
+def _frame_grid(frame, step: float) -> np.ndarray:
+    """fields.frame_grid without the row or column past the frame's edge it adds when
+    `step` does not divide the frame's size."""
+    grid = frame_grid(frame, step)
+    columns = int(np.sum(grid[0, :, 0] <= frame[0]))
+    rows = int(np.sum(grid[:, 0, 1] <= frame[1]))
+    return grid if grid.shape[:2] == (rows, columns) else grid[:rows, :columns].copy()
+
+
 def _grid_axes(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return grid[0, :, 0].copy(), grid[:, 0, 1].copy()
 
@@ -729,8 +743,7 @@ def _vertex_scan(N0, Nk, p, q):
     def work(i0: int, i1: int) -> None:
         qq = q[i0:i1]
         rows = i1 - i0
-        r = np.stack(np.broadcast_arrays(p[None, :], qq[:, None], 1.0), axis=-1)  # (rows, np, 3)
-        u0, v0, w0 = np.moveaxis(r @ N0.T, -1, 0)
+        u0, v0, w0 = (N0[c, 0] * p[None, :] + (N0[c, 1] * qq + N0[c, 2])[:, None] for c in range(3))
         with np.errstate(divide="ignore", invalid="ignore"):
             xy0 = np.stack([u0 / w0, v0 / w0])
         xy0_32, w0_32 = xy0.astype(f32), w0.astype(f32)
@@ -758,11 +771,16 @@ def _vertex_scan(N0, Nk, p, q):
                 np.greater(t, best, out=better)
                 np.copyto(best, t, where=better)
                 np.copyto(arg, k, where=better)
-            # The winners again, in float64.
+            # The winners again, in float64 (each form's three numbers looked up per pixel).
+            pp, qq2 = p[None, :], qq[:, None]
+
+            def form(table, a):
+                return np.take(table[:, 0], a) * pp + np.take(table[:, 1], a) * qq2 + np.take(table[:, 2], a)
+
             for row in (0, 1):
                 a = arg[row]
-                numerator = np.einsum("...k,...k->...", r, E[a, row]) - xy0[row] * np.einsum("...k,...k->...", r, E[a, 2])
-                value = np.abs(numerator / np.einsum("...k,...k->...", r, Nk[a, 2]))
+                numerator = form(E[:, row], a) - xy0[row] * form(E[:, 2], a)
+                value = np.abs(numerator / form(Nk[:, 2], a))
                 value[np.isinf(best[row])] = np.inf
                 value[~(w0 > 0)] = np.nan
                 out[row, i0:i1] = value
@@ -778,47 +796,47 @@ def _linear_scan(N0, L, p, q, delta: float):
     The worst vector of pixel i for x has bit j set where dx/d(coordinate j) < 0 (a
     negative error there): it and its opposite give the same error, and the one with
     bit 7 clear (the smaller number, which an enumeration meets first) is reported.
+    Computed in float32 (LINEAR_RTOL), both coordinates at once, in blocks of rows.
     """
+    f32 = np.float32
     nq, npix = len(q), len(p)
-    max_dx = np.empty((nq, npix))
-    max_dy = np.empty((nq, npix))
-    arg_x = np.empty((nq, npix), np.int16)
-    arg_y = np.empty((nq, npix), np.int16)
-    Lp = L[:, :, 0, None] * p  # (8, 3, np)
+    out = np.empty((2, nq, npix))
+    out_arg = np.empty((2, nq, npix), np.int16)
+    Lp = (L[:, :, 0, None] * p).astype(f32)  # (8, 3, np)
 
     def work(i0: int, i1: int) -> None:
         qq = q[i0:i1]
-        shape = (i1 - i0, npix)
-        Lq = L[:, :, 1, None] * qq + L[:, :, 2, None]  # (8, 3, rows)
+        rows = i1 - i0
+        Lq = (L[:, :, 1, None] * qq + L[:, :, 2, None]).astype(f32)  # (8, 3, rows)
         w = N0[2, 0] * p[None, :] + (N0[2, 1] * qq + N0[2, 2])[:, None]
         with np.errstate(divide="ignore", invalid="ignore"):
-            x = (N0[0, 0] * p[None, :] + (N0[0, 1] * qq + N0[0, 2])[:, None]) / w
-            y = (N0[1, 0] * p[None, :] + (N0[1, 1] * qq + N0[1, 2])[:, None]) / w
-        lw, a, t = (np.empty(shape) for _ in range(3))
-        negative = np.empty(shape, bool)
-        sums = [np.zeros(shape), np.zeros(shape)]
-        bits = [np.zeros(shape, np.int16), np.zeros(shape, np.int16)]
-        for i in range(8):
-            np.add(Lp[i, 2][None, :], Lq[i, 2][:, None], out=lw)
-            for row, c in ((0, x), (1, y)):
-                np.add(Lp[i, row][None, :], Lq[i, row][:, None], out=a)
-                np.multiply(c, lw, out=t)
+            xy = np.stack([N0[c, 0] * p[None, :] + (N0[c, 1] * qq + N0[c, 2])[:, None] for c in (0, 1)]) / w
+        xy = xy.astype(f32)
+        lw = np.empty((rows, npix), f32)
+        a, t = np.empty((2, rows, npix), f32), np.empty((2, rows, npix), f32)
+        sums = np.zeros((2, rows, npix), f32)
+        negative = np.empty((2, rows, npix), bool)
+        bits = np.zeros((2, rows, npix), np.uint8)
+        with np.errstate(invalid="ignore"):
+            for i in reversed(range(8)):  # the vector's number, from its highest bit: n = 2n + bit
+                np.add(Lp[i, 2][None, :], Lq[i, 2][:, None], out=lw)
+                np.add(Lp[i, :2, None, :], Lq[i, :2, :, None], out=a)
+                np.multiply(xy, lw, out=t)
                 np.add(a, t, out=a)
                 np.less(a, 0, out=negative)
-                np.add(bits[row], negative * np.int16(1 << i), out=bits[row])
+                np.add(bits, bits, out=bits)
+                np.add(bits, negative, out=bits, casting="unsafe")
                 np.abs(a, out=a)
-                np.add(sums[row], a, out=sums[row])
+                np.add(sums, a, out=sums)
         with np.errstate(divide="ignore", invalid="ignore"):
-            scale = delta / w
-        for row, out, out_arg in ((0, max_dx, arg_x), (1, max_dy, arg_y)):
-            value = sums[row] * scale
-            value[~(w > 0)] = np.nan
-            n = bits[row]
-            out[i0:i1] = value
-            out_arg[i0:i1] = np.where(n >= 128, 255 - n, n)
+            np.multiply(sums, delta / w, out=out[:, i0:i1])
+        if not (w > 0).all():
+            out[:, i0:i1][:, ~(w > 0)] = np.nan
+        n = bits.astype(np.int16)
+        np.copyto(out_arg[:, i0:i1], np.where(n >= 128, 255 - n, n))
 
     _run_blocks(work, _blocks(nq, npix))
-    return max_dx, max_dy, arg_x, arg_y
+    return out[0], out[1], out_arg[0], out_arg[1]
 
 
 def _majorant_field(cal: _Calibration, grid: np.ndarray, delta: float):
@@ -1013,7 +1031,7 @@ def error_field(quad, frame, *, delta: float = 1.0, rect=None, method: str = "ex
     cal = _calibration(quad, frame, rect)
     delta = _check_delta(delta)
     unit = check_unit(unit)
-    grid = frame_grid(cal.frame, step)
+    grid = _frame_grid(cal.frame, step)
     p, q = _grid_axes(grid)
     notes = {}
     reference = _reference_pixel(cal)
