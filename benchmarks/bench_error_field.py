@@ -13,7 +13,8 @@ sign vectors:
   it needs 256 x 2 M x 2 floats at once).
 
 The machine is shared with other work, so every timing is the median of several runs
-(floorcal: 5, peers: 3 on the small frame, 1 on the large one), and the numbers are noisy.
+(floorcal: 5, peers: 3 on the small frame, 1 on the large one), and the numbers are noisy;
+the load average at the start and end is recorded with them.
 Peak memory is numpy's traced allocation during one run (tracemalloc).
 
 Run from the repository root: python benchmarks/bench_error_field.py
@@ -93,7 +94,8 @@ def linear_enumeration(frame):
 def main() -> None:
     rows, results = [], {"settings": {"delta_cm": DELTA, "sign_vectors": 256, "cpu_count": os.cpu_count(),
                                       "machine": platform.processor() or platform.machine(),
-                                      "numpy": np.__version__, "opencv": cv2.__version__}, "runs": []}
+                                      "numpy": np.__version__, "opencv": cv2.__version__,
+                                      "load_average_at_start": os.getloadavg()}, "runs": []}
     for name, frame in FRAMES.items():
         pixels = (frame[0] + 1) * (frame[1] + 1)
         big = pixels > 1e6
@@ -122,6 +124,9 @@ def main() -> None:
     print(f"{'frame':24s} {'method':6s} {'peer':40s} {'peer s':>8s} {'floorcal s':>10s} {'ratio':>7s} {'rel. diff':>9s}")
     for name, method, peer, peer_s, ours, ratio, agree in rows:
         print(f"{name:24s} {method:6s} {peer:40s} {peer_s:8.3f} {ours:10.3f} {ratio:7.1f} {agree:9.1e}")
+    results["settings"]["load_average_at_end"] = os.getloadavg()
+    print(f"load average (1, 5, 15 min) at start {results['settings']['load_average_at_start']}, "
+          f"at end {results['settings']['load_average_at_end']}: other work on a 2-core machine slows every row")
     out = Path(__file__).parent / "results" / "bench_error_field.json"
     out.write_text(json.dumps(results, indent=2) + "\n")
     print(f"\nwrote {out}")

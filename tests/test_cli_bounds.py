@@ -60,6 +60,7 @@ def test_bounds_box_on_a_coarse_grid(capsys):
     assert result["box_exceeds"] == 0 and result["box_pixels"] == 6
 
 
+@pytest.mark.slow
 def test_bounds_writes_figures_and_the_field(capsys, tmp_path):
     out_dir = tmp_path / "field"
     status, out, _ = run(capsys, "bounds", *TRIKOL, "--out", str(out_dir))

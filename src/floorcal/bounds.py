@@ -68,10 +68,6 @@ LINEAR_RTOL = 1e-5
 # fast), small enough that a block's float32 buffers stay near the 2 MB L2 cache
 # (measured best of 2^15 .. 2^18 on a 1920 x 1080 frame).
 _BLOCK_PIXELS = 1 << 16
-# Sensitivities smaller than this, relative to the largest of the pixel's eight, are
-# rounding noise (a corner pixel's floor point is one vertex, and depends on no other
-# coordinate): they do not count as a change of sign in the box method's test.
-_GRADIENT_RTOL = 1e-9
 
 
 # -- sign vectors ----------------------------------------------------------------------
@@ -167,16 +163,6 @@ def _calibration(quad, frame, rect) -> _Calibration:
             f"the calibration rectangle ({p3:g}, {q3:g})-({p0:g}, {q0:g}) is too small: {exc}"
         ) from exc
     return _Calibration(H, (P, Q), (p3, q3, p0, q0), quad, calibration_quad)
-
-
-def _check_delta(delta) -> float:
-    try:
-        value = float(delta)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"delta must be a number, got {delta!r}") from exc
-    if not np.isfinite(value) or value <= 0:
-        raise InputError(f"delta, the size of the calibration errors, must be positive, got {delta!r}")
-    return value
 
 
 def _perturbed_quads(cal: _Calibration, delta: float) -> np.ndarray:
@@ -454,7 +440,7 @@ def majorant(quad, frame, delta: float = 1.0, *, rect=None, pixel_error=(0.0, 0.
     {'D013': 650.0, 'D021': 782.0, 'D032': 1082.0, 'D132': 1082.0}
     """
     cal = _calibration(quad, frame, rect)
-    delta = _check_delta(delta)
+    delta = as_positive(delta, "delta (the size of the calibration errors)")
     return _majorant(cal.calibration_quad, cal.size, delta, pixel_error)
 
 
@@ -881,6 +867,11 @@ class ErrorField:
         Floor points of the rectangle's corners, whose coordinates carry the errors.
     map : ProjectiveMap
         The true (nominal) map, floor to full-frame pixels.
+    notes : dict
+        What a method adds: for ``"box"``, how many pixels it checked
+        (``box_pixels``), at how many every vertex sees the floor
+        (``box_pixels_certified``), how many pixel coordinates beat the best vertex
+        (``box_exceeds``) and the largest excess, absolute and relative.
     """
 
     grid: np.ndarray
@@ -1029,7 +1020,7 @@ def error_field(quad, frame, *, delta: float = 1.0, rect=None, method: str = "ex
     if method not in METHODS:
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     cal = _calibration(quad, frame, rect)
-    delta = _check_delta(delta)
+    delta = as_positive(delta, "delta (the size of the calibration errors)")
     unit = check_unit(unit)
     grid = _frame_grid(cal.frame, step)
     p, q = _grid_axes(grid)
@@ -1281,7 +1272,7 @@ def box_worst_case(quad, frame, pixels, *, delta: float = 1.0, rect=None, random
     says where the proof applies.
     """
     cal = _calibration(quad, frame, rect)
-    delta = _check_delta(delta)
+    delta = as_positive(delta, "delta (the size of the calibration errors)")
     pixels = as_points(pixels, "pixels")
     arrays = _box_search(cal, delta, pixels, int(random_starts), rng)
     return BoxWorstCase(pixels, *arrays, delta, cal.rect, np.array(cal.calibration_quad))

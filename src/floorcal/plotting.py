@@ -326,7 +326,7 @@ def plot_error_histograms(field, *, coordinates=("x", "y")):
         share = np.mean(np.isinf(values))
         title = f"|d{c}| over the frame ({field.method})"
         if share > 0:
-            title += f"; {100 * share:.1f}% unbounded, not shown"
+            title = f"|d{c}| ({field.method}); {100 * share:.1f}% unbounded, not shown"
         plot_error_histogram(values, ax=ax, unit=field.unit, label=f"|d{c}|", title=title)
     fig.tight_layout()
     return fig

@@ -37,8 +37,9 @@ def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "bounds",
         help="worst-case floor errors of a four-point calibration, per pixel",
-        description="For calibration coordinates each wrong by +-delta, the largest floor-"
-        "coordinate error |dx|, |dy| of every pixel, and the sign vector attaining it.",
+        description="For calibration coordinates each wrong by +-delta, the largest floor-coordinate\n"
+        "error |dx|, |dy| of every pixel (the paper's MaxErX, MaxErY), and the sign vector\n"
+        "attaining it.",
         epilog=EPILOG,
         formatter_class=VertexHelpFormatter,
     )
