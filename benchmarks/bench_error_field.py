@@ -15,7 +15,9 @@ sign vectors:
 The machine is shared with other work, so every timing is the median of several runs
 (floorcal: 5, peers: 3 on the small frame, 1 on the large one), and the numbers are noisy;
 the load average at the start and end is recorded with them.
-Peak memory is numpy's traced allocation during one run (tracemalloc).
+floorcal runs on all cores (two threads here): its CPU time is recorded beside the wall
+time, and is about twice the wall time when the machine is otherwise idle. Peak memory is
+numpy's traced allocation during one run (tracemalloc).
 
 Run from the repository root: python benchmarks/bench_error_field.py
 """
@@ -42,12 +44,16 @@ FRAMES = {"worked example 176x144": (176, 144), "1920x1080": (1920, 1080)}
 DELTA = 1.0
 
 
-def timed(function, repeats: int):
-    times, result = [], None
+def timed(function, repeats: int, cpu: list | None = None):
+    """Median wall time of `repeats` calls (and, into `cpu`, the median CPU time)."""
+    times, cpu_times, result = [], [], None
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         result = function()
         times.append(time.perf_counter() - start)
+        cpu_times.append(time.process_time() - start_cpu)
+    if cpu is not None:
+        cpu.append(statistics.median(cpu_times))
     return statistics.median(times), result
 
 
@@ -101,9 +107,11 @@ def main() -> None:
         big = pixels > 1e6
         peer_repeats = 1 if big else 3
         for method in ("exact", "linear"):
-            seconds, field = timed(lambda: error_field(QUAD, frame, delta=DELTA, method=method), 5)
+            cpu = []
+            seconds, field = timed(lambda: error_field(QUAD, frame, delta=DELTA, method=method), 5, cpu)
             memory = peak_memory(lambda: error_field(QUAD, frame, delta=DELTA, method=method))
             entry = {"frame": name, "pixels": pixels, "method": method, "floorcal_s": seconds,
+                     "floorcal_cpu_s": cpu[0],
                      "floorcal_peak_MB": memory, "max_error_x_cm": field.max_error("x"),
                      "max_error_y_cm": field.max_error("y"), "peers": {}}
             peers = {"exact": {"numpy float64, map by map": exact_numpy, "cv2.perspectiveTransform, map by map": exact_opencv},
@@ -118,7 +126,7 @@ def main() -> None:
             if not peers:
                 rows.append((name, method, "-", float("nan"), seconds, float("nan"), float("nan")))
             results["runs"].append(entry)
-            print(f"{name:24s} {method:6s} floorcal {seconds:7.3f} s  peak {memory:6.0f} MB  "
+            print(f"{name:24s} {method:6s} floorcal {seconds:7.3f} s (CPU {cpu[0]:6.3f} s)  peak {memory:6.0f} MB  "
                   f"max |dx| {field.max_error('x'):.4f} cm, |dy| {field.max_error('y'):.4f} cm", flush=True)
     print()
     print(f"{'frame':24s} {'method':6s} {'peer':40s} {'peer s':>8s} {'floorcal s':>10s} {'ratio':>7s} {'rel. diff':>9s}")

@@ -427,3 +427,13 @@ def test_degenerate_quadrilateral(trikol):
 def test_unknown_method(trikol):
     with pytest.raises(InputError, match="method"):
         error_field(trikol.quad, trikol.frame, method="monte-carlo")
+
+
+def test_majorant_pixel_error_terms(trikol):
+    """The text's dP/P and dQ/Q terms add |coefficient| * dP/P to a1, b1, c1 (and Q to row 2)."""
+    exact_corners = majorant(trikol.quad, trikol.frame, 1.0)
+    moved = majorant(trikol.quad, trikol.frame, 1.0, pixel_error=(1.0, 2.0))
+    H = exact_map(trikol.quad, frame=trikol.frame).as_vector()
+    expected = np.abs(H[:6]) * np.repeat([1.0 / 176, 2.0 / 144], 3)
+    np.testing.assert_allclose(moved.coefficient_bounds[:6] - exact_corners.coefficient_bounds[:6], expected, rtol=1e-9)
+    np.testing.assert_array_equal(moved.coefficient_bounds[6:], exact_corners.coefficient_bounds[6:])
