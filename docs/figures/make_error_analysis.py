@@ -91,5 +91,19 @@ for name, rect in (("full_frame", None), ("quarter_centre", RECTANGLES["quarter_
     if rect is not None:
         save(plot_error_field(error_field(quad, frame, rect=rect), box=box), f"box_{name}")
 
+
+
+def rounded(value):
+    """Six significant digits: what the page quotes, without rounding noise in the diffs."""
+    if isinstance(value, float):
+        return float(f"{value:.6g}")
+    if isinstance(value, dict):
+        return {k: rounded(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [rounded(v) for v in value]
+    return value
+
+
+numbers = rounded(numbers)
 (OUT / "numbers.json").write_text(json.dumps(numbers, indent=1) + "\n")
 print(json.dumps({k: v for k, v in numbers.items() if k != "scan"}, indent=1))
