@@ -15,7 +15,8 @@ sign. How wrong can the floor point of each pixel be? The paper answers with
 - **calibration rectangles** (``rect=``, :func:`rectangle_scan`).
 
 One step past the paper, :func:`box_worst_case` and ``error_field(method="box")``
-look for the largest error over the whole box of errors, not only its 256 vertices.
+look for the largest error over the whole box of errors, not only its 256 vertices, and
+the Notes of :func:`box_worst_case` show why it is always a vertex (or unbounded).
 
 Sign vectors (docs/conventions.md): vector n has bit i for coordinate i in the order
 dx0, dy0, dx1, dy1, dx2, dy2, dx3, dy3; a set bit is a negative error. Vector 39 widens
