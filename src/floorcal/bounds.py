@@ -67,8 +67,8 @@ LINEAR_RTOL = 1e-5
 # Pixels per block of work: small enough that a block's float32 buffers (about 1 MB)
 # stay in the 2 MB L2 cache, large enough that numpy's per-call overhead and the
 # interpreter lock stay small beside the arithmetic. Measured on a 1920 x 1080 frame
-# with two threads: 2^14 pixels takes the least CPU time (2.6 s), 2^16 a third more and
-# 2^17 60 % more.
+# with two threads: 2^14 pixels takes the least CPU time (2.2-2.6 s), 2^16 a third more
+# and 2^17 60 % more.
 _BLOCK_PIXELS = 1 << 14
 
 
@@ -1009,8 +1009,8 @@ def error_field(quad, frame, *, delta: float = 1.0, rect=None, method: str = "ex
     linear forms u, v, w per map over blocks of rows, in float32 on the differences from
     the nominal forms and on all cores, and each pixel's winning vector is evaluated again
     in float64 (the reported maxima may fall short by ``SCAN_RTOL`` relative where two
-    vectors nearly tie). A 1920 x 1080 frame takes about 2.7 s of CPU time, 1.4 s on two
-    idle cores; the linearized field a tenth of that (benchmarks/bench_error_field.py).
+    vectors nearly tie). A 1920 x 1080 frame costs about 2.4 s of CPU time, the linearized
+    field about 0.2 s (benchmarks/bench_error_field.py).
 
     Examples
     --------
