@@ -14,6 +14,10 @@ def test_frame_grid_of_the_paper_frame():
     np.testing.assert_array_equal(grid[-1, -1], [176, 144])
     np.testing.assert_array_equal(grid[3, 5], [5, 3])
     assert frame_grid((176, 144), step=4).shape == (37, 45, 2)
+    # A step that does not divide the frame stops short of the edge, never past it.
+    grid = frame_grid((176, 144), step=88)
+    np.testing.assert_array_equal(grid[:, 0, 1], [0, 88])
+    np.testing.assert_array_equal(grid[0, :, 0], [0, 88, 176])
 
 
 def test_summaries_of_a_known_field():

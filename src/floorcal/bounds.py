@@ -689,15 +689,6 @@ def _run_blocks(work, blocks) -> None:
             pass
 
 
-def _frame_grid(frame, step: float) -> np.ndarray:
-    """fields.frame_grid without the row or column past the frame's edge it adds when
-    `step` does not divide the frame's size."""
-    grid = frame_grid(frame, step)
-    columns = int(np.sum(grid[0, :, 0] <= frame[0]))
-    rows = int(np.sum(grid[:, 0, 1] <= frame[1]))
-    return grid if grid.shape[:2] == (rows, columns) else grid[:rows, :columns].copy()
-
-
 def _grid_axes(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return grid[0, :, 0].copy(), grid[:, 0, 1].copy()
 
@@ -1024,7 +1015,7 @@ def error_field(quad, frame, *, delta: float = 1.0, rect=None, method: str = "ex
     cal = _calibration(quad, frame, rect)
     delta = as_positive(delta, "delta (the size of the calibration errors)")
     unit = check_unit(unit)
-    grid = _frame_grid(cal.frame, step)
+    grid = frame_grid(cal.frame, step)
     p, q = _grid_axes(grid)
     notes = {}
     reference = _reference_pixel(cal)

@@ -30,8 +30,9 @@ def frame_grid(frame, step: float = 1.0) -> np.ndarray:
     """
     P, Q = as_positive(frame[0], "frame width"), as_positive(frame[1], "frame height")
     step = as_positive(step, "step")
-    p = np.arange(0.0, P + step / 2, step)
-    q = np.arange(0.0, Q + step / 2, step)
+    # Multiples of step up to the edge; the tolerance keeps the edge when step divides it.
+    p = step * np.arange(np.floor(P / step * (1 + 1e-12)) + 1)
+    q = step * np.arange(np.floor(Q / step * (1 + 1e-12)) + 1)
     return np.stack(np.meshgrid(p, q), axis=-1)
 
 
