@@ -13,8 +13,11 @@ sign vectors:
   it needs 256 x 2 M x 2 floats at once).
 
 The machine is shared with other work, so every timing is the median of several runs
-(floorcal: 5, peers: 3 on the small frame, 1 on the large one), and the numbers are noisy.
-Peak memory is numpy's traced allocation during one run (tracemalloc).
+(floorcal: 5, peers: 3 on the small frame, 1 on the large one), and the numbers are noisy;
+the load average at the start and end is recorded with them.
+floorcal runs on all cores (two threads here): its CPU time is recorded beside the wall
+time, and is about twice the wall time when the machine is otherwise idle. Peak memory is
+numpy's traced allocation during one run (tracemalloc).
 
 Run from the repository root: python benchmarks/bench_error_field.py
 """
@@ -41,12 +44,16 @@ FRAMES = {"worked example 176x144": (176, 144), "1920x1080": (1920, 1080)}
 DELTA = 1.0
 
 
-def timed(function, repeats: int):
-    times, result = [], None
+def timed(function, repeats: int, cpu: list | None = None):
+    """Median wall time of `repeats` calls (and, into `cpu`, the median CPU time)."""
+    times, cpu_times, result = [], [], None
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         result = function()
         times.append(time.perf_counter() - start)
+        cpu_times.append(time.process_time() - start_cpu)
+    if cpu is not None:
+        cpu.append(statistics.median(cpu_times))
     return statistics.median(times), result
 
 
@@ -93,15 +100,18 @@ def linear_enumeration(frame):
 def main() -> None:
     rows, results = [], {"settings": {"delta_cm": DELTA, "sign_vectors": 256, "cpu_count": os.cpu_count(),
                                       "machine": platform.processor() or platform.machine(),
-                                      "numpy": np.__version__, "opencv": cv2.__version__}, "runs": []}
+                                      "numpy": np.__version__, "opencv": cv2.__version__,
+                                      "load_average_at_start": os.getloadavg()}, "runs": []}
     for name, frame in FRAMES.items():
         pixels = (frame[0] + 1) * (frame[1] + 1)
         big = pixels > 1e6
         peer_repeats = 1 if big else 3
         for method in ("exact", "linear"):
-            seconds, field = timed(lambda: error_field(QUAD, frame, delta=DELTA, method=method), 5)
+            cpu = []
+            seconds, field = timed(lambda: error_field(QUAD, frame, delta=DELTA, method=method), 5, cpu)
             memory = peak_memory(lambda: error_field(QUAD, frame, delta=DELTA, method=method))
             entry = {"frame": name, "pixels": pixels, "method": method, "floorcal_s": seconds,
+                     "floorcal_cpu_s": cpu[0],
                      "floorcal_peak_MB": memory, "max_error_x_cm": field.max_error("x"),
                      "max_error_y_cm": field.max_error("y"), "peers": {}}
             peers = {"exact": {"numpy float64, map by map": exact_numpy, "cv2.perspectiveTransform, map by map": exact_opencv},
@@ -116,12 +126,15 @@ def main() -> None:
             if not peers:
                 rows.append((name, method, "-", float("nan"), seconds, float("nan"), float("nan")))
             results["runs"].append(entry)
-            print(f"{name:24s} {method:6s} floorcal {seconds:7.3f} s  peak {memory:6.0f} MB  "
+            print(f"{name:24s} {method:6s} floorcal {seconds:7.3f} s (CPU {cpu[0]:6.3f} s)  peak {memory:6.0f} MB  "
                   f"max |dx| {field.max_error('x'):.4f} cm, |dy| {field.max_error('y'):.4f} cm", flush=True)
     print()
     print(f"{'frame':24s} {'method':6s} {'peer':40s} {'peer s':>8s} {'floorcal s':>10s} {'ratio':>7s} {'rel. diff':>9s}")
     for name, method, peer, peer_s, ours, ratio, agree in rows:
         print(f"{name:24s} {method:6s} {peer:40s} {peer_s:8.3f} {ours:10.3f} {ratio:7.1f} {agree:9.1e}")
+    results["settings"]["load_average_at_end"] = os.getloadavg()
+    print(f"load average (1, 5, 15 min) at start {results['settings']['load_average_at_start']}, "
+          f"at end {results['settings']['load_average_at_end']}: other work on a 2-core machine slows every row")
     out = Path(__file__).parent / "results" / "bench_error_field.json"
     out.write_text(json.dumps(results, indent=2) + "\n")
     print(f"\nwrote {out}")
