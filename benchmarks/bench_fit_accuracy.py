@@ -47,6 +47,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
+import re  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -364,13 +365,14 @@ def main(argv=None) -> int:
 
 
 def _finite(value):
-    """`value` with every non-finite float replaced by None (JSON has no inf or NaN)."""
+    """`value` with floats rounded to 6 significant digits and every non-finite one
+    replaced by None (JSON has no inf or NaN)."""
     if isinstance(value, dict):
         return {key: _finite(v) for key, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [_finite(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
+    if isinstance(value, float):
+        return float(f"{value:.6g}") if math.isfinite(value) else None
     return value
 
 
@@ -378,7 +380,10 @@ def save_json(path, document: dict) -> None:
     """Write a benchmark's results (the folder made if need be); non-finite numbers
     become null."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(_finite(document), indent=1, allow_nan=False))
+    text = json.dumps(_finite(document), indent=1, allow_nan=False)
+    # Short lists (intervals, ranges) on one line each.
+    text = re.sub(r"\[\s+([^\[\]{}]*?)\s+\]", lambda m: "[" + " ".join(m.group(1).split()) + "]", text)
+    Path(path).write_text(text + "\n")
 
 
 def write(path, reports) -> None:
