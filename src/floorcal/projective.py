@@ -6,6 +6,7 @@ unit; image p to the right and q down, in pixels, origin at the top-left corner.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,13 +79,15 @@ class ProjectiveMap:
     front: int = 1
 
     def __post_init__(self):
+        # Plain float arithmetic: maps are built in inner loops (fits, samplers), where
+        # numpy's per-call overhead would dominate.
         for name in PARAMETER_NAMES:
             value = getattr(self, name)
             try:
                 value = float(value)
             except (TypeError, ValueError) as exc:
                 raise InputError(f"parameter {name} must be a number, got {value!r}") from exc
-            if not np.isfinite(value):
+            if not math.isfinite(value):
                 raise InputError(f"parameter {name} must be finite, got {value!r}")
             object.__setattr__(self, name, value)
         if self.front not in (1, -1):
@@ -92,11 +95,15 @@ class ProjectiveMap:
         object.__setattr__(self, "front", int(self.front))
         # Only an exactly singular matrix is refused here: how near to singular a map may
         # be depends on the floor unit, and the solvers judge that from their data.
-        sign, _ = np.linalg.slogdet(self._paper_matrix())
-        if sign == 0:
+        if self._determinant() == 0.0 and np.linalg.slogdet(self._paper_matrix())[0] == 0:
             raise DegenerateGeometryError(
                 "the map is singular (its matrix has no inverse): it sends the floor onto a line"
             )
+
+    def _determinant(self) -> float:
+        """Determinant of the paper's matrix [[a1, b1, c1], [a2, b2, c2], [a, b, 1]]."""
+        a1, b1, c1, a2, b2, c2, a, b = (getattr(self, n) for n in PARAMETER_NAMES)
+        return a1 * (b2 - c2 * b) - b1 * (a2 - c2 * a) + c1 * (a2 * b - b2 * a)
 
     # -- construction ------------------------------------------------------------
 
@@ -182,7 +189,7 @@ class ProjectiveMap:
 
     def _visible_sign(self) -> float:
         # w = det(front*H) / depth, so a pixel sees the floor where sign(w) = sign(det).
-        return float(np.sign(np.linalg.det(self.as_matrix())))
+        return math.copysign(1.0, self.front * self._determinant())
 
     def sees_floor(self, image_pq) -> np.ndarray:
         """True for pixels that see a floor point: those on the floor's side of the horizon.
