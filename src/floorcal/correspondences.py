@@ -39,6 +39,17 @@ def _floats(values, name: str) -> np.ndarray:
         raise InputError(f"{name} must be a number or an array of numbers, got {values!r:.60}") from exc
 
 
+def _broadcast_2x2(one: np.ndarray, n: int) -> np.ndarray:
+    """A read-only (n, 2, 2) view repeating one 2x2 matrix (a zero stride: the fit
+    recognizes it and works with the one matrix).
+
+    The view is built directly: numpy.broadcast_to costs ~2 us, a tenth of what
+    validating a small set of pairs costs."""
+    view = np.ndarray((n, 2, 2), float, np.ascontiguousarray(one, dtype=float), 0, (0, 16, 8))
+    view.flags.writeable = False
+    return view
+
+
 def _sigma_as_covariance(sigma, n: int, name: str, unit: str):
     """The covariance a noise argument stands for: None (exact), a scalar or (N,) standard
     deviations (turned into sigma^2 * I), or 2x2 / (N, 2, 2) covariances (passed on)."""
@@ -46,11 +57,13 @@ def _sigma_as_covariance(sigma, n: int, name: str, unit: str):
         return None
     values = _floats(sigma, name)
     if values.ndim == 0:
-        if values == 0:
+        value = float(values)
+        if value == 0:
             return None
-        if not values > 0 or not np.isfinite(values):
-            raise InputError(f"{name} must be positive and finite ({unit}), got {float(values)!r}")
-        return np.broadcast_to(values**2 * np.eye(2), (n, 2, 2))
+        if not (value > 0 and math.isfinite(value)):
+            raise InputError(f"{name} must be positive and finite ({unit}), got {value!r}")
+        variance = value * value
+        return _broadcast_2x2(np.array([[variance, 0.0], [0.0, variance]]), n)
     if values.shape == (n,):
         if not (np.isfinite(values).all() and (values > 0).all()):
             rows = ", ".join(str(i) for i in np.flatnonzero(~(values > 0) | ~np.isfinite(values))[:5])
@@ -64,23 +77,24 @@ def _checked_covariance(values, n: int, name: str, unit: str) -> np.ndarray | No
     if values is None:
         return None
     values = _floats(values, name)
-    if values.shape == (2, 2):
-        values = np.broadcast_to(values, (n, 2, 2))
-    if values.shape != (n, 2, 2):
+    one = values if values.shape == (2, 2) else None
+    if one is None and values.shape != (n, 2, 2):
         raise InputError(
             f"{name} must be a number, {n} numbers, a 2x2 covariance or {n} of them "
             f"(shape ({n}, 2, 2)), got shape {values.shape}"
         )
-    if values.strides[0] == 0:  # one covariance for every point: check it once
-        (s00, s01), (s10, s11) = values[0].tolist()
+    if one is None and values.strides[0] == 0:
+        one = values[0]
+    if one is not None:  # one covariance for every point: check it once
+        (s00, s01), (s10, s11) = one.tolist()
         if not all(map(math.isfinite, (s00, s01, s10, s11))):
             raise InputError(f"{name} has NaN or infinite entries")
         if abs(s01 - s10) > SYMMETRY_RTOL * (abs(s00) + abs(s11)):
             raise InputError(f"{name}: the covariances of rows 0, 1, 2, 3, 4 are not symmetric ({unit}^2)")
         if s00 <= 0 or s00 * s11 - s01 * s10 <= 0:
             raise InputError(f"{name}: the covariances of rows 0, 1, 2, 3, 4 are not positive definite ({unit}^2)")
-        one = np.array([[s00, 0.5 * (s01 + s10)], [0.5 * (s01 + s10), s11]])
-        return np.broadcast_to(one, (n, 2, 2))
+        s01 = 0.5 * (s01 + s10)
+        return _broadcast_2x2(np.array([[s00, s01], [s01, s11]]), n)
     if not np.isfinite(values).all():
         raise InputError(f"{name} has NaN or infinite entries")
     s00, s01, s10, s11 = values[:, 0, 0], values[:, 0, 1], values[:, 1, 0], values[:, 1, 1]
@@ -99,33 +113,48 @@ def _checked_covariance(values, n: int, name: str, unit: str) -> np.ndarray | No
     return values
 
 
-def _check_spread(points: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray, tuple]:
-    """Raise if two points coincide or all of them lie (nearly) on one line.
+def _check_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
+    """Raise if two floor points or two pixels coincide, or all of either lie (nearly)
+    on one line.
 
-    Returns the centroid, the centred points and their scatter (s00, s01, s11), which
-    the fit's normalization reuses.
+    Returns, for each plane, the centroid, the centred points and their scatter
+    (s00, s01, s11), which the fit's normalization reuses. The planes are checked side
+    by side, as the columns of one (N, 4) array: half the numpy calls (each costs about
+    as much as a small fit's arithmetic).
     """
-    ordered = np.sort(points.view(np.complex128).ravel())  # lexicographic: x, then y
-    if (ordered[1:] == ordered[:-1]).any():
-        order = np.lexsort((points[:, 1], points[:, 0]))
-        same = np.flatnonzero((points[order][1:] == points[order][:-1]).all(axis=1))
-        i, j = sorted((int(order[same[0]]), int(order[same[0] + 1])))
-        x, y = points[i]
-        raise InputError(
-            f"{what} {i} and {j} are the same point ({x:g}, {y:g}): remove the duplicate "
-            "(each pair must be a different point)"
-        )
-    centroid = np.ones(len(points)) @ points / len(points)  # faster than sum(axis=0)
-    centred = points - centroid
-    (a, b), (_, c) = (centred.T @ centred).tolist()
-    half = math.hypot(0.5 * (a - c), b)
-    # Smallest over largest eigenvalue of the scatter matrix, in closed form.
-    if 0.5 * (a + c) - half <= MIN_ASPECT**2 * (0.5 * (a + c) + half):
-        raise DegenerateGeometryError(
-            f"all {what} lie on one line (or nearly): a projective map is not determined "
-            "across it; use points spread over an area, four of them with no three on a line"
-        )
-    return centroid, centred, (a, b, c)
+    both = np.concatenate((floor_xy, image_pq), axis=1)
+    ordered = np.sort(both.view(np.complex128), axis=0)  # per plane lexicographic: x, then y
+    repeated = (ordered[1:] == ordered[:-1]).any(axis=0).tolist()
+    n = len(both)
+    centroid = np.ones(n) @ both / n  # faster than sum(axis=0)
+    centred = both - centroid
+    scatter = (centred.T @ centred).tolist()
+    spreads = []
+    for k, (points, what) in enumerate(((floor_xy, "floor points"), (image_pq, "pixels"))):
+        if repeated[k]:
+            _raise_duplicate(points, what)
+        a, b, c = scatter[2 * k][2 * k], scatter[2 * k][2 * k + 1], scatter[2 * k + 1][2 * k + 1]
+        half = math.hypot(0.5 * (a - c), b)
+        # Smallest over largest eigenvalue of the scatter matrix, in closed form.
+        if 0.5 * (a + c) - half <= MIN_ASPECT**2 * (0.5 * (a + c) + half):
+            raise DegenerateGeometryError(
+                f"all {what} lie on one line (or nearly): a projective map is not determined "
+                "across it; use points spread over an area, four of them with no three on a line"
+            )
+        spreads.append((centroid[2 * k: 2 * k + 2], centred[:, 2 * k: 2 * k + 2], (a, b, c)))
+    return tuple(spreads)
+
+
+def _raise_duplicate(points: np.ndarray, what: str):
+    """Raise InputError naming the first two rows of `points` that are the same point."""
+    order = np.lexsort((points[:, 1], points[:, 0]))
+    same = np.flatnonzero((points[order][1:] == points[order][:-1]).all(axis=1))
+    i, j = sorted((int(order[same[0]]), int(order[same[0] + 1])))
+    x, y = points[i]
+    raise InputError(
+        f"{what} {i} and {j} are the same point ({x:g}, {y:g}): remove the duplicate "
+        "(each pair must be a different point)"
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,8 +199,7 @@ class Correspondences:
         if n < MIN_POINTS:
             raise InputError(f"a fit needs at least {MIN_POINTS} point pairs, got {n}")
         # Kept for the fit's normalization (not part of the value).
-        object.__setattr__(self, "_spread", (_check_spread(floor_xy, "floor points"),
-                                             _check_spread(image_pq, "pixels")))
+        object.__setattr__(self, "_spread", _check_spreads(floor_xy, image_pq))
         cov_px = _checked_covariance(self.cov_px, n, "cov_px", "px")
         cov_floor = _checked_covariance(self.cov_floor, n, "cov_floor", "floor units")
         floor_xy.flags.writeable = False

@@ -23,12 +23,13 @@ from __future__ import annotations
 import itertools
 import math
 import threading
+import weakref
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 
 import numpy as np
 
-from .correspondences import Correspondences
+from .correspondences import Correspondences, _broadcast_2x2
 from .errors import ConvergenceError, DegenerateGeometryError, InputError
 from .fields import frame_grid
 from .projective import ProjectiveMap, _as_coordinates
@@ -103,6 +104,10 @@ _BLOCK = 16
 _CHUNK = 16384
 
 
+# Constants of the hot path (fits take ~100 us: creating even these costs a little).
+_EYE2, _EYE8, _ONE = np.eye(2), np.eye(8), np.ones(1)
+_EYE2.flags.writeable = _EYE8.flags.writeable = _ONE.flags.writeable = False
+
 # -- casadi: the model, built once ---------------------------------------------------
 
 
@@ -157,26 +162,44 @@ def _mapped_function(with_x: bool, shared: bool, blocks: int):
 _BUFFERS = threading.local()
 
 
-def _buffer(function):
-    """This thread's casadi buffer for `function` (buffer, evaluate): arguments and
-    results are bound to it before each evaluation, so a call costs about a microsecond."""
-    cache = _BUFFERS.__dict__.setdefault("buffers", {})
-    entry = cache.get(id(function))
-    if entry is None or entry[0] is not function:
+class _Slot:
+    """This thread's casadi buffer for one function, and what is bound to it.
+
+    Arguments and results are bound to the buffer before each evaluation, so a call
+    costs about a microsecond. Binding costs ~0.7 us an array, so an argument still
+    bound from the last call (the same array object: a fit's points, between its
+    iterations) is not bound again; weak references make sure it is the same object.
+    """
+
+    __slots__ = ("function", "buffer", "evaluate", "bound")
+
+    def __init__(self, function):
+        self.function = function
+        self.buffer, self.evaluate = function.buffer()
+        self.bound = [None] * function.n_in()
+
+
+def _slot(function) -> _Slot:
+    cache = _BUFFERS.__dict__.setdefault("slots", {})
+    slot = cache.get(id(function))
+    if slot is None or slot.function is not function:
         if len(cache) >= 256:  # bounded: a process may fit many sizes of point sets
             cache.clear()
-        entry = cache[id(function)] = (function, *function.buffer())
-    return entry[1], entry[2]
+        slot = cache[id(function)] = _Slot(function)
+    return slot
 
 
 def _run(function, arguments, outputs) -> None:
     """Evaluate a casadi function on C-contiguous float64 arrays, into `outputs`."""
-    buffer, evaluate = _buffer(function)
+    slot = _slot(function)
     for i, array in enumerate(arguments):
-        buffer.set_arg(i, memoryview(array))
+        bound = slot.bound[i]
+        if bound is None or bound() is not array:
+            slot.buffer.set_arg(i, memoryview(array))
+            slot.bound[i] = weakref.ref(array)
     for i, array in enumerate(outputs):
-        buffer.set_res(i, memoryview(array))
-    evaluate()
+        slot.buffer.set_res(i, memoryview(array))
+    slot.evaluate()
 
 
 def _pad(array: np.ndarray, padded: int, fill=None) -> np.ndarray:
@@ -187,22 +210,24 @@ def _pad(array: np.ndarray, padded: int, fill=None) -> np.ndarray:
     return out
 
 
+def _padded_size(n: int) -> int:
+    """Number of rows of N points padded to whole blocks."""
+    return -(-n // _BLOCK) * _BLOCK
+
+
 class _Kernel:
     """The residual function prepared for one fit's N points (padded to whole blocks).
 
-    Padding rows repeat the first point with zero whitening, so their residuals and
-    derivatives are exactly zero and every sum over the padded arrays is a sum over
-    the points.
+    x, p (P, 2) and l (P, 3) are the padded points and whitenings: padding rows repeat
+    the first point with zero whitening, so their residuals and derivatives are exactly
+    zero and every sum over the padded arrays is a sum over the points.
     """
 
-    def __init__(self, x: np.ndarray, p: np.ndarray, l: np.ndarray, with_x: bool = False):
-        self.n = len(x)
-        blocks = -(-self.n // _BLOCK)
-        self.padded = blocks * _BLOCK
+    def __init__(self, x: np.ndarray, p: np.ndarray, l: np.ndarray, n: int, with_x: bool = False):
+        self.n, self.padded = n, len(x)
         self.with_x = with_x
-        self.function = _mapped_function(with_x, True, blocks)
-        self.x, self.p = _pad(x, self.padded), _pad(p, self.padded)
-        self.l = _pad(l, self.padded, 0.0)
+        self.function = _mapped_function(with_x, True, self.padded // _BLOCK)
+        self.x, self.p, self.l = x, p, l
 
     def masked(self, mask: np.ndarray) -> _Kernel:
         """The same kernel with the points outside `mask` (N,) given zero weight."""
@@ -214,20 +239,12 @@ class _Kernel:
 
     def __call__(self, theta: np.ndarray, x: np.ndarray | None = None):
         """[J r] (P, 2, 9)[, A (P, 2, 2)] at `theta`, for points `x` (P, 2) if given."""
-        buffer, evaluate = _buffer(self.function)
-        Jr = np.empty((self.padded, 2, 9))
-        buffer.set_arg(0, memoryview(np.ascontiguousarray(theta)))
-        buffer.set_arg(1, memoryview(self.x if x is None else np.ascontiguousarray(x)))
-        buffer.set_arg(2, memoryview(self.p))
-        buffer.set_arg(3, memoryview(self.l))
-        buffer.set_res(0, memoryview(Jr))
+        outputs = [np.empty((self.padded, 2, 9))]
         if self.with_x:
-            A = np.empty((self.padded, 2, 2))
-            buffer.set_res(1, memoryview(A))
-            evaluate()
-            return Jr, A
-        evaluate()
-        return (Jr,)
+            outputs.append(np.empty((self.padded, 2, 2)))
+        x = self.x if x is None else np.ascontiguousarray(x)
+        _run(self.function, (np.ascontiguousarray(theta), x, self.p, self.l), outputs)
+        return outputs
 
 
 def _evaluate(theta: np.ndarray, x: np.ndarray, p: np.ndarray, l: np.ndarray, with_x: bool = True):
@@ -261,8 +278,9 @@ def _evaluate(theta: np.ndarray, x: np.ndarray, p: np.ndarray, l: np.ndarray, wi
 # -- small numpy helpers -------------------------------------------------------------
 
 
-def _whiten(spread) -> tuple[np.ndarray, np.ndarray]:
-    """Affine whitening of N points: T (3, 3) and the points after it.
+def _whiten(spread, padded: int) -> tuple[np.ndarray, np.ndarray]:
+    """Affine whitening of N points: T (3, 3) and the points after it, padded to
+    `padded` rows with copies of the first (the layout the casadi kernel reads).
 
     `spread` is (centroid, centred points, scatter (s00, s01, s11)), as the validation of
     the correspondences computed it. W is the inverse Cholesky factor of the points'
@@ -277,7 +295,10 @@ def _whiten(spread) -> tuple[np.ndarray, np.ndarray]:
     l10 = -s01 / s00 * l11
     cx, cy = centroid.tolist()
     T = np.array([[l00, 0.0, -l00 * cx], [l10, l11, -l10 * cx - l11 * cy], [0.0, 0.0, 1.0]])
-    return T, centred @ T[:2, :2].T
+    points = np.empty((padded, 2))
+    np.matmul(centred, T[:2, :2].T, out=points[:n])
+    points[n:] = points[0]
+    return T, points
 
 
 def _affine_inverse(T: np.ndarray) -> np.ndarray:
@@ -301,6 +322,15 @@ def _whitening(cov: np.ndarray) -> np.ndarray:
     return np.column_stack([1.0 / c00, -c10 / (c00 * c11), 1.0 / c11])
 
 
+def _whitening_row(cov: np.ndarray) -> tuple[float, float, float]:
+    """:func:`_whitening` of one 2x2 covariance, in floats."""
+    (s00, s01), (_, s11) = cov.tolist()
+    c00 = math.sqrt(s00)
+    c10 = s01 / c00
+    c11 = math.sqrt(s11 - c10 * c10)
+    return 1.0 / c00, -c10 / (c00 * c11), 1.0 / c11
+
+
 def _inverse_2x2(M: np.ndarray) -> np.ndarray:
     """Inverses of (..., 2, 2) matrices, closed form."""
     det = M[..., 0, 0] * M[..., 1, 1] - M[..., 0, 1] * M[..., 1, 0]
@@ -319,14 +349,15 @@ def _inverse_spd(M: np.ndarray) -> np.ndarray:
     unit diagonal, trace(M) * trace(M^-1) bounds its condition number from above (by at
     most a factor of 8^2), and must stay below _MAX_CONDITION.
     """
-    scale = 1.0 / np.sqrt(np.abs(np.diagonal(M)) + 1e-300)
-    scaled = M * np.outer(scale, scale)  # only its lower triangle is read
-    # Cholesky solve against the identity: LAPACK's dpotri would be as exact, but
-    # OpenBLAS runs it on worker threads that take milliseconds to wake on a busy machine.
-    _, inverse, info = _lapack().dposv(scaled, np.eye(8), lower=1)
-    if info != 0 or not 8.0 * np.trace(inverse) < _MAX_CONDITION:
+    scale = 1.0 / np.sqrt(np.abs(M.diagonal()) + 1e-300)
+    outer = scale[:, None] * scale
+    # Cholesky solve against the identity (only the lower triangle is read): LAPACK's
+    # dpotri would be as exact, but OpenBLAS runs it on worker threads that take
+    # milliseconds to wake on a busy machine.
+    _, inverse, info = _lapack().dposv(M * outer, _EYE8, lower=1)
+    if info != 0 or not 8.0 * inverse.trace() < _MAX_CONDITION:
         raise DegenerateGeometryError(_UNDETERMINED)
-    return 0.5 * (inverse + inverse.T) * np.outer(scale, scale)
+    return (inverse + inverse.T) * (0.5 * outer)
 
 
 def _rho(loss: str, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -351,28 +382,34 @@ def _truncated_chi2_mean(t: float) -> float:
 
 def _dlt_system(x: np.ndarray, p: np.ndarray) -> np.ndarray:
     """M^T M of the DLT equations M h = 0 (h the 3x3 matrix, row by row)."""
-    # The rows are (u, 0, -p u) and (0, u, -q u) with u = (x, y, 1): all of M^T M
-    # follows from the Gram matrix of (u, p u, q u).
-    U = np.empty((len(x), 9))
-    U[:, :2] = x
-    U[:, 2] = 1.0
-    U[:, 3:6] = U[:, :3] * p[:, :1]
-    U[:, 6:9] = U[:, :3] * p[:, 1:]
-    G = U.T @ U
-    S = np.zeros((9, 9))
-    S[:3, :3] = S[3:6, 3:6] = G[:3, :3]
-    S[:3, 6:] = -G[:3, 3:6]
-    S[3:6, 6:] = -G[:3, 6:9]
-    S[6:, :3] = S[:3, 6:].T
-    S[6:, 3:6] = S[3:6, 6:].T
-    S[6:, 6:] = G[3:6, 3:6] + G[6:9, 6:9]
-    return S
+    M = _dlt_rows(x, p, 9)
+    return M.T @ M
+
+
+def _dlt_rows(x: np.ndarray, p: np.ndarray, columns: int) -> np.ndarray:
+    """The DLT equations of N pairs, (2N, columns): the rows (u, 0, -p u) and
+    (0, u, -q u) with u = (x, y, 1), or their first 8 columns (the last, -p, is then
+    the right-hand side of the equations for the eight parameters)."""
+    M = np.zeros((len(x), 2, columns))
+    M[:, 0, :2] = M[:, 1, 3:5] = x
+    M[:, 0, 2] = M[:, 1, 5] = 1.0
+    M[:, :, 6:8] = -p[:, :, None] * x[:, None, :]
+    if columns == 9:
+        M[:, :, 8] = -p
+    return M.reshape(-1, columns)
 
 
 _UNDETERMINED = (
     "the points do not determine the map (a family of maps fits them, e.g. all but one "
     "on a line): use points spread over an area, four of them with no three on a line"
 )
+_ALL_IN_FRONT = (
+    "no map sees all the points in front of the camera: check the pairing of floor "
+    "points and pixels, or use a robust loss"
+)
+# A normalized map with a parameter this large (h22 below 1e-8 of the matrix) sends the
+# points' centroid to infinity: the horizon crosses the points.
+_MAX_PARAMETER = 1e8
 
 
 def _dlt(x: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -381,11 +418,8 @@ def _dlt(x: np.ndarray, p: np.ndarray) -> np.ndarray:
     if values[1] <= _DLT_GAP_TOL * values[-1]:
         raise DegenerateGeometryError(_UNDETERMINED)
     h = vectors[:, 0]
-    if abs(h[8]) <= 1e-8 * np.abs(h).max():
-        raise DegenerateGeometryError(
-            "no map sees all the points in front of the camera: check the pairing of "
-            "floor points and pixels, or use a robust loss"
-        )
+    if abs(h[8]) * _MAX_PARAMETER <= np.abs(h).max():
+        raise DegenerateGeometryError(_ALL_IN_FRONT)
     return h[:8] / h[8]
 
 
@@ -397,9 +431,10 @@ def _to_paper(theta_n: np.ndarray, T_image: np.ndarray, T_floor: np.ndarray):
     = vec(H)[8] is the factor between normalized and paper depths.
     """
     K = _kron3(_affine_inverse(T_image), T_floor.T)
-    v = K @ np.append(theta_n, 1.0)
-    theta = v[:8] / v[8]
-    return theta, (K[:8, :8] - np.outer(theta, K[8, :8])) / v[8], float(v[8])
+    v = K @ np.concatenate((theta_n, _ONE))
+    h22 = float(v[8])
+    theta = v[:8] / h22
+    return theta, (K[:8, :8] - theta[:, None] * K[8, :8]) / h22, h22
 
 
 def _invert(theta: np.ndarray):
@@ -407,11 +442,22 @@ def _invert(theta: np.ndarray):
 
     d(G^-1) = -G^-1 dG G^-1, i.e. vec(dH) = -(H (x) H^T) vec(dG); then the scaling.
     """
-    H = np.linalg.inv(np.append(theta, 1.0).reshape(3, 3))
+    H = _inverse_3x3(np.concatenate((theta, _ONE)).reshape(3, 3))
     D = -_kron3(H, H.T)[:, :8]
-    h22 = H[2, 2]
+    h22 = float(H[2, 2])
     inverse = H.reshape(9)[:8] / h22
-    return inverse, (D[:8] - np.outer(inverse, D[8])) / h22
+    return inverse, (D[:8] - inverse[:, None] * D[8]) / h22
+
+
+def _inverse_3x3(M: np.ndarray) -> np.ndarray:
+    """Inverse of a 3x3 matrix by its adjugate, in floats (a fifth of numpy.linalg.inv's
+    cost); the fit's matrices are normalized, so the adjugate loses no digits."""
+    (a, b, c), (d, e, f), (g, h, i) = M.tolist()
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    return np.array([[A, c * h - b * i, b * f - c * e],
+                     [B, a * i - c * g, c * d - a * f],
+                     [C, b * g - a * h, a * e - b * d]]) / det
 
 
 def _batch_apply(theta: np.ndarray, points: np.ndarray):
@@ -447,34 +493,45 @@ class _Problem:
     """
 
     def __init__(self, corr: Correspondences):
-        self.n = corr.n
-        self.T_floor, self.xy = _whiten(corr._spread[0])
-        self.T_image, self.pq = _whiten(corr._spread[1])
-        Wf, Wi = self.T_floor[:2, :2], self.T_image[:2, :2]
+        n = self.n = corr.n
+        padded = _padded_size(n)
+        self.T_floor, xy = _whiten(corr._spread[0], padded)
+        self.T_image, pq = _whiten(corr._spread[1], padded)
+        self.xy_padded, self.pq_padded = xy, pq
+        self.xy, self.pq = xy[:n], pq[:n]
         cov_px = corr.cov_px
         if cov_px is None and corr.cov_floor is None:
-            cov_px = np.broadcast_to(np.eye(2), (self.n, 2, 2))
-        self.cov_px = None if cov_px is None else _transform(cov_px, Wi)
-        self.cov_floor = None if corr.cov_floor is None else _transform(corr.cov_floor, Wf)
+            cov_px = _broadcast_2x2(_EYE2, n)
+        self.cov_px = _whitened_covariance(cov_px, self.T_image)
+        self.cov_floor = _whitened_covariance(corr.cov_floor, self.T_floor)
         if self.cov_floor is None:
             self.model, self.forward = "pixel", True
         elif self.cov_px is None:
             self.model, self.forward = "floor", False
         else:
             self.model, self.forward = "both", True
+
+    @cached_property
+    def kernel(self) -> _Kernel:
+        """The residual function of the solved map (made when first needed: an exact fit
+        through four points does without)."""
+        n, padded = self.n, len(self.xy_padded)
         if self.forward:
-            self.kernel = _Kernel(self.xy, self.pq, _whitening_of(self.cov_px), with_x=self.model == "both")
-        else:
-            self.kernel = _Kernel(self.pq, self.xy, _whitening_of(self.cov_floor))
-        if self.model == "both":
-            padded = self.kernel.padded
-            l_floor = _whitening_of(self.cov_floor)
-            self.L_floor = np.zeros((padded, 2, 2))
-            self.L_floor[:, 0, 0] = self.L_floor[:, 1, 1] = 1.0  # padding: any invertible L
-            self.L_floor[: self.n, 0, 0] = l_floor[:, 0]
-            self.L_floor[: self.n, 1, 0] = l_floor[:, 1]
-            self.L_floor[: self.n, 1, 1] = l_floor[:, 2]
-            self.xy_padded = _pad(self.xy, padded)
+            l_px = _whitening_rows(self.cov_px, padded, 0.0)
+            return _Kernel(self.xy_padded, self.pq_padded, l_px, n, with_x=self.model == "both")
+        return _Kernel(self.pq_padded, self.xy_padded, _whitening_rows(self.cov_floor, padded, 0.0), n)
+
+    @cached_property
+    def l_floor(self) -> np.ndarray:
+        """Whitenings (P, 3) of the floor noise (Gold Standard); padding: any invertible one."""
+        return _whitening_rows(self.cov_floor, len(self.xy_padded), (1.0, 0.0, 1.0))
+
+    @property
+    def L_floor(self) -> np.ndarray:
+        """The floor whitenings as (P, 2, 2) lower-triangular matrices (Gold Standard)."""
+        L = np.zeros((len(self.l_floor), 2, 2))
+        L[:, 0, 0], L[:, 1, 0], L[:, 1, 1] = self.l_floor.T
+        return L
 
     @property
     def src(self) -> np.ndarray:
@@ -522,22 +579,25 @@ class _Problem:
         return z
 
 
-def _transform(cov: np.ndarray, W: np.ndarray) -> np.ndarray:
-    """W cov W^T for (N, 2, 2) covariances (one matrix product if they are all equal)."""
+def _whitened_covariance(cov: np.ndarray | None, T: np.ndarray) -> np.ndarray | None:
+    """Noise covariances (N, 2, 2) in whitened coordinates: W cov W^T with W = T[:2, :2]
+    (one 2x2 product when all the covariances are one, a zero-stride view)."""
+    if cov is None:
+        return None
+    W = T[:2, :2]
     if cov.strides[0] == 0:
-        return np.broadcast_to(W @ cov[0] @ W.T, cov.shape)
+        return _broadcast_2x2(W @ cov[0] @ W.T, len(cov))
     return W @ cov @ W.T
 
 
-def _whitening_of(cov: np.ndarray) -> np.ndarray:
-    """:func:`_whitening`, computed once when all the covariances are one (broadcast)."""
-    if cov.strides[0] == 0:
-        (s00, s01), (_, s11) = cov[0].tolist()
-        c00 = math.sqrt(s00)
-        c10 = s01 / c00
-        c11 = math.sqrt(s11 - c10 * c10)
-        return np.broadcast_to(np.array([1.0 / c00, -c10 / (c00 * c11), 1.0 / c11]), (len(cov), 3))
-    return _whitening(cov)
+def _whitening_rows(cov: np.ndarray, padded: int, padding) -> np.ndarray:
+    """:func:`_whitening` of (N, 2, 2) covariances, padded to `padded` rows with
+    `padding` (computed once when all the covariances are one)."""
+    n = len(cov)
+    l = np.empty((padded, 3))
+    l[:n] = _whitening_row(cov[0]) if cov.strides[0] == 0 else _whitening(cov)
+    l[n:] = padding
+    return l
 
 
 # -- Levenberg-Marquardt ---------------------------------------------------------------
@@ -570,12 +630,16 @@ def _reduced_terms(kernel: _Kernel, theta, loss, scale2):
     M = Jr.reshape(-1, 9)
     if loss == "linear":
         G = M.T @ M
-        return None, float(G[8, 8]) / scale2, G[:8, 8] / scale2, G[:8, :8] / scale2, (Jr,)
+        if scale2 != 1.0:
+            G = G / scale2
+        return None, float(G[8, 8]), G[:8, 8], G[:8, :8], (Jr,)
     r = Jr[..., 8]
     z = (r[:, 0] ** 2 + r[:, 1] ** 2) / scale2
     rho, w = _rho(loss, z)
     G = (M * np.repeat(w, 2)[:, None]).T @ M
-    return z, float(rho.sum()), G[:8, 8] / scale2, G[:8, :8] / scale2, (Jr,)
+    if scale2 != 1.0:
+        G = G / scale2
+    return z, float(rho.sum()), G[:8, 8], G[:8, :8], (Jr,)
 
 
 def _gold_terms(problem: _Problem, kernel: _Kernel, theta, X, loss, scale2):
@@ -588,14 +652,13 @@ def _gold_terms(problem: _Problem, kernel: _Kernel, theta, X, loss, scale2):
     """
     Jr, A = kernel(theta, X)
     r, J = Jr[..., 8], Jr[..., :8]
-    L = problem.L_floor
+    l00, l10, l11 = problem.l_floor.T
     d = X - problem.xy_padded
-    rf0 = L[:, 0, 0] * d[:, 0]
-    rf1 = L[:, 1, 0] * d[:, 0] + L[:, 1, 1] * d[:, 1]
+    rf0 = l00 * d[:, 0]
+    rf1 = l10 * d[:, 0] + l11 * d[:, 1]
     z = (r[:, 0] ** 2 + r[:, 1] ** 2 + rf0**2 + rf1**2) / scale2
     rho, w = _rho(loss, z)
     a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
-    l00, l10, l11 = L[:, 0, 0], L[:, 1, 0], L[:, 1, 1]
     v00 = a00 * a00 + a10 * a10 + l00 * l00 + l10 * l10
     v01 = a00 * a01 + a10 * a11 + l10 * l11
     v11 = a01 * a01 + a11 * a11 + l11 * l11
@@ -652,7 +715,7 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
     while True:
         tolerance = STEP_TOL * (max(state.cost / dof, _TINY_SCALE2) if relative else 1.0)
         information, gradient = state.information, state.gradient
-        diagonal = np.abs(np.diagonal(information)) + 1e-300
+        diagonal = np.abs(information.diagonal()) + 1e-300
         accepted = False
         while lam <= _LAMBDA_MAX:
             damped = information.copy()
@@ -669,10 +732,11 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
             if gold:  # dX = -V^-1 (g_x + W^T dtheta) = -c - E^T dtheta
                 _, ET, _, c = state.pieces
                 trial_X = X - c - np.column_stack([ET[:, 0] @ step, ET[:, 1] @ step])
-            trial = terms(theta + step, trial_X)
+            trial_theta = theta + step
+            trial = terms(trial_theta, trial_X)
             state.evaluations += 1
             if trial[1] < state.cost:
-                theta, X = theta + step, trial_X
+                theta, X = trial_theta, trial_X
                 state = _State(theta, X, *trial, iterations=state.iterations, evaluations=state.evaluations)
                 lam = max(lam / 10.0, _LAMBDA_MIN)
                 accepted = True
@@ -680,15 +744,20 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
             lam *= 10.0
         state.iterations += 1
         if not accepted or (steps is not None and state.iterations >= steps):
-            if state.z is None:  # the linear loss's terms leave z to the end
-                r = state.pieces[0][..., 8]
-                state.z = (r[:, 0] ** 2 + r[:, 1] ** 2) / scale2
-            return state
+            return _with_z(state, scale2)
         if state.iterations >= MAX_ITERATIONS:
             raise ConvergenceError(
                 f"the fit did not converge in {MAX_ITERATIONS} iterations (cost "
                 f"{state.cost:.6g}); the data may hold gross outliers: try loss='cauchy'", state
             )
+
+
+def _with_z(state: _State, scale2: float) -> _State:
+    """`state` with its z, which the linear loss's terms leave to the end."""
+    if state.z is None:
+        r = state.pieces[0][..., 8]
+        state.z = (r[:, 0] ** 2 + r[:, 1] ** 2) / scale2
+    return state
 
 
 # -- robust initialization -------------------------------------------------------------
@@ -1299,6 +1368,10 @@ def fit_map(correspondences: Correspondences, *, loss: str = "linear",
     estimate = (not stated) if estimate_scale is None else bool(estimate_scale)
     problem = _Problem(corr)
     n = corr.n
+    if n == 4:  # the map interpolates: no loss, noise scale or solver changes it
+        exact = _exact_fit(problem)
+        if exact is not None:  # else the points are (nearly) degenerate: the solver says how
+            return _exact_result(corr, problem, *exact, loss, estimate)
     robust = loss != "linear" and n > 4
     if robust:
         values = _lapack().dsyevd(_dlt_system(problem.src, problem.dst), compute_v=0)[0]
@@ -1334,60 +1407,142 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
     n = corr.n
     rescale = solver_scale2 / max(scale2, _TINY_SCALE2) if math.isfinite(scale2) else 1.0
     z = state.z[:n] * rescale
-    theta_f = problem.to_forward(state.theta)
-    # Where the true floor points are, in normalized coordinates, and their depths.
+    if problem.forward:
+        theta_f, Psi = state.theta, None
+    else:
+        theta_f, Psi = _invert(state.theta)  # Psi: d theta_f / d theta (solved)
+    # Where the true floor points are, in normalized coordinates.
     if problem.model == "pixel":
         X_n = problem.xy
     elif problem.model == "floor":
         X_n = _batch_apply(state.theta[None], problem.pq)[0][0]
     else:
         X_n = state.X[:n]
-    depth = theta_f[6] * X_n[:, 0] + theta_f[7] * X_n[:, 1] + 1.0
-    front_n = 1.0 if np.count_nonzero(depth > 0) * 2 >= n else -1.0
-    in_front = front_n * depth > 0
-    if not robust and not in_front.all():
+    front_n, in_front = _in_front(X_n @ theta_f[6:] + 1.0)
+    if not robust:
+        _refuse_points_behind(in_front)
+    inliers = (z <= OUTLIER_CHI2) & in_front
+    cov_n = _normalized_covariance(problem, state, inliers, loss, solver_scale2, scale2, robust)
+    if Psi is not None:
+        cov_n = Psi @ cov_n @ Psi.T
+    convergence = Convergence(state.iterations, state.evaluations, state.cost * rescale,
+                              math.sqrt(state.gradient @ state.gradient) * 2.0 * rescale,
+                              max(float(state.decrease), 0.0) * rescale, robust)
+    return _assemble(corr, problem, theta_f, cov_n, z, inliers, front_n, X_n, loss, scale2, estimate,
+                     convergence)
+
+
+def _assemble(corr, problem, theta_n, cov_n, chi2, inliers, front_n, X_n, loss, scale2, estimate,
+              convergence) -> FitResult:
+    """The FitResult of normalized floor -> image parameters and their covariance."""
+    theta, Phi, h22 = _to_paper(theta_n, problem.T_image, problem.T_floor)
+    covariance = Phi @ cov_n @ Phi.T
+    # Normalized depths are h22 times the paper's depths a*x + b*y + 1.
+    front = 1 if front_n * h22 > 0 else -1
+    return FitResult(
+        map=ProjectiveMap(*theta.tolist(), front=front), covariance=0.5 * (covariance + covariance.T),
+        chi2=chi2, inliers=inliers, correspondences=corr, model=problem.model, loss=loss,
+        noise_scale=math.sqrt(scale2) if math.isfinite(scale2) else math.nan,
+        scale_estimated=estimate, convergence=convergence,
+        _theta_n=theta_n, _cov_n=cov_n, _T_floor=problem.T_floor,
+        _T_image=problem.T_image, _front_n=front_n, _X_n=X_n if problem.model == "both" else None,
+    )
+
+
+def _in_front(depth: np.ndarray) -> tuple[float, np.ndarray]:
+    """The sign of the normalized depth in front of the camera (that of most points), and
+    which points (N,) are in front."""
+    positive = depth > 0
+    if 2 * np.count_nonzero(positive) >= len(depth):
+        return 1.0, positive
+    return -1.0, depth < 0
+
+
+def _refuse_points_behind(in_front: np.ndarray) -> None:
+    """Raise DegenerateGeometryError if a least-squares map puts points behind the camera."""
+    if not in_front.all():
         behind = tuple(int(i) for i in np.flatnonzero(~in_front)[:5])
         raise DegenerateGeometryError(
             f"the least-squares map puts points {', '.join(map(str, behind))} behind the "
             "camera: the data hold gross outliers or mispaired points; use loss='cauchy'",
             behind,
         )
-    inliers = (z <= OUTLIER_CHI2) & in_front
 
-    # Information of the solved map's parameters at noise scale 1, from the used points.
+
+# -- four points: the exact map -------------------------------------------------------
+
+
+def _exact_fit(problem: _Problem):
+    """The exact map through four pairs, and the first-order propagation of their noise.
+
+    In normalized coordinates the map's parameters solve the DLT's eight equations
+    F = A theta - b = 0, row i being depth_i (f(theta, x_i) - p_i). Their derivatives
+    give d theta = A^-1 (depth dp - B dx) with B = depth df/dx, so the information is
+    A^T M^-1 A with M = blocks depth^2 C_px + B C_floor B^T: the Gauss-Newton information
+    of every noise model at an exact fit (the Gold Standard's true floor points are then
+    the measured ones), at a fraction of the solver's cost.
+
+    Returns (theta (8,), their covariance at noise scale 1 (8, 8), depths (4,)) of the
+    floor -> image map, or None when the equations are singular or the map sends the
+    points' centroid (nearly) to infinity (the solver then says what is wrong).
+    Raises DegenerateGeometryError when the information is singular to rounding.
+    """
+    x, p = problem.xy, problem.pq
+    A = _dlt_rows(x, p, 8)
+    _, _, theta, info = _lapack().dgesv(A, p.ravel())
+    if info != 0 or not np.abs(theta).max() < _MAX_PARAMETER:  # also catches NaN
+        return None
+    depth = x @ theta[6:] + 1.0
+    blocks = 0.0
+    if problem.cov_px is not None:
+        blocks = (depth * depth)[:, None, None] * problem.cov_px
+    if problem.cov_floor is not None:
+        B = theta[_B_INDEX] - p[:, :, None] * theta[6:]  # rows (a1 - p a, b1 - p b), (a2 - q a, b2 - q b)
+        blocks = blocks + B @ problem.cov_floor @ B.transpose(0, 2, 1)
+    M_inv = np.zeros((4, 2, 4, 2))
+    M_inv[_FOUR, :, _FOUR, :] = _inverse_2x2(blocks)
+    information = A.T @ M_inv.reshape(8, 8) @ A
+    return theta, _inverse_spd(information), depth
+
+
+_B_INDEX = np.array([[0, 1], [3, 4]])
+_FOUR = np.arange(4)
+
+
+def _exact_result(corr, problem, theta, cov_n, depth, loss, estimate) -> FitResult:
+    """The FitResult of the exact map through four pairs: zero residuals, all inliers,
+    and the covariance of the stated noise (NaN when the noise scale is to be estimated:
+    no pair is redundant)."""
+    front_n, in_front = _in_front(depth)
+    _refuse_points_behind(in_front)
+    scale2 = math.nan if estimate else 1.0
+    if estimate:
+        cov_n = cov_n * math.nan
+    convergence = Convergence(1, 1, 0.0, 0.0, 0.0, False)
+    X_n = problem.xy  # the true floor points are the measured ones
+    return _assemble(corr, problem, theta, cov_n, np.zeros(4), in_front, front_n, X_n, loss, scale2,
+                     estimate, convergence)
+
+
+def _normalized_covariance(problem, state, inliers, loss, solver_scale2, scale2, robust):
+    """Covariance of the solved map's normalized parameters.
+
+    The inverse information at noise scale 1 (the solver's own matrix, or for the
+    robust losses that of the inliers alone), times the noise scale^2 (over the loss's
+    efficiency)."""
     if robust:
         weight = np.zeros(state.z.shape)
-        weight[:n] = inliers
+        weight[: problem.n] = inliers
         w2 = np.repeat(weight, 2)[:, None]
         J = state.pieces[0][..., :8].reshape(-1, 8)
         information = (J * w2).T @ J
         if problem.model == "both":
             ET, WT = state.pieces[1].reshape(-1, 8), state.pieces[2].reshape(-1, 8)
             information = information - (ET * w2).T @ WT
-    else:  # all points, weight 1: the solver's own matrix
-        information = state.information * solver_scale2
-    factor = scale2 / _EFFICIENCY[loss] if robust else scale2
-    cov_solved = _inverse_spd(information) * factor
-    if problem.forward:
-        cov_n = cov_solved
-    else:
-        Psi = _invert(state.theta)[1]
-        cov_n = Psi @ cov_solved @ Psi.T
-    theta, Phi, h22 = _to_paper(theta_f, problem.T_image, problem.T_floor)
-    covariance = Phi @ cov_n @ Phi.T
-    # Normalized depths are h22 times the paper's depths a*x + b*y + 1.
-    front = 1 if front_n * h22 > 0 else -1
-    return FitResult(
-        map=ProjectiveMap(*theta, front=front), covariance=0.5 * (covariance + covariance.T),
-        chi2=z, inliers=inliers, correspondences=corr, model=problem.model, loss=loss,
-        noise_scale=math.sqrt(scale2) if math.isfinite(scale2) else math.nan,
-        scale_estimated=estimate,
-        convergence=Convergence(state.iterations, state.evaluations, state.cost * rescale,
-                                math.sqrt(state.gradient @ state.gradient) * 2.0 * rescale,
-                                max(float(state.decrease), 0.0) * rescale, robust),
-        _theta_n=theta_f, _cov_n=cov_n, _T_floor=problem.T_floor,
-        _T_image=problem.T_image, _front_n=front_n, _X_n=X_n if problem.model == "both" else None,
-    )
+        return _inverse_spd(information) * (scale2 / _EFFICIENCY[loss])
+    information = state.information if solver_scale2 == 1.0 else state.information * solver_scale2
+    covariance = _inverse_spd(information)
+    return covariance if scale2 == 1.0 else covariance * scale2
 
 
 # -- the Cramer-Rao bound -------------------------------------------------------------
