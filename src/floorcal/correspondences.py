@@ -26,6 +26,10 @@ MIN_POINTS = 4
 # line is not determined. The same ratio the exact solver uses (exact.MIN_ASPECT).
 MIN_ASPECT = 1e-3
 
+# The duplicate check's key x + _KEY * y: an irrational factor, so that distinct points
+# of a grid do not share a key.
+_KEY = (math.sqrt(5.0) - 1.0) / 2.0
+
 # A covariance is symmetric if its off-diagonal entries agree to this, relative to the
 # diagonal: tolerates the rounding of a text file written with ~8 significant digits.
 SYMMETRY_RTOL = 1e-6
@@ -52,7 +56,8 @@ def _broadcast_2x2(one: np.ndarray, n: int) -> np.ndarray:
 
 def _sigma_as_covariance(sigma, n: int, name: str, unit: str):
     """The covariance a noise argument stands for: None (exact), a scalar or (N,) standard
-    deviations (turned into sigma^2 * I), or 2x2 / (N, 2, 2) covariances (passed on)."""
+    deviations (turned into sigma^2 * I: one 2x2 matrix for a scalar, which the
+    constructor repeats), or 2x2 / (N, 2, 2) covariances (passed on)."""
     if sigma is None:
         return None
     values = _floats(sigma, name)
@@ -63,7 +68,7 @@ def _sigma_as_covariance(sigma, n: int, name: str, unit: str):
         if not (value > 0 and math.isfinite(value)):
             raise InputError(f"{name} must be positive and finite ({unit}), got {value!r}")
         variance = value * value
-        return _broadcast_2x2(np.array([[variance, 0.0], [0.0, variance]]), n)
+        return np.array([[variance, 0.0], [0.0, variance]])
     if values.shape == (n,):
         if not (np.isfinite(values).all() and (values > 0).all()):
             rows = ", ".join(str(i) for i in np.flatnonzero(~(values > 0) | ~np.isfinite(values))[:5])
@@ -123,16 +128,19 @@ def _check_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
     as much as a small fit's arithmetic).
     """
     both = np.concatenate((floor_xy, image_pq), axis=1)
-    ordered = np.sort(both.view(np.complex128), axis=0)  # per plane lexicographic: x, then y
-    repeated = (ordered[1:] == ordered[:-1]).any(axis=0).tolist()
+    # Points that coincide have the same key x + _KEY * y; others rarely do, and those
+    # few are told apart exactly. (Sorting the keys costs half as much as sorting the
+    # points lexicographically.)
+    keys = np.sort(both[:, 0::2] + _KEY * both[:, 1::2], axis=0)
+    candidates = (keys[1:] == keys[:-1]).any(axis=0).tolist()
     n = len(both)
-    centroid = np.ones(n) @ both / n  # faster than sum(axis=0)
+    centroid = np.add.reduce(both, 0) / n  # faster than both.sum(axis=0)
     centred = both - centroid
     scatter = (centred.T @ centred).tolist()
     spreads = []
     for k, (points, what) in enumerate(((floor_xy, "floor points"), (image_pq, "pixels"))):
-        if repeated[k]:
-            _raise_duplicate(points, what)
+        if candidates[k]:
+            _refuse_duplicates(points, what)
         a, b, c = scatter[2 * k][2 * k], scatter[2 * k][2 * k + 1], scatter[2 * k + 1][2 * k + 1]
         half = math.hypot(0.5 * (a - c), b)
         # Smallest over largest eigenvalue of the scatter matrix, in closed form.
@@ -145,10 +153,12 @@ def _check_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
     return tuple(spreads)
 
 
-def _raise_duplicate(points: np.ndarray, what: str):
-    """Raise InputError naming the first two rows of `points` that are the same point."""
+def _refuse_duplicates(points: np.ndarray, what: str) -> None:
+    """Raise InputError naming two rows of `points` that are the same point, if any."""
     order = np.lexsort((points[:, 1], points[:, 0]))
     same = np.flatnonzero((points[order][1:] == points[order][:-1]).all(axis=1))
+    if not same.size:
+        return
     i, j = sorted((int(order[same[0]]), int(order[same[0] + 1])))
     x, y = points[i]
     raise InputError(

@@ -345,19 +345,28 @@ def _inverse_2x2(M: np.ndarray) -> np.ndarray:
 def _inverse_spd(M: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric positive definite 8x8 information matrix.
 
-    Raises DegenerateGeometryError when it is singular to rounding: Jacobi-scaled to a
-    unit diagonal, trace(M) * trace(M^-1) bounds its condition number from above (by at
-    most a factor of 8^2), and must stay below _MAX_CONDITION.
+    Raises DegenerateGeometryError when it is singular to rounding: its condition
+    number bound (:func:`_scaled_inverse`) must stay below _MAX_CONDITION.
     """
-    scale = 1.0 / np.sqrt(np.abs(M.diagonal()) + 1e-300)
+    inverse, condition = _scaled_inverse(M)
+    if not condition < _MAX_CONDITION:
+        raise DegenerateGeometryError(_UNDETERMINED)
+    return inverse
+
+
+def _scaled_inverse(M: np.ndarray) -> tuple[np.ndarray, float]:
+    """Inverse of a symmetric positive definite 8x8 matrix, and a bound on its condition
+    number: Jacobi-scaled to a unit diagonal, trace(M) * trace(M^-1) bounds it from
+    above (by at most a factor of 8^2). The bound is inf where M is not positive definite
+    to rounding."""
+    scale = (np.abs(M.diagonal()) + 1e-300) ** -0.5
     outer = scale[:, None] * scale
     # Cholesky solve against the identity (only the lower triangle is read): LAPACK's
     # dpotri would be as exact, but OpenBLAS runs it on worker threads that take
     # milliseconds to wake on a busy machine.
     _, inverse, info = _lapack().dposv(M * outer, _EYE8, lower=1)
-    if info != 0 or not 8.0 * inverse.trace() < _MAX_CONDITION:
-        raise DegenerateGeometryError(_UNDETERMINED)
-    return (inverse + inverse.T) * (0.5 * outer)
+    condition = 8.0 * float(inverse.trace()) if info == 0 else math.inf
+    return (inverse + inverse.T) * (0.5 * outer), condition
 
 
 def _rho(loss: str, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -382,21 +391,48 @@ def _truncated_chi2_mean(t: float) -> float:
 
 def _dlt_system(x: np.ndarray, p: np.ndarray) -> np.ndarray:
     """M^T M of the DLT equations M h = 0 (h the 3x3 matrix, row by row)."""
-    M = _dlt_rows(x, p, 9)
-    return M.T @ M
+    # The rows are (u, 0, -p u) and (0, u, -q u) with u = (x, y, 1): all of M^T M
+    # follows from the Gram matrix of (u, p u, q u), half the size of M's.
+    n = len(x)
+    U = np.empty((n, 3, 3))
+    U[:, 0, :2] = x
+    U[:, 0, 2] = 1.0
+    U[:, 1:] = U[:, :1] * p[:, :, None]
+    U = U.reshape(n, 9)
+    G = (U.T @ U).ravel()
+    first, sign, second, has_second = _DLT_FROM_GRAM
+    return G[first] * sign + G[second] * has_second
 
 
-def _dlt_rows(x: np.ndarray, p: np.ndarray, columns: int) -> np.ndarray:
-    """The DLT equations of N pairs, (2N, columns): the rows (u, 0, -p u) and
-    (0, u, -q u) with u = (x, y, 1), or their first 8 columns (the last, -p, is then
-    the right-hand side of the equations for the eight parameters)."""
-    M = np.zeros((len(x), 2, columns))
+def _dlt_from_gram():
+    """Index tables that assemble M^T M from the Gram matrix G of (u, p u, q u):
+    M^T M = [[G00, 0, -G01], [0, G00, -G02], [-G10, -G20, G11 + G22]] in 3x3 blocks
+    Gij. Indices into G's 81 entries of the first block with its sign (0 where M^T M is
+    0), and of the second (G22, in the last diagonal block only) with its weight."""
+    first, sign = np.zeros((9, 9), dtype=int), np.zeros((9, 9))
+    second, has_second = np.zeros((9, 9), dtype=int), np.zeros((9, 9))
+    a, b = np.indices((3, 3))
+    for (i, j), (gi, gj, s) in {(0, 0): (0, 0, 1), (1, 1): (0, 0, 1), (0, 2): (0, 1, -1), (1, 2): (0, 2, -1),
+                                (2, 0): (1, 0, -1), (2, 1): (2, 0, -1), (2, 2): (1, 1, 1)}.items():
+        first[3 * i + a, 3 * j + b] = (3 * gi + a) * 9 + 3 * gj + b
+        sign[3 * i + a, 3 * j + b] = s
+    second[6 + a, 6 + b] = (6 + a) * 9 + 6 + b
+    has_second[6 + a, 6 + b] = 1.0
+    return first, sign, second, has_second
+
+
+_DLT_FROM_GRAM = _dlt_from_gram()
+
+
+def _dlt_rows(x: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """The DLT equations of N pairs for the eight parameters, (2N, 8): the rows
+    (u, 0, -p (x, y)) and (0, u, -q (x, y)) with u = (x, y, 1); the right-hand side is
+    p, q (the DLT's rows with h22 = 1)."""
+    M = np.zeros((len(x), 2, 8))
     M[:, 0, :2] = M[:, 1, 3:5] = x
     M[:, 0, 2] = M[:, 1, 5] = 1.0
-    M[:, :, 6:8] = -p[:, :, None] * x[:, None, :]
-    if columns == 9:
-        M[:, :, 8] = -p
-    return M.reshape(-1, columns)
+    M[:, :, 6:] = -p[:, :, None] * x[:, None, :]
+    return M.reshape(-1, 8)
 
 
 _UNDETERMINED = (
@@ -718,8 +754,7 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
         diagonal = np.abs(information.diagonal()) + 1e-300
         accepted = False
         while lam <= _LAMBDA_MAX:
-            damped = information.copy()
-            damped.flat[::9] += lam * diagonal
+            damped = information + _EYE8 * (lam * diagonal)
             _, step, info = _lapack().dposv(damped, -gradient)
             if info != 0:  # not positive definite to rounding: damp more
                 lam *= 10.0
@@ -1108,7 +1143,7 @@ class FitResult(_PropagatesCovariance):
 
     def __post_init__(self):
         for name in ("covariance", "chi2", "inliers", "_theta_n", "_cov_n", "_T_floor", "_T_image"):
-            getattr(self, name).flags.writeable = False
+            getattr(self, name).setflags(write=False)
 
     @staticmethod
     def _frozen(array: np.ndarray) -> np.ndarray:
@@ -1469,61 +1504,6 @@ def _refuse_points_behind(in_front: np.ndarray) -> None:
         )
 
 
-# -- four points: the exact map -------------------------------------------------------
-
-
-def _exact_fit(problem: _Problem):
-    """The exact map through four pairs, and the first-order propagation of their noise.
-
-    In normalized coordinates the map's parameters solve the DLT's eight equations
-    F = A theta - b = 0, row i being depth_i (f(theta, x_i) - p_i). Their derivatives
-    give d theta = A^-1 (depth dp - B dx) with B = depth df/dx, so the information is
-    A^T M^-1 A with M = blocks depth^2 C_px + B C_floor B^T: the Gauss-Newton information
-    of every noise model at an exact fit (the Gold Standard's true floor points are then
-    the measured ones), at a fraction of the solver's cost.
-
-    Returns (theta (8,), their covariance at noise scale 1 (8, 8), depths (4,)) of the
-    floor -> image map, or None when the equations are singular or the map sends the
-    points' centroid (nearly) to infinity (the solver then says what is wrong).
-    Raises DegenerateGeometryError when the information is singular to rounding.
-    """
-    x, p = problem.xy, problem.pq
-    A = _dlt_rows(x, p, 8)
-    _, _, theta, info = _lapack().dgesv(A, p.ravel())
-    if info != 0 or not np.abs(theta).max() < _MAX_PARAMETER:  # also catches NaN
-        return None
-    depth = x @ theta[6:] + 1.0
-    blocks = 0.0
-    if problem.cov_px is not None:
-        blocks = (depth * depth)[:, None, None] * problem.cov_px
-    if problem.cov_floor is not None:
-        B = theta[_B_INDEX] - p[:, :, None] * theta[6:]  # rows (a1 - p a, b1 - p b), (a2 - q a, b2 - q b)
-        blocks = blocks + B @ problem.cov_floor @ B.transpose(0, 2, 1)
-    M_inv = np.zeros((4, 2, 4, 2))
-    M_inv[_FOUR, :, _FOUR, :] = _inverse_2x2(blocks)
-    information = A.T @ M_inv.reshape(8, 8) @ A
-    return theta, _inverse_spd(information), depth
-
-
-_B_INDEX = np.array([[0, 1], [3, 4]])
-_FOUR = np.arange(4)
-
-
-def _exact_result(corr, problem, theta, cov_n, depth, loss, estimate) -> FitResult:
-    """The FitResult of the exact map through four pairs: zero residuals, all inliers,
-    and the covariance of the stated noise (NaN when the noise scale is to be estimated:
-    no pair is redundant)."""
-    front_n, in_front = _in_front(depth)
-    _refuse_points_behind(in_front)
-    scale2 = math.nan if estimate else 1.0
-    if estimate:
-        cov_n = cov_n * math.nan
-    convergence = Convergence(1, 1, 0.0, 0.0, 0.0, False)
-    X_n = problem.xy  # the true floor points are the measured ones
-    return _assemble(corr, problem, theta, cov_n, np.zeros(4), in_front, front_n, X_n, loss, scale2,
-                     estimate, convergence)
-
-
 def _normalized_covariance(problem, state, inliers, loss, solver_scale2, scale2, robust):
     """Covariance of the solved map's normalized parameters.
 
@@ -1543,6 +1523,82 @@ def _normalized_covariance(problem, state, inliers, loss, solver_scale2, scale2,
     information = state.information if solver_scale2 == 1.0 else state.information * solver_scale2
     covariance = _inverse_spd(information)
     return covariance if scale2 == 1.0 else covariance * scale2
+
+
+# -- four points: the exact map -------------------------------------------------------
+
+
+def _exact_fit(problem: _Problem):
+    """The exact map through four pairs, and the first-order propagation of their noise.
+
+    In normalized coordinates the map's parameters solve the DLT's eight equations
+    F = A theta - b = 0, row i being depth_i (f(theta, x_i) - p_i). Their derivatives
+    give d theta = A^-1 (depth dp - B dx) with B = depth df/dx, so the information is
+    A^T M^-1 A with M = blocks depth^2 C_px + B C_floor B^T: the Gauss-Newton information
+    of every noise model at an exact fit (the Gold Standard's true floor points are then
+    the measured ones), at a fraction of the solver's cost.
+
+    Returns theta (8,) of the floor -> image map, their covariance at noise scale 1
+    (8, 8), the sign of the depth in front and which points are in front (all); or None
+    when anything is amiss (singular equations, a point behind the camera, conditioning
+    short of a wide margin, a map close to singular): the solver then refuses the points
+    as it always has.
+    """
+    x, p = problem.xy, problem.pq
+    A = _dlt_rows(x, p)
+    _, _, theta, info = _lapack().dgesv(A, p.ravel())
+    if info != 0 or not np.abs(theta).max() < _MAX_PARAMETER or _nearly_singular(theta):
+        return None
+    depth = x @ theta[6:] + 1.0
+    front_n, in_front = _in_front(depth)
+    if not in_front.all():
+        return None
+    blocks = 0.0
+    if problem.cov_px is not None:
+        blocks = (depth * depth)[:, None, None] * problem.cov_px
+    if problem.cov_floor is not None:
+        B = theta[_B_INDEX] - p[:, :, None] * theta[6:]  # rows (a1 - p a, b1 - p b), (a2 - q a, b2 - q b)
+        blocks = blocks + B @ problem.cov_floor @ B.transpose(0, 2, 1)
+    M_inv = np.zeros((4, 2, 4, 2))
+    with np.errstate(divide="ignore", invalid="ignore"):  # a singular block fails the test below
+        M_inv[_FOUR, :, _FOUR, :] = _inverse_2x2(blocks)
+        covariance, condition = _scaled_inverse(A.T @ M_inv.reshape(8, 8) @ A)
+    if not condition < _EXACT_MAX_CONDITION:
+        return None
+    return theta, covariance, front_n, in_front
+
+
+def _nearly_singular(theta: np.ndarray) -> bool:
+    """Whether a normalized map is close to singular (sends the plane nearly onto a line):
+    |det H| below _EXACT_MIN_DET |H|^3 (Frobenius norm; also true for NaN)."""
+    t0, t1, t2, t3, t4, t5, t6, t7 = theta.tolist()
+    det = t0 * (t4 - t5 * t7) - t1 * (t3 - t5 * t6) + t2 * (t3 * t7 - t4 * t6)
+    norm2 = t0 * t0 + t1 * t1 + t2 * t2 + t3 * t3 + t4 * t4 + t5 * t5 + t6 * t6 + t7 * t7 + 1.0
+    return not abs(det) >= _EXACT_MIN_DET * norm2 ** 1.5
+
+
+_B_INDEX = np.array([[0, 1], [3, 4]])
+_FOUR = np.arange(4)
+# The exact fit's information must be this well conditioned, far inside what the
+# solver accepts (_MAX_CONDITION, and the DLT's test of the same degeneracy), so that
+# every set of points the solver would refuse goes to the solver. Likewise the map must
+# be far from singular: |det H| / |H|^3 is above 0.09 for any four points a camera sees
+# in general position, and below 1e-10 for three pixels (nearly) on a line.
+_EXACT_MAX_CONDITION = 1e10
+_EXACT_MIN_DET = 1e-6
+
+
+def _exact_result(corr, problem, theta, cov_n, front_n, in_front, loss, estimate) -> FitResult:
+    """The FitResult of the exact map through four pairs: zero residuals, all inliers,
+    and the covariance of the stated noise (NaN when the noise scale is to be estimated:
+    no pair is redundant)."""
+    scale2 = math.nan if estimate else 1.0
+    if estimate:
+        cov_n = cov_n * math.nan
+    convergence = Convergence(1, 1, 0.0, 0.0, 0.0, False)
+    X_n = problem.xy  # the true floor points are the measured ones
+    return _assemble(corr, problem, theta, cov_n, np.zeros(4), in_front, front_n, X_n, loss, scale2,
+                     estimate, convergence)
 
 
 # -- the Cramer-Rao bound -------------------------------------------------------------
