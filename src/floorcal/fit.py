@@ -159,6 +159,76 @@ def _mapped_function(with_x: bool, shared: bool, blocks: int):
         f"blocks_{blocks}", "serial", blocks, [0] if shared else [], [])
 
 
+@lru_cache(maxsize=None)
+def _propagation_function(with_psi: bool):
+    """casadi function: a fit's information matrix -> its covariances, in one call.
+
+    (information M (8x8) of the solved map's normalized parameters at noise scale 1,
+    factor (1,) (the noise scale^2, over the loss's efficiency), theta_n (8) (the
+    normalized floor -> image parameters), T_image, T_floor (3x3)[, Psi (8x8) = d theta_n
+    / d theta_solved]) -> one vector: cov_n (8x8), the paper's parameters (8), their
+    covariance (8x8), h22 and the condition bound of M.
+
+    cov_n = factor Psi M^-1 Psi^T, with M^-1 from the Cholesky factor of M (its lower
+    triangle) Jacobi-scaled to a unit diagonal S: n trace(S^-1) bounds the condition
+    number from above (by at most a factor of n^2), and is NaN or inf where M is not
+    positive definite to rounding. The paper's parameters are vec(H)[:8] / vec(H)[8]
+    with H = T_image^-1 H_n T_floor (h22 = vec(H)[8] is the factor between normalized and
+    paper depths), and their covariance Phi cov_n Phi^T with Phi their derivative. One
+    evaluation (~3000 instructions, a few microseconds) replaces ~30 small numpy calls
+    that cost several times as much.
+    """
+    import casadi as ca
+
+    # casadi reads the (row-major) numpy matrices column by column: transpose them.
+    M = ca.SX.sym("information", 8, 8).T
+    factor = ca.SX.sym("factor")
+    theta_n = ca.SX.sym("theta_n", 8)
+    T_image, T_floor = ca.SX.sym("T_image", 3, 3).T, ca.SX.sym("T_floor", 3, 3).T
+    inputs = [M.T, factor, theta_n, T_image.T, T_floor.T]
+    Z, condition = _sx_inverse_factor(M)  # M^-1 = Z^T Z
+    Z = Z * ca.sqrt(factor)
+    if with_psi:
+        Psi = ca.SX.sym("Psi", 8, 8).T
+        inputs.append(Psi.T)
+        Z = ca.mtimes(Z, Psi.T)
+    matrix = ca.vertcat(ca.horzcat(theta_n[0], theta_n[1], theta_n[2]),
+                        ca.horzcat(theta_n[3], theta_n[4], theta_n[5]),
+                        ca.horzcat(theta_n[6], theta_n[7], 1))
+    h = ca.reshape(ca.mtimes([ca.inv(T_image), matrix, T_floor]).T, 9, 1)  # row by row
+    theta = h[:8] / h[8]
+    Y = ca.mtimes(Z, ca.jacobian(theta, theta_n).T)
+
+    def gram(A):  # A^T A, exactly symmetric
+        return ca.tril2symm(ca.tril(ca.mtimes(A.T, A)))
+
+    output = ca.vertcat(ca.vec(gram(Z)), theta, ca.vec(gram(Y)), h[8], condition)
+    return ca.Function("propagation", inputs, [output])
+
+
+def _sx_inverse_factor(M):
+    """Z (8x8, SX) with M^-1 = Z^T Z for a symmetric positive definite SX matrix M (its
+    lower triangle read), and the condition bound 8 trace(S^-1) of M Jacobi-scaled to a
+    unit diagonal S = D M D: with S = L L^T, Z = L^-1 D."""
+    import casadi as ca
+
+    n = M.shape[0]
+    d = [1 / ca.sqrt(ca.fabs(M[i, i]) + 1e-300) for i in range(n)]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        pivot = M[j, j] * d[j] * d[j] - sum((L[j][k] * L[j][k] for k in range(j)), ca.SX(0))
+        L[j][j] = ca.sqrt(pivot)
+        for i in range(j + 1, n):
+            L[i][j] = (M[i, j] * d[i] * d[j] - sum((L[i][k] * L[j][k] for k in range(j)), ca.SX(0))) / L[j][j]
+    X = ca.SX(n, n)  # L^-1, lower triangular
+    for i in range(n):
+        X[i, i] = 1 / L[i][i]
+        for j in range(i):
+            X[i, j] = -sum((L[i][k] * X[k, j] for k in range(j, i)), ca.SX(0)) * X[i, i]
+    trace = ca.sum1(ca.sum2(X * X))  # trace(S^-1) = trace(X^T X)
+    return ca.mtimes(X, ca.diag(ca.vertcat(*d))), n * trace
+
+
 _BUFFERS = threading.local()
 
 
@@ -342,31 +412,19 @@ def _inverse_2x2(M: np.ndarray) -> np.ndarray:
     return inverse
 
 
-def _inverse_spd(M: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric positive definite 8x8 information matrix.
+def _propagate(problem: _Problem, information: np.ndarray, factor: float, theta_n: np.ndarray,
+               Psi: np.ndarray | None = None):
+    """The covariances of a fit from its information (:func:`_propagation_function`).
 
-    Raises DegenerateGeometryError when it is singular to rounding: its condition
-    number bound (:func:`_scaled_inverse`) must stay below _MAX_CONDITION.
-    """
-    inverse, condition = _scaled_inverse(M)
-    if not condition < _MAX_CONDITION:
-        raise DegenerateGeometryError(_UNDETERMINED)
-    return inverse
-
-
-def _scaled_inverse(M: np.ndarray) -> tuple[np.ndarray, float]:
-    """Inverse of a symmetric positive definite 8x8 matrix, and a bound on its condition
-    number: Jacobi-scaled to a unit diagonal, trace(M) * trace(M^-1) bounds it from
-    above (by at most a factor of 8^2). The bound is inf where M is not positive definite
-    to rounding."""
-    scale = (np.abs(M.diagonal()) + 1e-300) ** -0.5
-    outer = scale[:, None] * scale
-    # Cholesky solve against the identity (only the lower triangle is read): LAPACK's
-    # dpotri would be as exact, but OpenBLAS runs it on worker threads that take
-    # milliseconds to wake on a busy machine.
-    _, inverse, info = _lapack().dposv(M * outer, _EYE8, lower=1)
-    condition = 8.0 * float(inverse.trace()) if info == 0 else math.inf
-    return (inverse + inverse.T) * (0.5 * outer), condition
+    Returns cov_n (8, 8), the paper's parameters (8,), their covariance (8, 8), h22 and
+    the condition bound of `information` (compare with _MAX_CONDITION)."""
+    out = np.empty(138)
+    arguments = [np.ascontiguousarray(information), np.array([factor]), np.ascontiguousarray(theta_n),
+                 problem.T_image, problem.T_floor]
+    if Psi is not None:
+        arguments.append(np.ascontiguousarray(Psi))
+    _run(_propagation_function(Psi is not None), arguments, [out])
+    return out[:64].reshape(8, 8), out[64:72], out[72:136].reshape(8, 8), float(out[136]), float(out[137])
 
 
 def _rho(loss: str, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -457,20 +515,6 @@ def _dlt(x: np.ndarray, p: np.ndarray) -> np.ndarray:
     if abs(h[8]) * _MAX_PARAMETER <= np.abs(h).max():
         raise DegenerateGeometryError(_ALL_IN_FRONT)
     return h[:8] / h[8]
-
-
-def _to_paper(theta_n: np.ndarray, T_image: np.ndarray, T_floor: np.ndarray):
-    """Normalized parameters -> the paper's: (theta (8,), d theta / d theta_n (8, 8), h22).
-
-    H = T_image^-1 @ H_n @ T_floor is linear in H_n: vec(H) = K vec(H_n) with
-    K = T_image^-1 (x) T_floor^T (row-major vec); theta = vec(H)[:8] / vec(H)[8], and h22
-    = vec(H)[8] is the factor between normalized and paper depths.
-    """
-    K = _kron3(_affine_inverse(T_image), T_floor.T)
-    v = K @ np.concatenate((theta_n, _ONE))
-    h22 = float(v[8])
-    theta = v[:8] / h22
-    return theta, (K[:8, :8] - theta[:, None] * K[8, :8]) / h22, h22
 
 
 def _invert(theta: np.ndarray):
@@ -1404,9 +1448,10 @@ def fit_map(correspondences: Correspondences, *, loss: str = "linear",
     problem = _Problem(corr)
     n = corr.n
     if n == 4:  # the map interpolates: no loss, noise scale or solver changes it
-        exact = _exact_fit(problem)
+        scale2 = math.nan if estimate else 1.0  # no pair is redundant: no scale to estimate
+        exact = _exact_fit(problem, scale2)
         if exact is not None:  # else the points are (nearly) degenerate: the solver says how
-            return _exact_result(corr, problem, *exact, loss, estimate)
+            return _exact_result(corr, problem, *exact, loss, scale2, estimate)
     robust = loss != "linear" and n > 4
     if robust:
         values = _lapack().dsyevd(_dlt_system(problem.src, problem.dst), compute_v=0)[0]
@@ -1457,25 +1502,25 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
     if not robust:
         _refuse_points_behind(in_front)
     inliers = (z <= OUTLIER_CHI2) & in_front
-    cov_n = _normalized_covariance(problem, state, inliers, loss, solver_scale2, scale2, robust)
-    if Psi is not None:
-        cov_n = Psi @ cov_n @ Psi.T
+    information, factor = _information(problem, state, inliers, loss, solver_scale2, scale2, robust)
+    propagated = _propagate(problem, information, factor, theta_f, Psi)
+    if not propagated[-1] < _MAX_CONDITION:
+        raise DegenerateGeometryError(_UNDETERMINED)
     convergence = Convergence(state.iterations, state.evaluations, state.cost * rescale,
                               math.sqrt(state.gradient @ state.gradient) * 2.0 * rescale,
                               max(float(state.decrease), 0.0) * rescale, robust)
-    return _assemble(corr, problem, theta_f, cov_n, z, inliers, front_n, X_n, loss, scale2, estimate,
+    return _assemble(corr, problem, theta_f, propagated, z, inliers, front_n, X_n, loss, scale2, estimate,
                      convergence)
 
 
-def _assemble(corr, problem, theta_n, cov_n, chi2, inliers, front_n, X_n, loss, scale2, estimate,
+def _assemble(corr, problem, theta_n, propagated, chi2, inliers, front_n, X_n, loss, scale2, estimate,
               convergence) -> FitResult:
-    """The FitResult of normalized floor -> image parameters and their covariance."""
-    theta, Phi, h22 = _to_paper(theta_n, problem.T_image, problem.T_floor)
-    covariance = Phi @ cov_n @ Phi.T
+    """The FitResult of normalized floor -> image parameters and their propagation."""
+    cov_n, theta, covariance, h22, _ = propagated
     # Normalized depths are h22 times the paper's depths a*x + b*y + 1.
     front = 1 if front_n * h22 > 0 else -1
     return FitResult(
-        map=ProjectiveMap(*theta.tolist(), front=front), covariance=0.5 * (covariance + covariance.T),
+        map=ProjectiveMap(*theta.tolist(), front=front), covariance=covariance,
         chi2=chi2, inliers=inliers, correspondences=corr, model=problem.model, loss=loss,
         noise_scale=math.sqrt(scale2) if math.isfinite(scale2) else math.nan,
         scale_estimated=estimate, convergence=convergence,
@@ -1504,11 +1549,10 @@ def _refuse_points_behind(in_front: np.ndarray) -> None:
         )
 
 
-def _normalized_covariance(problem, state, inliers, loss, solver_scale2, scale2, robust):
-    """Covariance of the solved map's normalized parameters.
-
-    The inverse information at noise scale 1 (the solver's own matrix, or for the
-    robust losses that of the inliers alone), times the noise scale^2 (over the loss's
+def _information(problem, state, inliers, loss, solver_scale2, scale2, robust):
+    """The information of the solved map's normalized parameters at noise scale 1 (the
+    solver's own matrix, or for the robust losses that of the inliers alone), and the
+    factor that makes its inverse their covariance: the noise scale^2 (over the loss's
     efficiency)."""
     if robust:
         weight = np.zeros(state.z.shape)
@@ -1519,16 +1563,15 @@ def _normalized_covariance(problem, state, inliers, loss, solver_scale2, scale2,
         if problem.model == "both":
             ET, WT = state.pieces[1].reshape(-1, 8), state.pieces[2].reshape(-1, 8)
             information = information - (ET * w2).T @ WT
-        return _inverse_spd(information) * (scale2 / _EFFICIENCY[loss])
+        return information, scale2 / _EFFICIENCY[loss]
     information = state.information if solver_scale2 == 1.0 else state.information * solver_scale2
-    covariance = _inverse_spd(information)
-    return covariance if scale2 == 1.0 else covariance * scale2
+    return information, scale2
 
 
 # -- four points: the exact map -------------------------------------------------------
 
 
-def _exact_fit(problem: _Problem):
+def _exact_fit(problem: _Problem, factor: float):
     """The exact map through four pairs, and the first-order propagation of their noise.
 
     In normalized coordinates the map's parameters solve the DLT's eight equations
@@ -1538,8 +1581,9 @@ def _exact_fit(problem: _Problem):
     of every noise model at an exact fit (the Gold Standard's true floor points are then
     the measured ones), at a fraction of the solver's cost.
 
-    Returns theta (8,) of the floor -> image map, their covariance at noise scale 1
-    (8, 8), the sign of the depth in front and which points are in front (all); or None
+    Returns theta (8,) of the floor -> image map, their propagation
+    (:func:`_propagate`, the covariance times `factor`), the sign of the depth in front
+    and which points are in front (all); or None
     when anything is amiss (singular equations, a point behind the camera, conditioning
     short of a wide margin, a map close to singular): the solver then refuses the points
     as it always has.
@@ -1562,10 +1606,11 @@ def _exact_fit(problem: _Problem):
     M_inv = np.zeros((4, 2, 4, 2))
     with np.errstate(divide="ignore", invalid="ignore"):  # a singular block fails the test below
         M_inv[_FOUR, :, _FOUR, :] = _inverse_2x2(blocks)
-        covariance, condition = _scaled_inverse(A.T @ M_inv.reshape(8, 8) @ A)
-    if not condition < _EXACT_MAX_CONDITION:
+        information = A.T @ M_inv.reshape(8, 8) @ A
+    propagated = _propagate(problem, information, factor, theta)
+    if not propagated[-1] < _EXACT_MAX_CONDITION:
         return None
-    return theta, covariance, front_n, in_front
+    return theta, propagated, front_n, in_front
 
 
 def _nearly_singular(theta: np.ndarray) -> bool:
@@ -1588,16 +1633,13 @@ _EXACT_MAX_CONDITION = 1e10
 _EXACT_MIN_DET = 1e-6
 
 
-def _exact_result(corr, problem, theta, cov_n, front_n, in_front, loss, estimate) -> FitResult:
+def _exact_result(corr, problem, theta, propagated, front_n, in_front, loss, scale2, estimate) -> FitResult:
     """The FitResult of the exact map through four pairs: zero residuals, all inliers,
     and the covariance of the stated noise (NaN when the noise scale is to be estimated:
     no pair is redundant)."""
-    scale2 = math.nan if estimate else 1.0
-    if estimate:
-        cov_n = cov_n * math.nan
     convergence = Convergence(1, 1, 0.0, 0.0, 0.0, False)
     X_n = problem.xy  # the true floor points are the measured ones
-    return _assemble(corr, problem, theta, cov_n, np.zeros(4), in_front, front_n, X_n, loss, scale2,
+    return _assemble(corr, problem, theta, propagated, np.zeros(4), in_front, front_n, X_n, loss, scale2,
                      estimate, convergence)
 
 
@@ -1695,8 +1737,7 @@ def cramer_rao_bound(true_map: ProjectiveMap, floor_xy, *, sigma_px=None, sigma_
     if problem.cov_floor is not None:
         C = C + A @ problem.cov_floor @ np.swapaxes(A, -1, -2)
     information = (np.swapaxes(J, -1, -2) @ _inverse_2x2(C) @ J).sum(axis=0)
-    cov_n = _inverse_spd(0.5 * (information + information.T))
-    _, Phi, _ = _to_paper(theta_n, problem.T_image, problem.T_floor)
-    covariance = Phi @ cov_n @ Phi.T
-    return CramerRaoBound(true_map, corr.floor_xy, 0.5 * (covariance + covariance.T),
-                          theta_n, 0.5 * (cov_n + cov_n.T), problem.T_floor, problem.T_image)
+    cov_n, _, covariance, _, condition = _propagate(problem, information, 1.0, theta_n)
+    if not condition < _MAX_CONDITION:
+        raise DegenerateGeometryError(_UNDETERMINED)
+    return CramerRaoBound(true_map, corr.floor_xy, covariance, theta_n, cov_n, problem.T_floor, problem.T_image)
