@@ -206,6 +206,41 @@ def _propagation_function(with_psi: bool):
     return ca.Function("propagation", inputs, [output])
 
 
+@lru_cache(maxsize=None)
+def _step_function():
+    """casadi function of one Levenberg-Marquardt step, the ~10 small numpy calls of a
+    solver iteration in one evaluation.
+
+    (G (9x9): the Gauss-Newton matrix A in G[:8, :8] and the gradient g in G[:8, 8];
+    lam (1,)) -> (the step s solving (A + lam diag(|A_ii| + 1e-300)) s = -g (8), the
+    predicted decrease -2 g.s - s.A s, the smallest Cholesky pivot of the damped matrix,
+    > 0 when it is positive definite to rounding). The Cholesky factor reads the lower
+    triangle.
+    """
+    import casadi as ca
+
+    G = ca.SX.sym("G", 9, 9).T  # column-major read: transpose
+    lam = ca.SX.sym("lam")
+    A, g = G[:8, :8], G[:8, 8]
+    L = [[None] * 8 for _ in range(8)]
+    pivots = []
+    for j in range(8):
+        pivot = A[j, j] + lam * (ca.fabs(A[j, j]) + 1e-300) - sum((L[j][k] * L[j][k] for k in range(j)), ca.SX(0))
+        pivots.append(pivot)
+        L[j][j] = ca.sqrt(pivot)
+        for i in range(j + 1, 8):
+            L[i][j] = (A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), ca.SX(0))) / L[j][j]
+    y = [None] * 8  # L y = -g, then L^T s = y
+    for i in range(8):
+        y[i] = (-g[i] - sum((L[i][k] * y[k] for k in range(i)), ca.SX(0))) / L[i][i]
+    step = [None] * 8
+    for i in reversed(range(8)):
+        step[i] = (y[i] - sum((L[k][i] * step[k] for k in range(i + 1, 8)), ca.SX(0))) / L[i][i]
+    s = ca.vertcat(*step)
+    decrease = -2.0 * ca.dot(g, s) - ca.dot(s, ca.mtimes(A, s))
+    return ca.Function("step", [G.T, lam], [ca.vertcat(s, decrease, ca.mmin(ca.vertcat(*pivots)))])
+
+
 def _sx_inverse_factor(M):
     """Z (8x8, SX) with M^-1 = Z^T Z for a symmetric positive definite SX matrix M (its
     lower triangle read), and the condition bound 8 trace(S^-1) of M Jacobi-scaled to a
@@ -693,16 +728,24 @@ class _State:
     X: np.ndarray | None
     z: np.ndarray | None
     cost: float
-    gradient: np.ndarray
-    information: np.ndarray
+    G: np.ndarray  # (9, 9): the Gauss-Newton matrix in G[:8, :8], the gradient in G[:8, 8]
     pieces: tuple
     iterations: int = 0
     evaluations: int = 1
     decrease: float = math.inf  # predicted by the last step computed
 
+    @property
+    def information(self) -> np.ndarray:
+        return self.G[:8, :8]
+
+    @property
+    def gradient(self) -> np.ndarray:
+        return self.G[:8, 8]
+
 
 def _reduced_terms(kernel: _Kernel, theta, loss, scale2):
-    """(z or None, cost, gradient, Gauss-Newton matrix, pieces) of a reduced model.
+    """(z or None, cost, G (the Gauss-Newton matrix and gradient, :class:`_State`),
+    pieces) of a reduced model.
 
     For the linear loss one product of the stacked [J r] rows gives J^T J, J^T r and the
     cost r^T r; the per-point z are left to the caller (None)."""
@@ -712,14 +755,14 @@ def _reduced_terms(kernel: _Kernel, theta, loss, scale2):
         G = M.T @ M
         if scale2 != 1.0:
             G = G / scale2
-        return None, float(G[8, 8]), G[:8, 8], G[:8, :8], (Jr,)
+        return None, float(G[8, 8]), G, (Jr,)
     r = Jr[..., 8]
     z = (r[:, 0] ** 2 + r[:, 1] ** 2) / scale2
     rho, w = _rho(loss, z)
     G = (M * np.repeat(w, 2)[:, None]).T @ M
     if scale2 != 1.0:
         G = G / scale2
-    return z, float(rho.sum()), G[:8, 8], G[:8, :8], (Jr,)
+    return z, float(rho.sum()), G, (Jr,)
 
 
 def _gold_terms(problem: _Problem, kernel: _Kernel, theta, X, loss, scale2):
@@ -761,9 +804,10 @@ def _gold_terms(problem: _Problem, kernel: _Kernel, theta, X, loss, scale2):
         Jw, ETw = Jf * w2, ETf * w2
     else:
         Jw, ETw = Jf, ETf
-    information = (Jw.T @ Jf - ETw.T @ WTf) / scale2
-    gradient = (Jw.T @ r.reshape(-1) - ETw.T @ g_x.reshape(-1)) / scale2
-    return z, float(rho.sum()), gradient, information, (J, ET, WT, c)
+    G = np.empty((9, 9))  # row 8 is not used
+    G[:8, :8] = (Jw.T @ Jf - ETw.T @ WTf) / scale2
+    G[:8, 8] = (Jw.T @ r.reshape(-1) - ETw.T @ g_x.reshape(-1)) / scale2
+    return z, float(rho.sum()), G, (J, ET, WT, c)
 
 
 def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relative: bool,
@@ -794,16 +838,12 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
     lam = _LAMBDA0
     while True:
         tolerance = STEP_TOL * (max(state.cost / dof, _TINY_SCALE2) if relative else 1.0)
-        information, gradient = state.information, state.gradient
-        diagonal = np.abs(information.diagonal()) + 1e-300
         accepted = False
         while lam <= _LAMBDA_MAX:
-            damped = information + _EYE8 * (lam * diagonal)
-            _, step, info = _lapack().dposv(damped, -gradient)
-            if info != 0:  # not positive definite to rounding: damp more
+            step, decrease, pivot = _damped_step(state.G, lam)
+            if not pivot > 0:  # not positive definite to rounding: damp more
                 lam *= 10.0
                 continue
-            decrease = -2.0 * (gradient @ step) - step @ (information @ step)
             state.decrease = decrease
             if not decrease > tolerance:  # also stops on NaN
                 break
@@ -829,6 +869,15 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
                 f"the fit did not converge in {MAX_ITERATIONS} iterations (cost "
                 f"{state.cost:.6g}); the data may hold gross outliers: try loss='cauchy'", state
             )
+
+
+def _damped_step(G: np.ndarray, lam: float) -> tuple[np.ndarray, float, float]:
+    """The Marquardt step at damping `lam`, its predicted decrease of the cost, and the
+    smallest pivot of the damped matrix's Cholesky factorization
+    (:func:`_step_function`)."""
+    out = np.empty(10)
+    _run(_step_function(), (G, np.array([lam])), (out,))
+    return out[:8], float(out[8]), float(out[9])
 
 
 def _with_z(state: _State, scale2: float) -> _State:
