@@ -274,14 +274,16 @@ class _Slot:
     costs about a microsecond. Binding costs ~0.7 us an array, so an argument still
     bound from the last call (the same array object: a fit's points, between its
     iterations) is not bound again; weak references make sure it is the same object.
+    Scalar arguments are written into arrays of the slot's own, bound once.
     """
 
-    __slots__ = ("function", "buffer", "evaluate", "bound")
+    __slots__ = ("function", "buffer", "evaluate", "bound", "scalars")
 
     def __init__(self, function):
         self.function = function
         self.buffer, self.evaluate = function.buffer()
         self.bound = [None] * function.n_in()
+        self.scalars = [np.empty(1) for _ in range(function.n_in())]
 
 
 def _slot(function) -> _Slot:
@@ -295,15 +297,21 @@ def _slot(function) -> _Slot:
 
 
 def _run(function, arguments, outputs) -> None:
-    """Evaluate a casadi function on C-contiguous float64 arrays, into `outputs`."""
+    """Evaluate a casadi function on C-contiguous float64 arrays (or Python floats, for
+    scalar arguments), into the arrays `outputs`."""
     slot = _slot(function)
+    bound, set_arg = slot.bound, slot.buffer.set_arg
     for i, array in enumerate(arguments):
-        bound = slot.bound[i]
-        if bound is None or bound() is not array:
-            slot.buffer.set_arg(i, memoryview(array))
-            slot.bound[i] = weakref.ref(array)
+        if type(array) is float:
+            slot.scalars[i][0] = array
+            array = slot.scalars[i]
+        reference = bound[i]
+        if reference is None or reference() is not array:
+            set_arg(i, memoryview(array))
+            bound[i] = weakref.ref(array)
+    set_res = slot.buffer.set_res
     for i, array in enumerate(outputs):
-        slot.buffer.set_res(i, memoryview(array))
+        set_res(i, memoryview(array))
     slot.evaluate()
 
 
@@ -454,7 +462,7 @@ def _propagate(problem: _Problem, information: np.ndarray, factor: float, theta_
     Returns cov_n (8, 8), the paper's parameters (8,), their covariance (8, 8), h22 and
     the condition bound of `information` (compare with _MAX_CONDITION)."""
     out = np.empty(138)
-    arguments = [np.ascontiguousarray(information), np.array([factor]), np.ascontiguousarray(theta_n),
+    arguments = [np.ascontiguousarray(information), float(factor), np.ascontiguousarray(theta_n),
                  problem.T_image, problem.T_floor]
     if Psi is not None:
         arguments.append(np.ascontiguousarray(Psi))
@@ -876,7 +884,7 @@ def _damped_step(G: np.ndarray, lam: float) -> tuple[np.ndarray, float, float]:
     smallest pivot of the damped matrix's Cholesky factorization
     (:func:`_step_function`)."""
     out = np.empty(10)
-    _run(_step_function(), (G, np.array([lam])), (out,))
+    _run(_step_function(), (G, lam), (out,))
     return out[:8], float(out[8]), float(out[9])
 
 
