@@ -1,0 +1,207 @@
+"""The fit's fast paths against their slow references: the exact four-point fit against
+the solver, the casadi evaluations of the solver's step and of the covariance against
+LAPACK and numpy, the DLT system against its equations, the duplicate check's key, and
+the binding of arrays to casadi buffers."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+from scipy import linalg
+
+import floorcal.fit as fit_module
+from floorcal import Correspondences, DegenerateGeometryError, InputError, fit_points
+from floorcal.correspondences import _KEY
+from floorcal.synthetic import Camera
+
+# Two computations of the same exact map or covariance in normalized coordinates
+# (condition numbers ~10-100) agree to this relative error.
+RTOL_SAME = 1e-9
+# Residuals of an exact four-point map (normalized units ~1, squared): rounding.
+ATOL_CHI2 = 1e-18
+
+
+@pytest.fixture(scope="module")
+def four():
+    """A floor camera and four well-spread floor points it sees, with noisy pixels."""
+    camera = Camera(120.0, 50.0, 600.0, (640, 480))
+    H = camera.floor_map()
+    pixels = np.array([[80.0, 150.0], [560.0, 170.0], [600.0, 450.0], [40.0, 430.0]])
+    xy = H.to_floor(pixels)
+    rng = np.random.default_rng(4)
+    return xy, pixels + rng.normal(0, 0.5, pixels.shape)
+
+
+def solver_only(monkeypatch):
+    """Make fit_map take the solver's path for four points too."""
+    monkeypatch.setattr(fit_module, "_exact_fit", lambda problem, factor: None)
+
+
+NOISES = [
+    dict(sigma_px=0.5),
+    dict(sigma_floor=0.8),
+    dict(sigma_px=0.5, sigma_floor=0.8),
+    dict(),
+    dict(sigma_px=0.5, estimate_scale=True),
+    dict(sigma_px=[0.3, 0.5, 0.7, 0.4], sigma_floor=[[[0.5, 0.1], [0.1, 0.3]]] * 4),
+    dict(sigma_px=0.5, loss="cauchy"),
+]
+
+
+@pytest.mark.parametrize("kwargs", NOISES)
+def test_exact_four_point_fit_is_the_solvers_result(four, kwargs, monkeypatch):
+    xy, pq = four
+    fast = fit_points(xy, pq, **kwargs)
+    solver_only(monkeypatch)
+    slow = fit_points(xy, pq, **kwargs)
+    np.testing.assert_allclose(fast.map.as_vector(), slow.map.as_vector(), rtol=RTOL_SAME)
+    assert fast.map.front == slow.map.front
+    if math.isnan(slow.noise_scale):
+        assert math.isnan(fast.noise_scale) and np.isnan(fast.covariance).all()
+    else:
+        assert fast.noise_scale == slow.noise_scale
+        np.testing.assert_allclose(fast.covariance, slow.covariance, rtol=RTOL_SAME, atol=0)
+        np.testing.assert_allclose(fast.floor_covariance([320.0, 300.0]), slow.floor_covariance([320.0, 300.0]),
+                                   rtol=RTOL_SAME)
+    np.testing.assert_allclose(fast.chi2, slow.chi2, atol=ATOL_CHI2)
+    assert fast.inliers.all() and slow.inliers.all()
+    np.testing.assert_allclose(fast.floor_xy_fit, slow.floor_xy_fit, rtol=RTOL_SAME)
+    assert (fast.model, fast.loss, fast.scale_estimated) == (slow.model, slow.loss, slow.scale_estimated)
+    assert (fast.convergence.iterations, fast.convergence.evaluations) == (1, 1)
+    assert (slow.convergence.iterations, slow.convergence.evaluations) == (1, 1)
+
+
+def outcome(call):
+    """The refusal's message, or "accepted"."""
+    # The solver starts some of these sets from a map with a point on its horizon: numpy
+    # then warns (an infinite residual) before the fit refuses them, as it always has.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        try:
+            call()
+        except DegenerateGeometryError as exc:
+            return str(exc)
+    return "accepted"
+
+
+@pytest.mark.parametrize("kwargs", NOISES[:4])
+def test_exact_fit_leaves_doubtful_points_to_the_solver(four, kwargs, monkeypatch):
+    xy, pq = four
+    line = np.array([[100.0, 0.0], [150.0, 0.0], [200.0, 0.0], [150.0, 60.0]])
+    cases = {
+        "three floor points on a line": (line, pq),
+        "three nearly on a line": (line + [[0, 0], [0, 1e-9], [0, 0], [0, 0]], pq),
+        "three pixels on a line": (xy, np.array([[0.0, 0.0], [100.0, 50.0], [200.0, 100.0], [50.0, 300.0]])),
+        # The map through these is nearly singular: the solver refuses them with both
+        # noises, where the exact propagation alone would not.
+        "three nearly": (xy, np.array([[0.0, 0.0], [100.0, 50.0], [200.0, 100.0 + 1e-9], [50.0, 300.0]])),
+        "folded": (np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]),
+                   np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.25, 0.25]])),
+    }
+    fast = {name: outcome(lambda: fit_points(*points, **kwargs)) for name, points in cases.items()}
+    solver_only(monkeypatch)
+    slow = {name: outcome(lambda: fit_points(*points, **kwargs)) for name, points in cases.items()}
+    assert fast == slow
+    assert all(message != "accepted" for message in fast.values())
+
+
+def test_duplicates_are_found_whatever_their_key(four):
+    xy, pq = four
+    # Distinct points can share the key x + _KEY * y: they are told apart exactly.
+    shared = np.vstack([xy, [xy[0, 0] + _KEY * 10.0, xy[0, 1] - 10.0]])
+    assert shared[0, 0] + _KEY * shared[0, 1] == shared[4, 0] + _KEY * shared[4, 1]
+    pixels = np.vstack([pq, [330.0, 260.0]])
+    assert Correspondences(shared, pixels).n == 5
+    with pytest.raises(InputError, match="floor points 0 and 4 are the same point"):
+        Correspondences(np.vstack([xy, xy[:1]]), pixels)
+    with pytest.raises(InputError, match="pixels 1 and 4 are the same point"):
+        Correspondences(shared, np.vstack([pq, pq[1:2]]))
+
+
+def test_dlt_system_is_the_gram_matrix_of_the_equations():
+    rng = np.random.default_rng(5)
+    x, p = rng.normal(size=(30, 2)), rng.normal(size=(30, 2))
+    u = np.column_stack([x, np.ones(30)])
+    zero = np.zeros((30, 3))
+    M = np.vstack([np.hstack([u, zero, -p[:, :1] * u]), np.hstack([zero, u, -p[:, 1:] * u])])
+    np.testing.assert_allclose(fit_module._dlt_system(x, p), M.T @ M, rtol=1e-12, atol=1e-12)
+
+
+def random_information(rng, n_rows=40):
+    J = rng.normal(size=(n_rows, 8)) * np.logspace(-2, 2, 8)  # badly scaled columns
+    return J.T @ J
+
+
+def test_damped_step_is_lapacks(monkeypatch):
+    rng = np.random.default_rng(6)
+    A, g = random_information(rng), rng.normal(size=8)
+    G = np.zeros((9, 9))
+    G[:8, :8], G[:8, 8] = A, g
+    for lam in (1e-8, 1e-2, 10.0):
+        step, decrease, pivot = fit_module._damped_step(G, lam)
+        damped = A + np.diag(lam * np.abs(np.diag(A)))
+        expected = linalg.solve(damped, -g, assume_a="pos")
+        np.testing.assert_allclose(step, expected, rtol=1e-9)
+        assert decrease == pytest.approx(-2 * g @ expected - expected @ A @ expected, rel=1e-9)
+        assert pivot > 0
+    G[:8, :8] = -A  # negative definite: not even damping helps at this lam
+    assert not fit_module._damped_step(G, 1e-8)[2] > 0
+
+
+@pytest.mark.parametrize("with_psi", [False, True])
+def test_propagation_is_the_numpy_computation(four, with_psi):
+    xy, pq = four
+    problem = fit_module._Problem(Correspondences.from_sigmas(xy, pq, 0.5))
+    rng = np.random.default_rng(7)
+    information = random_information(rng)
+    theta_n = np.array([0.9, 0.1, 0.05, -0.2, 1.1, 0.02, 0.03, -0.01])
+    Psi = np.eye(8) + 0.1 * rng.normal(size=(8, 8)) if with_psi else None
+    cov_n, theta, covariance, h22, condition = fit_module._propagate(problem, information, 2.5, theta_n, Psi)
+    # Reference: numpy's inverse, and the paper's parameters and their derivative by
+    # central differences of H = T_image^-1 H_n T_floor.
+    expected_n = 2.5 * np.linalg.inv(information)
+    if with_psi:
+        expected_n = Psi @ expected_n @ Psi.T
+    np.testing.assert_allclose(cov_n, expected_n, rtol=1e-9)
+
+    def paper(t):
+        H = np.linalg.inv(problem.T_image) @ np.append(t, 1.0).reshape(3, 3) @ problem.T_floor
+        return H.ravel()[:8] / H[2, 2]
+
+    Phi = np.column_stack([(paper(theta_n + e) - paper(theta_n - e)) / 2e-6 for e in 1e-6 * np.eye(8)])
+    np.testing.assert_allclose(theta, paper(theta_n), rtol=1e-12)
+    np.testing.assert_allclose(covariance, Phi @ expected_n @ Phi.T, rtol=1e-5)
+    H = np.linalg.inv(problem.T_image) @ np.append(theta_n, 1.0).reshape(3, 3) @ problem.T_floor
+    assert h22 == pytest.approx(H[2, 2], rel=1e-12)
+    d = 1 / np.sqrt(np.diag(information))
+    assert condition == pytest.approx(8 * np.trace(np.linalg.inv(information * np.outer(d, d))), rel=1e-9)
+    # Not positive definite: no finite condition bound, so the fit refuses it.
+    assert not fit_module._propagate(problem, -information, 1.0, theta_n)[-1] < fit_module._MAX_CONDITION
+
+
+def test_kernels_rebind_their_arrays_when_they_change():
+    rng = np.random.default_rng(8)
+    theta = np.array([1.0, 0.1, 0.2, -0.1, 0.9, 0.3, 0.05, -0.02])
+
+    def kernel(seed):
+        points = np.random.default_rng(seed).normal(size=(16, 7))
+        return fit_module._Kernel(points[:, :2].copy(), points[:, 2:4].copy(), points[:, 4:].copy(), 16)
+
+    def reference(k):
+        r, J = fit_module._evaluate(theta, k.x, k.p, k.l, with_x=False)
+        return np.concatenate([J, r[..., None]], axis=2)
+
+    first, second = kernel(1), kernel(2)  # the same casadi function, one buffer
+    for k in (first, second, first, first, second):
+        np.testing.assert_array_equal(k(theta)[0], reference(k))
+    del first
+    third = kernel(3)  # may reuse the freed memory: still rebound
+    np.testing.assert_array_equal(third(theta)[0], reference(third))
+    moved = third(theta + rng.normal(0, 0.01, 8))[0]
+    assert not np.array_equal(moved, reference(third))
+
+
+def test_inverse_3x3_is_numpys():
+    M = np.random.default_rng(9).normal(size=(3, 3))
+    np.testing.assert_allclose(fit_module._inverse_3x3(M), np.linalg.inv(M), rtol=1e-12)
