@@ -73,3 +73,9 @@ class ChainTooShortError(FloorcalError):
     def __init__(self, message: str, tau: object = None):
         super().__init__(message)
         self.tau = tau
+
+
+class ChainTooShortWarning(UserWarning):
+    """An MCMC chain is shorter than its autocorrelation time requires (a warning: the
+    samples are usable, their intervals less reliable). Pass ``strict=True`` to
+    :func:`floorcal.sample_posterior` to get :class:`ChainTooShortError` instead."""
