@@ -22,6 +22,7 @@ from .correspondences import Correspondences
 from .datasets import worked_example
 from .errors import (
     ChainTooShortError,
+    ChainTooShortWarning,
     ConvergenceError,
     CornerDetectionError,
     DegenerateGeometryError,
@@ -30,6 +31,7 @@ from .errors import (
 )
 from .exact import closed_form, exact_map, four_point_map, triangular_complexes
 from .fit import CramerRaoBound, FitResult, UncertaintyField, cramer_rao_bound, fit_map, fit_points
+from .posterior import Posterior, PosteriorField, gaussian_radius, sample_posterior
 from .projective import PARAMETER_NAMES, LineMap, ProjectiveMap, cross_ratio
 from .units import Length, parse_length
 
@@ -39,6 +41,7 @@ __all__ = [
     "PARAMETER_NAMES",
     "BoxWorstCase",
     "ChainTooShortError",
+    "ChainTooShortWarning",
     "ConvergenceError",
     "CornerDetectionError",
     "Correspondences",
@@ -51,6 +54,8 @@ __all__ = [
     "Length",
     "LineMap",
     "Majorant",
+    "Posterior",
+    "PosteriorField",
     "ProjectiveMap",
     "RectangleScan",
     "UncertaintyField",
@@ -66,9 +71,11 @@ __all__ = [
     "fit_points",
     "floor_sensitivity",
     "four_point_map",
+    "gaussian_radius",
     "majorant",
     "parse_length",
     "rectangle_scan",
+    "sample_posterior",
     "sign_vectors",
     "triangular_complexes",
     "worked_example",

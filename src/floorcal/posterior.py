@@ -61,12 +61,14 @@ _MAX_MODE_OFFSET = 1.0
 # times the third derivative, negligible against the threshold).
 _GRADIENT_STEP = 1e-2
 
-# Fields are computed over chunks of pixels holding at most this many floor points
-# (memory: a few tens of MB).
-_FIELD_CHUNK = 4_000_000
-#: At most this many samples feed a field (a 2.5% quantile from 4000 samples has a
-#: probability error of 0.25%, well inside the Monte Carlo noise of the chain).
-FIELD_SAMPLES = 4000
+# Fields are computed over chunks of pixels holding at most this many floor points: the
+# work is memory-bound, and chunks that stay in the cache (0.5 MB per array) run about
+# three times faster than chunks of millions.
+_FIELD_CHUNK = 65_536
+#: At most this many samples feed a field, evenly spaced through the chain: the 95%
+#: radius from 2000 samples is its quantile to within +-0.5% in probability (binomial
+#: standard error sqrt(0.05 * 0.95 / 2000)), about 1% in radius.
+FIELD_SAMPLES = 2000
 
 
 # -- the log-posterior ---------------------------------------------------------------
@@ -460,8 +462,11 @@ class Posterior:
             pixel; NaN where the fitted map sees none.
         """
         pq = _as_coordinates(image_pq, "image_pq")
-        points = self.floor_points(pq)
-        return _sample_covariance(points, self.fit.map.sees_floor(pq))
+        flat = pq.reshape(-1, 2)
+        x, y = _floor_of_samples(self.samples, self.fit.map.front, flat)
+        cov = _covariance_of(x, y)
+        cov[~self.fit.map.sees_floor(flat)] = np.nan
+        return cov.reshape(pq.shape[:-1] + (2, 2))
 
     def floor_interval(self, image_pq, level: float = 0.95) -> dict:
         """Credible intervals of the floor point seen at each pixel.
@@ -594,29 +599,39 @@ def _floor_of_samples(samples: np.ndarray, front: int, pq: np.ndarray):
     adj(front * H) @ (p, q, 1) = (X, Y, W) * det / depth, so a pixel sees the floor
     where W det > 0; elsewhere its point is at +-inf, signed as it left.
     """
-    a1, b1, c1, a2, b2, c2, a, b = (front * samples.T)[:, None, :]
-    s = float(front)  # the last entry of front * H
-    p, q = pq[:, :1], pq[:, 1:]
-    X = (b2 * s - b * c2) * p + (b * c1 - b1 * s) * q + (b1 * c2 - b2 * c1)
-    Y = (a * c2 - a2 * s) * p + (a1 * s - a * c1) * q + (a2 * c1 - a1 * c2)
-    W = (b * a2 - b2 * a) * p + (b1 * a - b * a1) * q + (b2 * a1 - b1 * a2)
-    det = a1 * (b2 * s - b * c2) - b1 * (a2 * s - a * c2) + c1 * (a2 * b - b2 * a)
+    k = len(samples)
+    M = np.empty((k, 9))
+    M[:, :8] = samples
+    M[:, 8] = 1.0
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = (front * M).reshape(k, 3, 3).transpose(1, 2, 0)
+    det = m00 * (m11 * m22 - m12 * m21) - m01 * (m10 * m22 - m12 * m20) + m02 * (m10 * m21 - m11 * m20)
     sign = np.sign(det)
-    seen = W * sign > 0
+    # Rows of adj(M) times sign(det), as columns (3, K) for one matrix product each.
+    rows = [np.stack([m11 * m22 - m12 * m21, m02 * m21 - m01 * m22, m01 * m12 - m02 * m11]) * sign,
+            np.stack([m12 * m20 - m10 * m22, m00 * m22 - m02 * m20, m02 * m10 - m00 * m12]) * sign,
+            np.stack([m10 * m21 - m11 * m20, m01 * m20 - m00 * m21, m00 * m11 - m01 * m10]) * sign]
+    homogeneous = np.column_stack([pq, np.ones(len(pq))])
+    X, Y, W = (homogeneous @ r for r in rows)
     with np.errstate(divide="ignore", invalid="ignore"):
-        x = np.where(seen, X / W, np.copysign(np.inf, X * sign))
-        y = np.where(seen, Y / W, np.copysign(np.inf, Y * sign))
+        x, y = X / W, Y / W
+    unseen = ~(W > 0)
+    if unseen.any():
+        x[unseen] = np.copysign(np.inf, X[unseen])
+        y[unseen] = np.copysign(np.inf, Y[unseen])
     return x, y
 
 
-def _sample_covariance(points: np.ndarray, seen: np.ndarray) -> np.ndarray:
-    """(..., 2, 2) covariance of floor samples (n, ..., 2); inf/NaN as documented."""
-    finite = np.isfinite(points).all(axis=(0, -1))
-    safe = np.where(finite[None, ..., None], points, 0.0)
-    centred = safe - safe.mean(axis=0)
-    cov = np.einsum("n...i,n...j->...ij", centred, centred) / (len(points) - 1)
+def _covariance_of(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(M, 2, 2) covariance of floor samples x, y (M, K); inf/NaN where not all finite."""
+    finite = np.isfinite(x).all(axis=1) & np.isfinite(y).all(axis=1)
+    cov = np.empty((len(x), 2, 2))
+    xc = x[finite] - x[finite].mean(axis=1, keepdims=True)
+    yc = y[finite] - y[finite].mean(axis=1, keepdims=True)
+    scale = 1.0 / (x.shape[1] - 1)
+    cov[finite, 0, 0] = np.einsum("mk,mk->m", xc, xc) * scale
+    cov[finite, 1, 1] = np.einsum("mk,mk->m", yc, yc) * scale
+    cov[finite, 0, 1] = cov[finite, 1, 0] = np.einsum("mk,mk->m", xc, yc) * scale
     cov[~finite] = np.array([[np.inf, np.nan], [np.nan, np.inf]])
-    cov[~seen] = np.nan
     return cov
 
 
@@ -631,18 +646,21 @@ def _interval_stats(samples: np.ndarray, fitted: ProjectiveMap, pq: np.ndarray, 
     lo = max(0, math.ceil(alpha / 2 * k) - 1)
     hi = min(k - 1, math.ceil((1 - alpha / 2) * k) - 1)
     mid = min(k - 1, math.ceil((1 - alpha) * k) - 1)
-    xs = np.partition(x, (lo, hi), axis=1)
-    ys = np.partition(y, (lo, hi), axis=1)
+    out = {"x": estimate[:, 0], "y": estimate[:, 1]}
+    if covariance:
+        out["covariance"] = _covariance_of(x, y)
+    beyond = ~np.isfinite(x)
+    out["beyond_horizon"] = beyond.mean(axis=1)
     with np.errstate(invalid="ignore"):
         d = np.hypot(x - estimate[:, :1], y - estimate[:, 1:])
-    d = np.where(np.isfinite(x) & np.isfinite(y), d, np.inf)
-    radius = np.partition(d, mid, axis=1)[:, mid]
+    if beyond.any():
+        d[beyond] = np.inf
+    out["radius"] = np.partition(d, mid, axis=1)[:, mid]
+    del d
+    x.partition((lo, hi), axis=1)
+    y.partition((lo, hi), axis=1)
+    out.update(x_low=x[:, lo], x_high=x[:, hi], y_low=y[:, lo], y_high=y[:, hi])
     seen = fitted.sees_floor(pq)
-    out = {"x": estimate[:, 0], "y": estimate[:, 1],
-           "x_low": xs[:, lo], "x_high": xs[:, hi], "y_low": ys[:, lo], "y_high": ys[:, hi],
-           "radius": radius, "beyond_horizon": np.mean(~np.isfinite(x), axis=1)}
-    if covariance:
-        out["covariance"] = _sample_covariance(np.stack([x.T, y.T], axis=-1), seen)
     for name in out:
         if name not in ("x", "y"):
             out[name] = np.where(seen if name != "covariance" else seen[:, None, None], out[name], np.nan)
