@@ -15,7 +15,8 @@ sign. How wrong can the floor point of each pixel be? The paper answers with
 - **calibration rectangles** (``rect=``, :func:`rectangle_scan`).
 
 One step past the paper, :func:`box_worst_case` and ``error_field(method="box")``
-look for the largest error over the whole box of errors, not only its 256 vertices.
+look for the largest error over the whole box of errors, not only its 256 vertices, and
+the Notes of :func:`box_worst_case` show why it is always a vertex (or unbounded).
 
 Sign vectors (docs/conventions.md): vector n has bit i for coordinate i in the order
 dx0, dy0, dx1, dy1, dx2, dy2, dx3, dy3; a set bit is a negative error. Vector 39 widens
@@ -63,15 +64,12 @@ SCAN_RTOL = 1e-5
 # sensitivities that small relative to the row can get the wrong sign bit, which changes
 # the reported vector only between vectors that tie to that accuracy.
 LINEAR_RTOL = 1e-5
-# Pixels per block of work: large enough that numpy's per-call overhead and the
-# interpreter lock stay small beside the arithmetic (so two threads run nearly twice as
-# fast), small enough that a block's float32 buffers stay near the 2 MB L2 cache
-# (measured best of 2^15 .. 2^18 on a 1920 x 1080 frame).
-_BLOCK_PIXELS = 1 << 16
-# Sensitivities smaller than this, relative to the largest of the pixel's eight, are
-# rounding noise (a corner pixel's floor point is one vertex, and depends on no other
-# coordinate): they do not count as a change of sign in the box method's test.
-_GRADIENT_RTOL = 1e-9
+# Pixels per block of work: small enough that a block's float32 buffers (about 1 MB)
+# stay in the 2 MB L2 cache, large enough that numpy's per-call overhead and the
+# interpreter lock stay small beside the arithmetic. Measured on a 1920 x 1080 frame
+# with two threads: 2^14 pixels takes the least CPU time (2.6 s), 2^16 a third more and
+# 2^17 60 % more.
+_BLOCK_PIXELS = 1 << 14
 
 
 # -- sign vectors ----------------------------------------------------------------------
@@ -167,16 +165,6 @@ def _calibration(quad, frame, rect) -> _Calibration:
             f"the calibration rectangle ({p3:g}, {q3:g})-({p0:g}, {q0:g}) is too small: {exc}"
         ) from exc
     return _Calibration(H, (P, Q), (p3, q3, p0, q0), quad, calibration_quad)
-
-
-def _check_delta(delta) -> float:
-    try:
-        value = float(delta)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"delta must be a number, got {delta!r}") from exc
-    if not np.isfinite(value) or value <= 0:
-        raise InputError(f"delta, the size of the calibration errors, must be positive, got {delta!r}")
-    return value
 
 
 def _perturbed_quads(cal: _Calibration, delta: float) -> np.ndarray:
@@ -454,7 +442,7 @@ def majorant(quad, frame, delta: float = 1.0, *, rect=None, pixel_error=(0.0, 0.
     {'D013': 650.0, 'D021': 782.0, 'D032': 1082.0, 'D132': 1082.0}
     """
     cal = _calibration(quad, frame, rect)
-    delta = _check_delta(delta)
+    delta = as_positive(delta, "delta (the size of the calibration errors)")
     return _majorant(cal.calibration_quad, cal.size, delta, pixel_error)
 
 
@@ -881,6 +869,11 @@ class ErrorField:
         Floor points of the rectangle's corners, whose coordinates carry the errors.
     map : ProjectiveMap
         The true (nominal) map, floor to full-frame pixels.
+    notes : dict
+        What a method adds: for ``"box"``, how many pixels it checked
+        (``box_pixels``), at how many every vertex sees the floor
+        (``box_pixels_certified``), how many pixel coordinates beat the best vertex
+        (``box_exceeds``) and the largest excess, absolute and relative.
     """
 
     grid: np.ndarray
@@ -1016,8 +1009,8 @@ def error_field(quad, frame, *, delta: float = 1.0, rect=None, method: str = "ex
     linear forms u, v, w per map over blocks of rows, in float32 on the differences from
     the nominal forms and on all cores, and each pixel's winning vector is evaluated again
     in float64 (the reported maxima may fall short by ``SCAN_RTOL`` relative where two
-    vectors nearly tie). A 1920 x 1080 frame takes about 1.5 s on two cores
-    (benchmarks/bench_error_field.py).
+    vectors nearly tie). A 1920 x 1080 frame takes about 2.7 s of CPU time, 1.4 s on two
+    idle cores; the linearized field a tenth of that (benchmarks/bench_error_field.py).
 
     Examples
     --------
@@ -1029,7 +1022,7 @@ def error_field(quad, frame, *, delta: float = 1.0, rect=None, method: str = "ex
     if method not in METHODS:
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     cal = _calibration(quad, frame, rect)
-    delta = _check_delta(delta)
+    delta = as_positive(delta, "delta (the size of the calibration errors)")
     unit = check_unit(unit)
     grid = _frame_grid(cal.frame, step)
     p, q = _grid_axes(grid)
@@ -1281,7 +1274,7 @@ def box_worst_case(quad, frame, pixels, *, delta: float = 1.0, rect=None, random
     says where the proof applies.
     """
     cal = _calibration(quad, frame, rect)
-    delta = _check_delta(delta)
+    delta = as_positive(delta, "delta (the size of the calibration errors)")
     pixels = as_points(pixels, "pixels")
     arrays = _box_search(cal, delta, pixels, int(random_starts), rng)
     return BoxWorstCase(pixels, *arrays, delta, cal.rect, np.array(cal.calibration_quad))
