@@ -470,3 +470,152 @@ def plot_error_growth(rows, references, *, unit: str = "cm"):
     axes[0].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     return fig
+
+
+# -- posterior (mcmc) --
+
+
+def plot_corner(posterior, *, unit: str = "cm", bins: int = 40):
+    """Corner plot of the eight parameters' posterior (floorcal.Posterior).
+
+    Each parameter is shown in the fit's linearized standard deviations from the
+    least-squares value, (theta - theta_LS) / sigma_LS, so that every panel has the same
+    scale and the linearized Gaussian is the unit normal (drawn in red on the diagonal;
+    the red circles below it are its 1- and 2-sigma contours when the parameters are
+    uncorrelated). Where the posterior is Gaussian and agrees with the linearization,
+    the histograms follow the red curves.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    from .projective import PARAMETER_NAMES
+    from .report import parameter_units
+
+    fit = posterior.fit
+    sigma = fit.std
+    z = (posterior.samples - fit.map.as_vector()) / sigma
+    z_lin = np.linalg.cholesky(fit.covariance / np.outer(sigma, sigma))  # correlation factor
+    units = parameter_units(unit)
+    intervals = posterior.intervals()
+    n = z.shape[1]
+    fig, axes = plt.subplots(n, n, figsize=(11, 11))
+    low, high = np.percentile(z, 0.5, axis=0), np.percentile(z, 99.5, axis=0)
+    span = np.maximum(high - low, 1e-12)
+    low, high = low - 0.1 * span, high + 0.1 * span
+    t = np.linspace(0, 2 * np.pi, 100)
+    circle = np.stack([np.cos(t), np.sin(t)])
+    for i in range(n):
+        for j in range(n):
+            ax = axes[i, j]
+            if j > i:
+                ax.set_visible(False)
+                continue
+            if i == j:
+                ax.hist(z[:, i], bins=bins, range=(low[i], high[i]), density=True, color="tab:blue",
+                        histtype="stepfilled", alpha=0.6)
+                grid = np.linspace(low[i], high[i], 200)
+                ax.plot(grid, np.exp(-0.5 * grid**2) / np.sqrt(2 * np.pi), color="tab:red", lw=1.0)
+                lo, mid, hi = np.quantile(z[:, i], [0.025, 0.5, 0.975])
+                for v in (lo, mid, hi):
+                    ax.axvline(v, color="k", lw=0.7, ls="--" if v != mid else "-")
+                ax.set_yticks([])
+                lo_i, mid_i, hi_i = intervals[i]
+                ax.set_title(f"{PARAMETER_NAMES[i]} = {mid_i:.4g}\n[{lo_i:.4g}, {hi_i:.4g}] "
+                             f"{units[PARAMETER_NAMES[i]]}", fontsize=7)
+            else:
+                ax.hist2d(z[:, j], z[:, i], bins=bins, range=[[low[j], high[j]], [low[i], high[i]]],
+                          cmap="Blues", cmin=1)
+                # The linearized Gaussian's 1- and 2-sigma contours in this pair.
+                C = (z_lin @ z_lin.T)[np.ix_([j, i], [j, i])]
+                L = np.linalg.cholesky(C + 1e-12 * np.eye(2))
+                for k in (1.0, 2.0):
+                    ax.plot(*(k * L @ circle), color="tab:red", lw=0.7)
+                ax.plot(0, 0, "+", color="tab:red", ms=6)
+                ax.set_ylim(low[i], high[i])
+            ax.set_xlim(low[j], high[j])
+            ax.tick_params(labelsize=6)
+            if i < n - 1:
+                ax.set_xticklabels([])
+            else:
+                ax.set_xlabel(f"{PARAMETER_NAMES[j]} [sigma]", fontsize=8)
+            if j == 0 and i > 0:
+                ax.set_ylabel(f"{PARAMETER_NAMES[i]} [sigma]", fontsize=8)
+            elif i != j:
+                ax.set_yticklabels([])
+    fig.suptitle(f"posterior of the eight parameters, in linearized standard deviations from the "
+                 f"least-squares fit (red: the linearized Gaussian)\n{posterior.n_samples} samples, "
+                 f"{posterior.n_walkers} walkers x {posterior.n_steps} steps, acceptance "
+                 f"{np.mean(posterior.acceptance_fraction):.2f}, tau {posterior.autocorr_time.max():.0f} steps",
+                 fontsize=9)
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.06, top=0.92, wspace=0.08, hspace=0.25)
+    return fig
+
+
+def plot_posterior_field(field, fit=None, *, unit: str = "cm"):
+    """The MCMC floor error over the frame (floorcal.PosteriorField), in two panels.
+
+    Left: the 95% credible floor error (radius of the circle around the estimate holding
+    95% of the posterior floor points). Right: the far reach of the 95% interval of x
+    over its near reach, ``dx_plus / dx_minus``: 1 where the posterior is symmetric,
+    large where it has a long tail away from the camera (near the horizon).
+    """
+    fig, (left, right) = _figure(2, width=5.4, height=4.4)
+    H = getattr(fit, "map", None)
+    plot_field(field.radius95, field.grid, field.frame, ax=left, unit=unit, H=H,
+               title="MCMC: 95% credible floor error", label="95% floor error radius")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        skew = field.dx_plus / field.dx_minus
+    finite = skew[np.isfinite(skew)]
+    ladder = np.array([0.2, 0.33, 0.5, 0.67, 0.8, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0, 3.0, 5.0, 10.0, 100.0])
+    low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.9, 1.1)
+    first = max(0, int(np.searchsorted(ladder, low, side="right")) - 1)
+    last = min(len(ladder), int(np.searchsorted(ladder, high, side="left")) + 1)
+    levels = ladder[first:max(last, first + 2)]
+    plot_field(skew, field.grid, field.frame, ax=right, unit="ratio", levels=levels, H=H,
+               title="tail of x: far reach / near reach of its 95% interval", label="dx+ / dx-",
+               cmap="magma")
+    if fit is not None and hasattr(fit, "correspondences"):
+        for ax in (left, right):
+            ax.plot(*fit.correspondences.image_pq.T, "o", ms=3, mfc="white", mec="k", mew=0.5)
+            ax.set_xlim(0, field.frame[0])
+            ax.set_ylim(field.frame[1], 0)
+    fig.tight_layout()
+    return fig
+
+
+def plot_comparison(comparison):
+    """The worst-case, linearized and MCMC floor errors side by side on one colour scale
+    (floorcal.compare.Comparison)."""
+    c = comparison
+    titles = [f"(a) worst case, exact 4-corner calibration,\nvertex errors +-{c.delta:g} {c.unit}",
+              "(b) least squares, linearized 95%", "(c) least squares, MCMC 95% credible"]
+    fig = plot_fields_side_by_side([c.worst_case, c.linearized, c.mcmc], c.grid, c.frame, titles,
+                                   unit=c.unit, label="floor error radius", H=c.fit.map)
+    for ax in fig.axes[1:3]:  # the panels (b) and (c); the colour bars come after them
+        ax.plot(*c.fit.correspondences.image_pq.T, "o", ms=3, mfc="white", mec="k", mew=0.5)
+        ax.set_xlim(0, c.frame[0])
+        ax.set_ylim(c.frame[1], 0)
+    return fig
+
+
+def write_posterior_figures(posterior, out, *, frame, unit: str = "cm", step: float | None = None,
+                            dpi: int = 90):
+    """Write ``posterior.png`` (the corner plot) and ``posterior_field.png`` (the MCMC
+    floor error over the frame) to the folder `out`; return the posterior field.
+
+    `step` is the grid spacing in pixels (default: 1/100 of the frame's longer side).
+    """
+    from pathlib import Path
+
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    step = max(frame) / 100.0 if step is None else step
+    field = posterior.uncertainty_field(frame, step)
+    for name, fig in (("posterior.png", plot_corner(posterior, unit=unit)),
+                      ("posterior_field.png", plot_posterior_field(field, posterior.fit, unit=unit))):
+        fig.savefig(out / name, dpi=dpi)
+        plt.close(fig)
+    return field
