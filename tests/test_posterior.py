@@ -66,7 +66,7 @@ def test_log_posterior_is_the_fits_log_likelihood(noise):
     _, _, xy, pq = scene(sigma_px=0.5, sigma_floor=noise.get("sigma_floor"))
     fit = fit_points(xy, pq, **noise)
     logpost = _LogPosterior(fit)
-    theta = logpost.to_parameters(np.random.default_rng(3).normal(size=(16, 8)))
+    theta = logpost.to_paper(logpost.from_whitened(np.random.default_rng(3).normal(size=(16, 8))))
     mine = logpost.of_parameters(theta)
     theirs = fit.log_likelihood(theta)
     np.testing.assert_allclose(mine - mine[0], theirs - theirs[0], atol=ATOL_LOGP)
@@ -76,7 +76,7 @@ def test_errors_in_variables_likelihood_is_the_laplace_marginal():
     _, _, xy, pq = scene(sigma_px=0.5, sigma_floor=1.0)
     fit = fit_points(xy, pq, sigma_px=0.5, sigma_floor=1.0)
     logpost = _LogPosterior(fit)
-    theta = logpost.to_parameters(np.random.default_rng(4).normal(size=(16, 8)))
+    theta = logpost.to_paper(logpost.from_whitened(np.random.default_rng(4).normal(size=(16, 8))))
     mine = logpost.of_parameters(theta)
     theirs = fit.log_likelihood(theta, nuisance="marginal")
     profile = fit.log_likelihood(theta, nuisance="profile")
@@ -90,7 +90,7 @@ def test_free_noise_scale_is_marginalized_with_jeffreys_prior():
     fit = fit_points(xy, pq)  # no noise stated: one unknown pixel sigma
     assert fit.scale_estimated
     logpost = _LogPosterior(fit)
-    theta = logpost.to_parameters(np.random.default_rng(5).normal(size=(8, 8)))
+    theta = logpost.to_paper(logpost.from_whitened(np.random.default_rng(5).normal(size=(8, 8))))
     S = fit.cost(theta) * fit.noise_scale**2  # the residual sum at unit scale
     expected = -len(xy) * np.log(S)  # integral of s^-1 s^-2N exp(-S / 2 s^2) ds
     got = logpost.of_parameters(theta)

@@ -19,6 +19,7 @@ default scene of ``floorcal compare`` (the paper's camera calibrated from a 30 c
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +32,7 @@ from .fields import frame_grid, summarize
 from .fit import FitResult, fit_map
 from .posterior import Posterior, PosteriorField, gaussian_radius, sample_posterior
 from .projective import ProjectiveMap
+from .synthetic import Camera
 
 #: The three methods, in the order they are reported.
 METHODS = ("worst_case", "linearized", "mcmc")
@@ -130,6 +132,26 @@ class Scene:
     description: str
 
 
+def _grid_scene(truth: ProjectiveMap, frame, x, y, sigma_floor, sigma_px, rng, unit: str,
+                what: str) -> Scene:
+    """The floor points of the grid x times y whose pixels lie in the frame, measured."""
+    xy = np.array([[a, b] for a in x for b in y], dtype=float)
+    pq = truth.to_image(xy)
+    inside = (truth.in_front(xy) & (pq[:, 0] >= 0) & (pq[:, 0] <= frame[0])
+              & (pq[:, 1] >= 0) & (pq[:, 1] <= frame[1]))
+    xy, pq = xy[inside], pq[inside]
+    seed_text = str(rng) if isinstance(rng, (int, np.integer)) else "a given generator"
+    rng = np.random.default_rng(rng)
+    measured_xy = xy + rng.normal(0.0, sigma_floor, xy.shape) if sigma_floor else xy
+    measured_pq = pq + rng.normal(0.0, sigma_px, pq.shape) if sigma_px else pq
+    corr = Correspondences.from_sigmas(measured_xy, measured_pq, sigma_px or None, sigma_floor or None)
+    description = (f"{what}, {len(xy)} floor points every {x[1] - x[0]:g} {unit} over the field of "
+                   f"view, floor noise {sigma_floor:g} {unit}, pixel noise {sigma_px:g} px (seed {seed_text})")
+    quad = corner_quad(truth, frame) if truth.sees_floor(
+        np.array([[0.0, 0.0], [frame[0], 0.0]])).all() else np.full((4, 2), np.nan)
+    return Scene(truth, (float(frame[0]), float(frame[1])), quad, xy, corr, unit, description)
+
+
 def worked_example_scene(*, grid_step: float = GRID_STEP, sigma_floor: float = SIGMA_FLOOR,
                          sigma_px: float = SIGMA_PX, rng=SCENE_SEED) -> Scene:
     """The paper's camera calibrated by least squares from a grid of floor points.
@@ -144,24 +166,39 @@ def worked_example_scene(*, grid_step: float = GRID_STEP, sigma_floor: float = S
     example = worked_example()
     frame = (float(example.frame[0]), float(example.frame[1]))
     truth = exact_map(example.quad, frame=frame)
-    x = np.arange(grid_step, 20 * grid_step, grid_step)
-    x = x[x <= 2 * example.quad[:, 0].max()]
+    x = np.arange(grid_step, 2 * example.quad[:, 0].max() + grid_step / 2, grid_step)
     y_max = np.abs(example.quad[:, 1]).max() * 2
     y = np.arange(-np.floor(y_max / grid_step) * grid_step, y_max + grid_step / 2, grid_step)
-    xy = np.array([[a, b] for a in x for b in y])
-    pq = truth.to_image(xy)
-    inside = (truth.in_front(xy) & (pq[:, 0] >= 0) & (pq[:, 0] <= frame[0])
-              & (pq[:, 1] >= 0) & (pq[:, 1] <= frame[1]))
-    xy, pq = xy[inside], pq[inside]
-    seed_text = str(rng) if isinstance(rng, (int, np.integer)) else "a given generator"
-    rng = np.random.default_rng(rng)
-    measured_xy = xy + rng.normal(0.0, sigma_floor, xy.shape) if sigma_floor else xy
-    measured_pq = pq + rng.normal(0.0, sigma_px, pq.shape) if sigma_px else pq
-    corr = Correspondences.from_sigmas(measured_xy, measured_pq, sigma_px or None, sigma_floor or None)
-    description = (f"the worked example's camera ({frame[0]:g} x {frame[1]:g} px), {len(xy)} floor "
-                   f"points every {grid_step:g} {example.unit} over the field of view, floor noise "
-                   f"{sigma_floor:g} {example.unit}, pixel noise {sigma_px:g} px (seed {seed_text})")
-    return Scene(truth, frame, np.array(example.quad, dtype=float), xy, corr, example.unit, description)
+    scene = _grid_scene(truth, frame, x, y, sigma_floor, sigma_px, rng, example.unit,
+                        f"the worked example's camera ({frame[0]:g} x {frame[1]:g} px)")
+    return dataclasses.replace(scene, quad=np.array(example.quad, dtype=float))
+
+
+#: The near-horizon scene: a robot camera HORIZON_CAMERA (cm, px) calibrated from a grid
+#: out to HORIZON_REACH cm; its horizon crosses the frame at q = 154 px.
+HORIZON_CAMERA = Camera(height=40.0, pitch_deg=12.0, focal_px=400.0, size=(640, 480))
+HORIZON_REACH = 210.0
+
+
+def horizon_scene(*, grid_step: float = GRID_STEP, sigma_floor: float = SIGMA_FLOOR,
+                  sigma_px: float = SIGMA_PX, rng=SCENE_SEED) -> Scene:
+    """A forward-looking robot camera whose horizon crosses the frame, calibrated nearby.
+
+    :data:`HORIZON_CAMERA` (40 cm high, pitched 12 degrees down, 640 x 480 px, focal
+    length 400 px): the horizon crosses the frame at q = 154 px. Floor points every
+    `grid_step` cm out to 210 cm (44 points with the default grid) whose pixels lie in the
+    frame, with floor noise `sigma_floor` cm and pixel noise `sigma_px` px. The floor
+    points of pixels a few rows below the horizon lie 10 to 60 m away, where the
+    calibration is an extrapolation by a factor 5 to 30 and the error of a floor
+    point is 5 to 30% of its distance. Its ``quad`` is NaN: the paper's four-corner
+    calibration cannot see the frame's top corners.
+    """
+    truth = HORIZON_CAMERA.floor_map()
+    x = np.arange(grid_step, HORIZON_REACH + grid_step / 2, grid_step)
+    y = np.arange(-20 * grid_step, 20 * grid_step + grid_step / 2, grid_step)
+    return _grid_scene(truth, HORIZON_CAMERA.size, x, y, sigma_floor, sigma_px, rng, "cm",
+                       "a robot camera 40 cm high pitched 12 degrees down (640 x 480 px, the horizon "
+                       "at q = 154 px)")
 
 
 @dataclass(frozen=True, eq=False)

@@ -81,13 +81,30 @@ def _inverse_2x2_entries(cov: np.ndarray):
     return c / det, -b / det, a / det
 
 
+def _normalization(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centroid and isotropic scale that give points a mean distance sqrt(2) from 0."""
+    centre = points.mean(axis=0)
+    spread = float(np.mean(np.hypot(*(points - centre).T)))
+    return centre, math.sqrt(2.0) / spread
+
+
+def _matrices(theta: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) matrices of (K, 8) parameter vectors, last entry 1."""
+    M = np.empty((len(theta), 9))
+    M[:, :8] = theta
+    M[:, 8] = 1.0
+    return M.reshape(-1, 3, 3)
+
+
 class _LogPosterior:
     """The log-posterior of the eight parameters, vectorized over walkers.
 
-    The model is the fit's (see :func:`sample_posterior`, Notes). Parameters arrive
-    whitened: theta = theta_hat + L u, with L L^T the fit's covariance, so the walkers
-    see a problem of unit scale in every direction (emcee's moves are affine invariant:
-    this does not change how they mix, only the chain's conditioning).
+    The model is the fit's (see :func:`sample_posterior`, Notes). It is evaluated in
+    normalized coordinates: floor points and pixels moved to their centroids and scaled
+    to unit spread, the map's matrix there scaled so that the depth of the floor
+    centroid is 1 (its parameters theta_n; the prior is flat in them). The walkers see
+    theta_n whitened, theta_n = theta_n_hat + B u with B B^T the fit's covariance
+    carried to theta_n, a problem of unit scale in every direction.
     """
 
     def __init__(self, fit: FitResult):
@@ -99,7 +116,11 @@ class _LogPosterior:
         self.free_scale = bool(fit.scale_estimated)
         self.scale2 = 1.0 if self.free_scale else float(fit.noise_scale) ** 2
         x, p = corr.floor_xy[use], corr.image_pq[use]
-        # Homogeneous floor points and pixels (N, 3), transposed for matrix products.
+        self.floor_centre, self.floor_scale = _normalization(x)
+        self.image_centre, self.image_scale = _normalization(p)
+        x = (x - self.floor_centre) * self.floor_scale
+        p = (p - self.image_centre) * self.image_scale
+        # Homogeneous floor points and pixels (3, N), for matrix products.
         self.xh = np.column_stack([x, np.ones(self.n)]).T.copy()
         self.ph = np.column_stack([p, np.ones(self.n)]).T.copy()
         self.p, self.q = p[:, 0].copy(), p[:, 1].copy()
@@ -107,8 +128,8 @@ class _LogPosterior:
         cov_px = corr.cov_px
         if cov_px is None and corr.cov_floor is None:
             cov_px = np.broadcast_to(np.eye(2), (corr.n, 2, 2))
-        self.cov_px = None if cov_px is None else np.asarray(cov_px)[use]
-        self.cov_floor = None if corr.cov_floor is None else np.asarray(corr.cov_floor)[use]
+        self.cov_px = None if cov_px is None else np.asarray(cov_px)[use] * self.image_scale**2
+        self.cov_floor = None if corr.cov_floor is None else np.asarray(corr.cov_floor)[use] * self.floor_scale**2
         if self.model == "pixel":
             self.i00, self.i01, self.i11 = _inverse_2x2_entries(self.cov_px)
         elif self.model == "floor":
@@ -117,7 +138,7 @@ class _LogPosterior:
             cp, cf = self.cov_px, self.cov_floor
             self.cp00, self.cp01, self.cp11 = cp[:, 0, 0], cp[:, 0, 1], cp[:, 1, 1]
             self.cf00, self.cf01, self.cf11 = cf[:, 0, 0], cf[:, 0, 1], cf[:, 1, 1]
-        self.theta_hat = fit.map.as_vector()
+        theta_hat = fit.map.as_vector()
         cov = 0.5 * (fit.covariance + fit.covariance.T)
         if not np.isfinite(cov).all():
             raise InputError(
@@ -126,27 +147,62 @@ class _LogPosterior:
                 "give more points or state the noise"
             )
         try:
-            self.L = np.linalg.cholesky(cov)
+            L = np.linalg.cholesky(cov)
         except np.linalg.LinAlgError:
             raise InputError("the fit's covariance is not positive definite: its points do not "
                              "determine the map") from None
+        self.theta_n_hat = self.to_normalized(theta_hat[None])[0]
+        # B = d theta_n / d theta @ L by central differences along L's columns (steps of
+        # 1e-4 standard deviations: the error is ~1e-8 relative, the map being smooth).
+        h = 1e-4
+        plus = self.to_normalized(theta_hat + h * L.T)
+        minus = self.to_normalized(theta_hat - h * L.T)
+        self.B = ((plus - minus) / (2 * h)).T
 
-    def to_parameters(self, u: np.ndarray) -> np.ndarray:
-        """Whitened (K, 8) -> the paper's parameters (K, 8)."""
-        return self.theta_hat + u @ self.L.T
+    # -- parametrizations -----------------------------------------------------------------
+
+    def _transforms(self):
+        cf, sf, ci, si = self.floor_centre, self.floor_scale, self.image_centre, self.image_scale
+        T_floor = np.array([[sf, 0.0, -sf * cf[0]], [0.0, sf, -sf * cf[1]], [0.0, 0.0, 1.0]])
+        T_image = np.array([[si, 0.0, -si * ci[0]], [0.0, si, -si * ci[1]], [0.0, 0.0, 1.0]])
+        return T_floor, T_image
+
+    def to_normalized(self, theta: np.ndarray) -> np.ndarray:
+        """The paper's parameters (K, 8) -> normalized (K, 8) (depth of the floor centroid 1)."""
+        T_floor, T_image = self._transforms()
+        M = T_image @ (self.front * _matrices(theta)) @ np.linalg.inv(T_floor)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (M.reshape(-1, 9) / M[:, 2, 2, None])[:, :8]
+
+    def to_paper(self, theta_n: np.ndarray) -> np.ndarray:
+        """Normalized parameters (K, 8) -> the paper's (K, 8), H[2, 2] = 1."""
+        T_floor, T_image = self._transforms()
+        M = np.linalg.inv(T_image) @ _matrices(theta_n) @ T_floor
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (M.reshape(-1, 9) / M[:, 2, 2, None])[:, :8]
+
+    def from_whitened(self, u: np.ndarray) -> np.ndarray:
+        """Whitened (K, 8) -> normalized parameters (K, 8)."""
+        return self.theta_n_hat + u @ self.B.T
+
+    def floor_xy(self, theta_n: np.ndarray, pq: np.ndarray):
+        """Floor points x, y (M, K), floor units, of pixels (M, 2) under maps (K, 8)."""
+        x, y = _floor_of_samples(theta_n, 1, (pq - self.image_centre) * self.image_scale)
+        return x / self.floor_scale + self.floor_centre[0], y / self.floor_scale + self.floor_centre[1]
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
-        return self.of_parameters(self.to_parameters(np.atleast_2d(u)))
+        return self.of_normalized(self.from_whitened(np.atleast_2d(u)))
+
+    def of_parameters(self, theta: np.ndarray) -> np.ndarray:
+        """The log-posterior (K,) at the paper's parameters (K, 8), up to a constant."""
+        return self.of_normalized(self.to_normalized(theta))
 
     def chi2(self, theta: np.ndarray):
         """(S, logdet): the sum of squared normalized residuals (K,) at noise scale 1 and
         the sum of the log-determinants of the effective covariances (K,) (0 unless the
         noise is on both planes); +inf where a point is behind the camera."""
         k = len(theta)
-        M = np.empty((k, 9))
-        M[:, :8] = theta
-        M[:, 8] = 1.0
-        M = (self.front * M).reshape(k, 3, 3)  # depth > 0 in front
+        M = _matrices(theta)  # normalized: depth > 0 in front
         logdet = 0.0
         with np.errstate(divide="ignore", invalid="ignore"):
             if self.model == "floor":
@@ -192,9 +248,9 @@ class _LogPosterior:
             logdet = np.where(bad, 0.0, logdet)
         return S, logdet
 
-    def of_parameters(self, theta: np.ndarray) -> np.ndarray:
-        """The log-posterior (K,) at the paper's parameters (K, 8), up to a constant."""
-        S, logdet = self.chi2(theta)
+    def of_normalized(self, theta_n: np.ndarray) -> np.ndarray:
+        """The log-posterior (K,) at normalized parameters (K, 8), up to a constant."""
+        S, logdet = self.chi2(theta_n)
         with np.errstate(divide="ignore"):
             if self.free_scale:
                 lp = -self.n * np.log(S) - 0.5 * logdet
@@ -379,9 +435,11 @@ class Posterior:
     seed: int
     elapsed_s: float
     _logpost: _LogPosterior = field(repr=False)
+    _samples_n: np.ndarray = field(repr=False)
 
     def __post_init__(self):
-        for name in ("samples", "log_prob", "noise_scale_samples", "acceptance_fraction", "autocorr_time"):
+        for name in ("samples", "log_prob", "noise_scale_samples", "acceptance_fraction", "autocorr_time",
+                     "_samples_n"):
             value = getattr(self, name)
             if value is not None:
                 value.flags.writeable = False
@@ -445,7 +503,7 @@ class Posterior:
         """
         pq = _as_coordinates(image_pq, "image_pq")
         flat = pq.reshape(-1, 2)
-        x, y = _floor_of_samples(self._field_samples(max_samples), self.fit.map.front, flat)
+        x, y = self._logpost.floor_xy(self._field_samples(max_samples), flat)
         return np.stack([x.T, y.T], axis=-1).reshape((x.shape[1],) + pq.shape)
 
     def floor_covariance(self, image_pq) -> np.ndarray:
@@ -463,7 +521,7 @@ class Posterior:
         """
         pq = _as_coordinates(image_pq, "image_pq")
         flat = pq.reshape(-1, 2)
-        x, y = _floor_of_samples(self.samples, self.fit.map.front, flat)
+        x, y = self._logpost.floor_xy(self._samples_n, flat)
         cov = _covariance_of(x, y)
         cov[~self.fit.map.sees_floor(flat)] = np.nan
         return cov.reshape(pq.shape[:-1] + (2, 2))
@@ -482,7 +540,7 @@ class Posterior:
         pq = _as_coordinates(image_pq, "image_pq")
         alpha = _check_level(level)
         flat = pq.reshape(-1, 2)
-        values = _interval_stats(self._field_samples(None), self.fit.map, flat, alpha)
+        values = _interval_stats(*self._logpost.floor_xy(self._samples_n, flat), self.fit.map, flat, alpha)
         return {k: v.reshape(pq.shape[:-1]) for k, v in values.items()}
 
     def uncertainty_field(self, frame, step: float = 1.0, *, level: float = 0.95,
@@ -509,8 +567,11 @@ class Posterior:
         flat = grid.reshape(-1, 2)
         samples = self._field_samples(max_samples)
         per_chunk = max(1, _FIELD_CHUNK // len(samples))
-        parts = [_interval_stats(samples, self.fit.map, flat[i:i + per_chunk], alpha, covariance=True)
-                 for i in range(0, len(flat), per_chunk)]
+        parts = []
+        for i in range(0, len(flat), per_chunk):
+            chunk = flat[i:i + per_chunk]
+            parts.append(_interval_stats(*self._logpost.floor_xy(samples, chunk), self.fit.map, chunk, alpha,
+                                         covariance=True))
         values = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
         shape = grid.shape[:-1]
         cov = values["covariance"].reshape(shape + (2, 2))
@@ -523,12 +584,13 @@ class Posterior:
             values["beyond_horizon"].reshape(shape), float(level))
 
     def _field_samples(self, max_samples: int | None) -> np.ndarray:
+        """Normalized parameters of at most `max_samples` samples, evenly spaced."""
         if max_samples is None or max_samples >= len(self.samples):
-            return self.samples
+            return self._samples_n
         if not (isinstance(max_samples, (int, np.integer)) and max_samples >= 2):
             raise InputError(f"max_samples must be an integer >= 2, got {max_samples!r}")
         index = np.linspace(0, len(self.samples) - 1, int(max_samples)).round().astype(int)
-        return self.samples[index]
+        return self._samples_n[index]
 
     # -- reports -----------------------------------------------------------------------
 
@@ -635,10 +697,9 @@ def _covariance_of(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return cov
 
 
-def _interval_stats(samples: np.ndarray, fitted: ProjectiveMap, pq: np.ndarray, alpha: float,
+def _interval_stats(x: np.ndarray, y: np.ndarray, fitted: ProjectiveMap, pq: np.ndarray, alpha: float,
                     covariance: bool = False) -> dict:
-    """Quantile summaries of the floor points of pixels (M, 2) under the samples."""
-    x, y = _floor_of_samples(samples, fitted.front, pq)  # (M, K)
+    """Quantile summaries of the floor points x, y (M, K) of pixels (M, 2) (overwritten)."""
     estimate = fitted.to_floor(pq)
     k = x.shape[1]
     # Order statistics without interpolation (the inverse empirical CDF), so infinite
@@ -906,15 +967,16 @@ def sample_posterior(fit: FitResult, *, n_walkers: int = 32, n_steps: int | None
         warnings.warn(message, ChainTooShortWarning, stacklevel=2)
     u = sampler.get_chain(discard=burn, thin=thin, flat=True)
     log_prob = sampler.get_log_prob(discard=burn, thin=thin, flat=True)
-    samples = logpost.to_parameters(u)
+    samples_n = logpost.from_whitened(u)
+    samples = logpost.to_paper(samples_n)
     noise_samples = None
     if logpost.free_scale:
-        S, _ = logpost.chi2(samples)
+        S, _ = logpost.chi2(samples_n)
         chi2 = np.random.default_rng(seed_value + 1).chisquare(2 * logpost.n, size=len(S))
         noise_samples = np.sqrt(S / chi2)
     return Posterior(fit, samples, log_prob, noise_samples, sampler.acceptance_fraction.copy(), tau,
                      n_walkers, steps, burn, thin, converged,
-                     "marginal" if logpost.free_scale else "fixed", seed_value, elapsed, logpost)
+                     "marginal" if logpost.free_scale else "fixed", seed_value, elapsed, logpost, samples_n)
 
 
 def _progress_bar(total: int, initial: int = 0):
