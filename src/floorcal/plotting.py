@@ -619,3 +619,76 @@ def write_posterior_figures(posterior, out, *, frame, unit: str = "cm", step: fl
         fig.savefig(out / name, dpi=dpi)
         plt.close(fig)
     return field
+
+
+def plot_interval_tails(distance, estimate, linear_halfwidth, low, high, *, unit: str = "cm", ax=None,
+                        title: str | None = None):
+    """95% intervals of x along a line of pixels toward the horizon, linearized and MCMC.
+
+    Parameters
+    ----------
+    distance : (n,) array, floor units
+        The true floor x of each pixel (the horizontal axis).
+    estimate : (n,) array, floor units
+        The least-squares floor x.
+    linear_halfwidth : (n,) array, floor units
+        1.96 times the linearized standard deviation.
+    low, high : (n,) arrays, floor units
+        The MCMC equal-tailed interval (high may be inf: some samples see no floor).
+
+    The reaches are drawn relative to the distance, so that errors of a few per cent at
+    2 m and of tens of per cent at 40 m share one axis.
+    """
+    if ax is None:
+        fig, (ax,) = _figure(1, width=6.0, height=4.2)
+    else:
+        fig = ax.figure
+    d = np.asarray(distance, dtype=float)
+    far = np.where(np.isfinite(high), high - estimate, np.nan) / d
+    near = (estimate - np.asarray(low)) / d
+    ax.plot(d, 100 * far, "o-", color="tab:blue", label="MCMC: far reach (x_high - x)")
+    ax.plot(d, -100 * near, "o-", color="tab:cyan", label="MCMC: near reach (x_low - x)")
+    ax.plot(d, 100 * np.asarray(linear_halfwidth) / d, "s--", color="tab:red", label="linearized: +-1.96 sigma")
+    ax.plot(d, -100 * np.asarray(linear_halfwidth) / d, "s--", color="tab:red")
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_xscale("log")
+    ax.set_xlabel(f"distance of the floor point seen [{unit}]")
+    ax.set_ylabel("95% interval of x, relative to the distance [%]")
+    ax.grid(True, which="both", lw=0.3, color="0.85")
+    ax.legend(fontsize=7, loc="upper left")
+    if title:
+        ax.set_title(title, fontsize=9)
+    return fig
+
+
+def plot_coverage(rows, *, ax=None, title: str | None = None):
+    """Coverage of 95% intervals, linearized beside MCMC, one pair of bars per row.
+
+    Parameters
+    ----------
+    rows : list of (label, linearized, mcmc, trials)
+        Coverages as fractions; `trials` sets the binomial error bars (2 standard errors).
+    """
+    if ax is None:
+        fig, (ax,) = _figure(1, width=6.0, height=4.2)
+    else:
+        fig = ax.figure
+    labels = [r[0] for r in rows]
+    k = np.arange(len(rows))
+    for offset, index, colour, name in ((-0.2, 1, "tab:red", "linearized"), (0.2, 2, "tab:blue", "MCMC")):
+        values = np.array([r[index] for r in rows])
+        errors = 2 * np.sqrt(0.95 * 0.05 / np.array([r[3] for r in rows]))
+        ax.bar(k + offset, 100 * values, width=0.38, color=colour, label=name, yerr=100 * errors,
+               error_kw=dict(lw=0.8, capsize=2))
+    ax.axhline(95, color="k", lw=0.8)
+    ax.axhspan(92, 98, color="0.9", zorder=0, label="95% +- 3%")
+    ax.set_xticks(k)
+    ax.set_xticklabels(labels, rotation=30, ha="right", fontsize=8)
+    low = min(80.0, 100 * min(min(r[1], r[2]) for r in rows) - 3)
+    ax.set_ylim(low, 100)
+    ax.set_ylabel("true floor point inside the 95% interval [%]")
+    ax.legend(fontsize=7, loc="lower left")
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig

@@ -150,6 +150,10 @@ def run(args) -> int:
         raise InputError(f"--delta must be a positive length, got {args.delta!r}")
     if args.step is not None and not (math.isfinite(args.step) and args.step > 0):
         raise InputError(f"--step must be a positive number of pixels, got {args.step!r}")
+    if args.walkers < 16:
+        raise InputError(f"--walkers: n_walkers must be at least 16 (twice the 8 parameters), got {args.walkers}")
+    if args.steps is not None and args.steps < 1:
+        raise InputError(f"--steps: n_steps must be at least 1, got {args.steps}")
     out = prepare_out_dir(args.out, [FIGURE, *POSTERIOR_FIGURES], args.force)
     progress = True if args.progress else None
 
