@@ -67,8 +67,8 @@ LINEAR_RTOL = 1e-5
 # Pixels per block of work: small enough that a block's float32 buffers (about 1 MB)
 # stay in the 2 MB L2 cache, large enough that numpy's per-call overhead and the
 # interpreter lock stay small beside the arithmetic. Measured on a 1920 x 1080 frame
-# with two threads: 2^14 pixels takes the least CPU time (2.6 s), 2^16 a third more and
-# 2^17 60 % more.
+# with two threads: 2^14 pixels takes the least CPU time (2.2-2.6 s), 2^16 a third more
+# and 2^17 60 % more.
 _BLOCK_PIXELS = 1 << 14
 
 
@@ -689,15 +689,6 @@ def _run_blocks(work, blocks) -> None:
             pass
 
 
-def _frame_grid(frame, step: float) -> np.ndarray:
-    """fields.frame_grid without the row or column past the frame's edge it adds when
-    `step` does not divide the frame's size."""
-    grid = frame_grid(frame, step)
-    columns = int(np.sum(grid[0, :, 0] <= frame[0]))
-    rows = int(np.sum(grid[:, 0, 1] <= frame[1]))
-    return grid if grid.shape[:2] == (rows, columns) else grid[:rows, :columns].copy()
-
-
 def _grid_axes(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return grid[0, :, 0].copy(), grid[:, 0, 1].copy()
 
@@ -1009,8 +1000,8 @@ def error_field(quad, frame, *, delta: float = 1.0, rect=None, method: str = "ex
     linear forms u, v, w per map over blocks of rows, in float32 on the differences from
     the nominal forms and on all cores, and each pixel's winning vector is evaluated again
     in float64 (the reported maxima may fall short by ``SCAN_RTOL`` relative where two
-    vectors nearly tie). A 1920 x 1080 frame takes about 2.7 s of CPU time, 1.4 s on two
-    idle cores; the linearized field a tenth of that (benchmarks/bench_error_field.py).
+    vectors nearly tie). A 1920 x 1080 frame costs about 2.4 s of CPU time, the linearized
+    field about 0.2 s (benchmarks/bench_error_field.py).
 
     Examples
     --------
@@ -1024,7 +1015,7 @@ def error_field(quad, frame, *, delta: float = 1.0, rect=None, method: str = "ex
     cal = _calibration(quad, frame, rect)
     delta = as_positive(delta, "delta (the size of the calibration errors)")
     unit = check_unit(unit)
-    grid = _frame_grid(cal.frame, step)
+    grid = frame_grid(cal.frame, step)
     p, q = _grid_axes(grid)
     notes = {}
     reference = _reference_pixel(cal)
