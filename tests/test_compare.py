@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from floorcal import InputError, error_field, exact_map, fit_map, worked_example
+from floorcal import InputError, error_field, exact_map, fit_map
 from floorcal.cli import main
 from floorcal.compare import (
     METHODS,

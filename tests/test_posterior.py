@@ -271,6 +271,8 @@ def test_bad_input(pixel_fit):
             sample_posterior(pixel_fit, n_steps=steps)
     with pytest.raises(InputError, match="whole number"):
         sample_posterior(pixel_fit, n_steps=100.5)
+    with pytest.raises(InputError, match="seed must be"):
+        sample_posterior(pixel_fit, n_steps=100, seed=-1)
     with pytest.raises(InputError, match="level"):
         gaussian_radius(np.eye(2), 1.5)
 
@@ -320,3 +322,37 @@ def test_gaussian_radius_against_monte_carlo():
         # Binomial standard error of the share at 400k draws: 3.4e-4.
         assert abs(np.mean(np.linalg.norm(draws, axis=1) <= r) - 0.95) < 1.5e-3
     assert np.isnan(gaussian_radius(np.full((2, 2), np.nan)))
+
+
+# -- calibration (a small version of benchmarks/bench_posterior_coverage.py) ----------------
+
+
+@pytest.mark.slow
+def test_credible_intervals_cover_the_truth_near_the_horizon():
+    from floorcal.compare import HORIZON_CAMERA, horizon_scene
+
+    truth = HORIZON_CAMERA.floor_map()
+    # Pixels 4 and 11 rows below the horizon, seeing the floor 40 and 15 m away (the
+    # calibration reaches 2.1 m): floor errors of ~20% and ~7% of the distance.
+    far_floor = np.array([[4000.0, 0.0], [1500.0, 0.0]])
+    pixels = truth.to_image(far_floor)
+    inside, tails = [], []
+    for trial in range(30):
+        fit = fit_points_of(horizon_scene(rng=500 + trial))
+        post = sample_posterior(fit, seed=trial)
+        interval = post.floor_interval(pixels)
+        inside.append((interval["x_low"] <= far_floor[:, 0]) & (far_floor[:, 0] <= interval["x_high"]))
+        tails.append((interval["x_high"] - interval["x"]) / (interval["x"] - interval["x_low"]))
+    coverage = np.mean(inside)
+    # 60 pixel-trials: a true 95% coverage falls below 85% with odds under 1e-3 (binomial,
+    # even counting the two pixels of a trial as one).
+    assert 0.85 <= coverage <= 1.0
+    # The posterior of the 40 m point is skewed away from the camera (a ratio u / w whose
+    # denominator is 20% uncertain): its far reach is well beyond its near reach.
+    assert np.median(np.array(tails)[:, 0]) > 1.3
+
+
+def fit_points_of(scene):
+    from floorcal import fit_map
+
+    return fit_map(scene.correspondences)

@@ -397,7 +397,8 @@ class Posterior:
         The least-squares fit the posterior was sampled for (its inputs and model).
     samples : (n, 8) ndarray
         Samples after burn-in and thinning, order a1, b1, c1, a2, b2, c2, a, b (units:
-        :func:`floorcal.report.parameter_units`).
+        :func:`floorcal.report.parameter_units`), each normalized so that H[2, 2] = 1 as
+        in :class:`~floorcal.ProjectiveMap`.
     log_prob : (n,) ndarray
         Log-posterior of each sample, up to a constant.
     noise_scale_samples : (n,) ndarray or None
@@ -631,9 +632,9 @@ class Posterior:
 
         units = parameter_units(unit)
         bounds = self.intervals(level)
-        lines = [f"posterior (emcee, {self.n_walkers} walkers x {self.n_steps} steps, burn-in "
-                 f"{self.burn_in}, thin {self.thin}: {self.n_samples} samples; noise scale "
-                 f"{'fixed' if self.noise == 'fixed' else 'free, Jeffreys prior, marginalized'}):",
+        noise = "fixed" if self.noise == "fixed" else "free, Jeffreys prior, marginalized"
+        lines = [(f"posterior (emcee, {self.n_walkers} walkers x {self.n_steps} steps, burn-in "
+                  f"{self.burn_in}, thin {self.thin}: {self.n_samples} samples; noise scale {noise}):"),
                  f"  {100 * level:g}% credible intervals (median [low, high]):"]
         for name, ls, (lo, m, hi) in zip(PARAMETER_NAMES, self.fit.map.as_vector(), bounds):
             lines.append(f"  {name:<2} = {m:>14.6g}  [{lo:.6g}, {hi:.6g}]  {units[name]}"
@@ -853,19 +854,30 @@ def sample_posterior(fit: FitResult, *, n_walkers: int = 32, n_steps: int | None
     Robust fits (Huber, Cauchy) use this Gaussian likelihood on their inliers (the
     outliers they flag are left out, as in their covariance).
 
-    The prior is flat in the eight parameters, over the maps that keep every used floor
-    point in front of the camera (and, for floor noise, every pixel on the floor's side
-    of the horizon). When the fit fixed the noise (``fit.scale_estimated`` False), s is
+    The prior is flat in the normalized parameters theta_n: the entries of the map's
+    matrix in coordinates where the floor points and the pixels have their centroid at 0
+    and a mean distance sqrt(2) from it (Hartley's normalization), scaled so that the
+    depth of the floor points' centroid is 1; it is restricted to the maps that keep
+    every used floor point in front of the camera (and, for floor noise, every pixel on
+    the floor's side of the horizon). A prior flat in the paper's own a1 .. b instead
+    would be improper whenever the floor origin lies far from the points (a robot's
+    origin under its camera): the likelihood stays nearly constant as the matrix entry
+    fixed to 1 becomes negligible (H[2, 2] -> 0 relative to the rest), and the walkers
+    drift off to infinity along it. Normalized, every direction is bounded by the data.
+    The two priors agree to first order where the posterior is Gaussian.
+
+    When the fit fixed the noise (``fit.scale_estimated`` False), s is
     ``fit.noise_scale``. When it estimated it, s is free with Jeffreys' prior 1/s,
     integrated out analytically: the posterior is proportional to S(theta)^(-N) for N
     points with 2N residuals (S the sum of squared normalized residuals at s = 1), and a
     draw of s given each sample is returned (s^2 = S / chi-square with 2N degrees of
     freedom).
 
-    The walkers start from the Laplace approximation N(theta_hat, covariance) of the
-    fit and move in whitened parameters u = L^-1 (theta - theta_hat) (L L^T the fit's
-    covariance). Burn-in is 2 autocorrelation times (the longest over the parameters),
-    thinning half the shortest. A chain shorter than 50 autocorrelation times after
+    The walkers start from the Laplace approximation of the fit (its estimate and
+    covariance, carried to theta_n) and move in whitened parameters u, theta_n =
+    theta_n_hat + B u with B B^T that covariance. Burn-in is 2 autocorrelation times
+    (the longest over the parameters), thinning half the shortest. A chain shorter than
+    50 autocorrelation times after
     burn-in warns with :class:`~floorcal.ChainTooShortWarning`.
 
     Raises
@@ -904,8 +916,12 @@ def sample_posterior(fit: FitResult, *, n_walkers: int = 32, n_steps: int | None
             "the likelihood's maximum (after "
             f"{fit.convergence.iterations} iterations); refit before sampling"
         )
-    rng = np.random.default_rng(seed)
-    seed_value = int(rng.integers(2**32 - 1)) if not isinstance(seed, (int, np.integer)) else int(seed)
+    if isinstance(seed, np.random.Generator):
+        seed_value = int(seed.integers(2**32 - 1))
+    elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0:
+        seed_value = int(seed)
+    else:
+        raise InputError(f"seed must be an integer >= 0 or a numpy.random.Generator, got {seed!r}")
     init_rng = np.random.default_rng(seed_value)
     start = init_rng.standard_normal((n_walkers, NDIM))
     lp0 = logpost(start)
@@ -924,13 +940,13 @@ def sample_posterior(fit: FitResult, *, n_walkers: int = 32, n_steps: int | None
     began = time.perf_counter()
     bar = None
     show = progress
-    state = emcee.State(start, log_prob=lp0)
+    start_state = emcee.State(start, log_prob=lp0)
     done = 0
     old_tau = None
     try:
         if show:
             bar = _progress_bar(total)
-        for state in sampler.sample(state, iterations=total, store=True):
+        for _ in sampler.sample(start_state, iterations=total, store=True):
             done += 1
             if bar is not None:
                 bar.update(1)
