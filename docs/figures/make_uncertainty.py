@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from floorcal import fit_map, gaussian_radius, sample_posterior
-from floorcal.compare import HORIZON_CAMERA, compare_worked_example, horizon_scene
+from floorcal.compare import compare_worked_example, horizon_scene
 from floorcal.plotting import (
     plot_comparison,
     plot_corner,
@@ -75,11 +75,9 @@ interval = post.floor_interval(pixels)
 C = fit.floor_covariance(pixels)
 half = 1.959963984540054 * np.sqrt(C[:, 0, 0])
 figure = plot_interval_tails(distances, interval["x"], half, interval["x_low"], interval["x_high"],
-                             title=f"{scene.correspondences.n} floor points out to 2.1 m; pixels of the centre "
-                             "column, from q = 235 px up to 3 px below the horizon")
+                             title=f"near the horizon: {scene.correspondences.n} floor points out to 2.1 m;\n"
+                             "pixels of the centre column, q = 235 px up to 3 px below the horizon")
 save(figure, "horizon_tails")
-horizon_field = post.uncertainty_field(HORIZON_CAMERA.size, 8.0)
-save(plot_posterior_field(horizon_field, fit), "horizon_field")
 numbers["near_horizon"] = {
     "description": scene.description,
     "pixels_q": pixels[:, 1].tolist(),
@@ -87,6 +85,8 @@ numbers["near_horizon"] = {
     "estimate_x": interval["x"].tolist(),
     "mcmc_x_low": interval["x_low"].tolist(),
     "mcmc_x_high": [v if np.isfinite(v) else None for v in interval["x_high"]],
+    "mcmc_near_reach": (interval["x"] - interval["x_low"]).tolist(),
+    "mcmc_far_reach": [v if np.isfinite(v) else None for v in interval["x_high"] - interval["x"]],
     "beyond_horizon": interval["beyond_horizon"].tolist(),
     "linearized_halfwidth_x": half.tolist(),
     "mcmc_radius": [v if np.isfinite(v) else None for v in interval["radius"]],

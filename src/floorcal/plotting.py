@@ -620,6 +620,8 @@ def plot_posterior_field(field, fit=None, *, unit: str = "cm"):
     plot_field(skew, field.grid, field.frame, ax=right, unit="ratio", levels=levels, H=H,
                title="tail of x: far reach / near reach of its 95% interval", label="dx+ / dx-",
                cmap="magma")
+    _mark_no_floor(left, field.grid, field.radius95)
+    _mark_no_floor(right, field.grid, field.radius95)
     if fit is not None and hasattr(fit, "correspondences"):
         for ax in (left, right):
             ax.plot(*fit.correspondences.image_pq.T, "o", ms=3, mfc="white", mec="k", mew=0.5)
@@ -627,6 +629,25 @@ def plot_posterior_field(field, fit=None, *, unit: str = "cm"):
             ax.set_ylim(field.frame[1], 0)
     fig.tight_layout()
     return fig
+
+
+def _mark_no_floor(ax, grid, values) -> None:
+    """Grey where the estimate sees no floor (NaN), hatched where the error is unbounded
+    (inf: more than 5% of the posterior samples see no floor there)."""
+    import matplotlib.patches as mpatches
+
+    values = np.asarray(values, dtype=float)
+    handles, labels = ax.get_legend_handles_labels()
+    for mask, style, label in ((np.isnan(values), dict(colors=["0.75"]), "sees no floor"),
+                               (np.isposinf(values), dict(colors="none", hatches=["////"]), "unbounded")):
+        if mask.any():
+            ax.contourf(grid[..., 0], grid[..., 1], mask.astype(float), levels=[0.5, 1.5], **style)
+            patch = (mpatches.Patch(facecolor="0.75") if label == "sees no floor"
+                     else mpatches.Patch(facecolor="none", edgecolor="k", hatch="////"))
+            handles.append(patch)
+            labels.append(label)
+    if handles:
+        ax.legend(handles, labels, loc="lower right", fontsize=7)
 
 
 def plot_comparison(comparison):
@@ -696,6 +717,9 @@ def plot_interval_tails(distance, estimate, linear_halfwidth, low, high, *, unit
     ax.plot(d, -100 * np.asarray(linear_halfwidth) / d, "s--", color="tab:red")
     ax.axhline(0, color="k", lw=0.6)
     ax.set_xscale("log")
+    ax.set_xticks(d)
+    ax.set_xticks([], minor=True)
+    ax.set_xticklabels([f"{v:g}" for v in d], fontsize=8)
     ax.set_xlabel(f"distance of the floor point seen [{unit}]")
     ax.set_ylabel("95% interval of x, relative to the distance [%]")
     ax.grid(True, which="both", lw=0.3, color="0.85")
