@@ -30,12 +30,13 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
+import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import emcee  # noqa: E402
 import numpy as np  # noqa: E402
 
-from floorcal import fit_points, sample_posterior  # noqa: E402
+from floorcal import ChainTooShortWarning, fit_points, sample_posterior  # noqa: E402
 from floorcal.posterior import _LogPosterior  # noqa: E402
 from floorcal.synthetic import Camera  # noqa: E402
 
@@ -101,7 +102,9 @@ def main(argv=None) -> int:
             rows = []
             for repeat in range(args.repeats):
                 cpu = time.process_time()
-                post = sample_posterior(fit, n_walkers=32, n_steps=5000, seed=repeat, moves=moves)
+                with warnings.catch_warnings():  # a short chain is recorded, not printed
+                    warnings.simplefilter("ignore", ChainTooShortWarning)
+                    post = sample_posterior(fit, n_walkers=32, n_steps=5000, seed=repeat, moves=moves)
                 cpu = time.process_time() - cpu
                 ess = float(post.effective_samples.min())
                 rows.append({"wall_s": post.elapsed_s, "cpu_s": cpu, "tau_max": float(post.autocorr_time.max()),
@@ -112,7 +115,7 @@ def main(argv=None) -> int:
             document["runs"][f"{model}, {move_name}"] = {"median": median, "repeats": rows}
             print(f"  {model:<7} {move_name:<8} {median['wall_s']:>7.2f} {median['cpu_s']:>6.2f} "
                   f"{median['tau_max']:>8.1f} {median['acceptance']:>7.3f} {median['ess_min']:>8.0f} "
-                  f"{median['ess_per_s']:>7.0f}")
+                  f"{median['ess_per_s']:>7.0f}{'' if median['all_converged'] else '  (chain < 50 tau)'}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(document, indent=1) + "\n")
     print(f"\nwrote {args.out}")

@@ -8,8 +8,8 @@ pixel noise), and sampled with floorcal.sample_posterior (adaptive length, 32 wa
   pixels at the frame's centre, bottom corners and edges.
 - "near horizon": a robot camera whose horizon crosses the 640 x 480 frame at q = 154 px,
   44 floor points out to 2.1 m; pixels in the centre column seeing the floor at 2, 8, 15,
-  25 and 40 m, and one to the side at 25 m. Those at 15 m and beyond are "near the
-  horizon" (3 to 10 rows below it; the floor error is 7 to 20% of the distance).
+  25, 40 and 60 m, and one to the side at 25 m. Those at 15 m and beyond are "near the
+  horizon" (3 to 11 rows below it; the floor error is 7 to 30% of the distance).
 
 For each pixel: whether the true floor point lies in the 95% interval of x, of y, and in
 the 95% circle around the estimate; linearized (x_hat +- 1.96 sigma, the Gaussian's 95%
@@ -51,8 +51,9 @@ def pixels_of(name: str) -> tuple[np.ndarray, list[str], np.ndarray]:
         labels = ["centre", "bottom-left", "bottom-right", "bottom", "top", "top-right"]
         return pixels, labels, np.zeros(len(pixels), bool)
     truth = HORIZON_CAMERA.floor_map()
-    floor = np.array([[200.0, 0.0], [800.0, 0.0], [1500.0, 0.0], [2500.0, 0.0], [4000.0, 0.0], [2500.0, 500.0]])
-    labels = ["x 2 m", "x 8 m", "x 15 m", "x 25 m", "x 40 m", "x 25 m, y 5 m"]
+    floor = np.array([[200.0, 0.0], [800.0, 0.0], [1500.0, 0.0], [2500.0, 0.0], [4000.0, 0.0], [6000.0, 0.0],
+                      [2500.0, 500.0]])
+    labels = ["x 2 m", "x 8 m", "x 15 m", "x 25 m", "x 40 m", "x 60 m", "x 25 m, y 5 m"]
     return truth.to_image(floor), labels, floor[:, 0] >= 1500.0
 
 

@@ -42,7 +42,7 @@ def add_parser(subparsers) -> None:
         help="the paper's worst case, the linearized and the MCMC floor errors side by side",
         description="Compare three answers to 'how wrong may the floor point of a pixel be?': "
         "the paper's worst case for the four-corner calibration, the least-squares fit's "
-        "linearized 95%% error, and its MCMC posterior's 95%% credible error.",
+        "linearized 95% error, and its MCMC posterior's 95% credible error.",
         epilog=EPILOG,
         formatter_class=VertexHelpFormatter,
     )
