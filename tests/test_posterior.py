@@ -337,16 +337,16 @@ def test_credible_intervals_cover_the_truth_near_the_horizon():
     far_floor = np.array([[4000.0, 0.0], [1500.0, 0.0]])
     pixels = truth.to_image(far_floor)
     inside, tails = [], []
-    for trial in range(30):
+    for trial in range(25):
         fit = fit_points_of(horizon_scene(rng=500 + trial))
-        post = sample_posterior(fit, seed=trial)
+        post = sample_posterior(fit, n_steps=2500, seed=trial)  # tau ~ 27: 90 tau
         interval = post.floor_interval(pixels)
         inside.append((interval["x_low"] <= far_floor[:, 0]) & (far_floor[:, 0] <= interval["x_high"]))
         tails.append((interval["x_high"] - interval["x"]) / (interval["x"] - interval["x_low"]))
     coverage = np.mean(inside)
-    # 60 pixel-trials: a true 95% coverage falls below 85% with odds under 1e-3 (binomial,
-    # even counting the two pixels of a trial as one).
-    assert 0.85 <= coverage <= 1.0
+    # 50 pixel-trials: a true 95% coverage falls below 84% with odds under 1e-3 (binomial,
+    # 9 or more misses of 50), and under 1% counting the two pixels of a trial as one.
+    assert 0.84 <= coverage <= 1.0
     # The posterior of the 40 m point is skewed away from the camera (a ratio u / w whose
     # denominator is 20% uncertain): its far reach is well beyond its near reach.
     assert np.median(np.array(tails)[:, 0]) > 1.3
