@@ -92,6 +92,9 @@ _RANSAC_MIN_SAMPLES, _RANSAC_MAX_SAMPLES, _RANSAC_BATCH = 64, 4000, 64
 # spread) are too close to collinear to give a useful map.
 _MIN_SAMPLE_AREA = 1e-3
 _LO_ROUNDS = 3
+# Gauss-Newton steps per round of local optimization: enough to settle the inliers; the
+# final fit converges from there.
+_LO_STEPS = 2
 
 # casadi evaluates the residuals over blocks of this many points (a block's function is
 # expanded to scalar operations once; blocks are mapped), and fields over at most this
@@ -160,6 +163,8 @@ def _buffer(function):
     cache = _BUFFERS.__dict__.setdefault("buffers", {})
     entry = cache.get(id(function))
     if entry is None or entry[0] is not function:
+        if len(cache) >= 256:  # bounded: a process may fit many sizes of point sets
+            cache.clear()
         entry = cache[id(function)] = (function, *function.buffer())
     return entry[1], entry[2]
 
@@ -211,8 +216,8 @@ class _Kernel:
         """[J r] (P, 2, 9)[, A (P, 2, 2)] at `theta`, for points `x` (P, 2) if given."""
         buffer, evaluate = _buffer(self.function)
         Jr = np.empty((self.padded, 2, 9))
-        buffer.set_arg(0, memoryview(theta))
-        buffer.set_arg(1, memoryview(self.x if x is None else x))
+        buffer.set_arg(0, memoryview(np.ascontiguousarray(theta)))
+        buffer.set_arg(1, memoryview(self.x if x is None else np.ascontiguousarray(x)))
         buffer.set_arg(2, memoryview(self.p))
         buffer.set_arg(3, memoryview(self.l))
         buffer.set_res(0, memoryview(Jr))
@@ -315,14 +320,13 @@ def _inverse_spd(M: np.ndarray) -> np.ndarray:
     most a factor of 8^2), and must stay below _MAX_CONDITION.
     """
     scale = 1.0 / np.sqrt(np.abs(np.diagonal(M)) + 1e-300)
-    scaled = M * scale[:, None] * scale
+    scaled = M * np.outer(scale, scale)  # only its lower triangle is read
     # Cholesky solve against the identity: LAPACK's dpotri would be as exact, but
     # OpenBLAS runs it on worker threads that take milliseconds to wake on a busy machine.
     _, inverse, info = _lapack().dposv(scaled, np.eye(8), lower=1)
     if info != 0 or not 8.0 * np.trace(inverse) < _MAX_CONDITION:
         raise DegenerateGeometryError(_UNDETERMINED)
-    inverse = 0.5 * (inverse + inverse.T)
-    return inverse * scale[:, None] * scale
+    return 0.5 * (inverse + inverse.T) * np.outer(scale, scale)
 
 
 def _rho(loss: str, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -554,6 +558,7 @@ class _State:
     pieces: tuple
     iterations: int = 0
     evaluations: int = 1
+    decrease: float = math.inf  # predicted by the last step computed
 
 
 def _reduced_terms(kernel: _Kernel, theta, loss, scale2):
@@ -619,14 +624,16 @@ def _gold_terms(problem: _Problem, kernel: _Kernel, theta, X, loss, scale2):
 
 
 def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relative: bool,
-           kernel: _Kernel | None = None, X: np.ndarray | None = None) -> _State:
+           kernel: _Kernel | None = None, X: np.ndarray | None = None,
+           steps: int | None = None) -> _State:
     """Minimize sum_i rho(z_i) from `theta` (and, Gold Standard, true floor points X).
 
     Gauss-Newton steps of the weighted problem (IRLS weights rho'(z)) with Marquardt
     damping of the eight parameters; the Gold Standard's true floor points are
     eliminated from each step exactly and updated by back-substitution. Stops when the
     next step would lower the cost by less than STEP_TOL noise variances (`relative`:
-    the noise variance is the current residual variance, for an unknown noise scale).
+    the noise variance is the current residual variance, for an unknown noise scale), or
+    after `steps` accepted steps if given (a refinement that need not converge).
     """
     kernel = problem.kernel if kernel is None else kernel
     gold = problem.model == "both"
@@ -655,6 +662,7 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
                 lam *= 10.0
                 continue
             decrease = -2.0 * (gradient @ step) - step @ (information @ step)
+            state.decrease = decrease
             if not decrease > tolerance:  # also stops on NaN
                 break
             trial_X = None
@@ -671,7 +679,7 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
                 break
             lam *= 10.0
         state.iterations += 1
-        if not accepted:
+        if not accepted or (steps is not None and state.iterations >= steps):
             if state.z is None:  # the linear loss's terms leave z to the end
                 r = state.pieces[0][..., 8]
                 state.z = (r[:, 0] ** 2 + r[:, 1] ** 2) / scale2
@@ -790,7 +798,8 @@ def _ransac(problem: _Problem, scale2: float | None, rng: np.random.Generator):
     for _ in range(_LO_ROUNDS):
         if inliers.sum() < 5:
             break
-        state = _solve(problem, theta, "linear", s2, False, kernel=problem.kernel.masked(inliers))
+        state = _solve(problem, theta, "linear", s2, False, kernel=problem.kernel.masked(inliers),
+                       steps=_LO_STEPS)
         theta = state.theta
         z = problem.score(problem.to_forward(theta)[None])[0]
         if estimated:
@@ -961,6 +970,10 @@ class Convergence:
     gradient_norm : float
         Norm of the cost's gradient with respect to the solver's normalized parameters
         (dimensionless), at the end.
+    predicted_decrease : float
+        How much one more Gauss-Newton step would lower the cost (in noise variances):
+        below STEP_TOL at convergence, i.e. the estimate is within about
+        sqrt(STEP_TOL) = 1% of a standard deviation of the minimum.
     robust_init : bool
         Whether the start came from the robust initialization (RANSAC) rather than the
         normalized DLT.
@@ -970,6 +983,7 @@ class Convergence:
     evaluations: int
     cost: float
     gradient_norm: float
+    predicted_decrease: float
     robust_init: bool
 
 
@@ -1210,9 +1224,10 @@ def fit_points(floor_xy, image_pq, *, sigma_px=None, sigma_floor=None, loss: str
         "linear" is least squares. "huber" and "cauchy" are robust: they act on each
         point's squared normalized residual z (in units of the noise scale) with the
         constants HUBER_K = 1.50 and CAUCHY_C = 2.55 (95% efficiency on Gaussian data),
-        and start from a robust initialization (RANSAC with local optimization) that
-        copes with well over 30% gross outliers. Prefer "cauchy" when there are many:
-        its influence falls off, Huber's only stops growing.
+        and start from a robust initialization (RANSAC with local optimization; with
+        30% gross outliers it found the right map in every benchmark trial). Prefer
+        "cauchy" for gross outliers: its influence falls off, Huber's only stops growing,
+        so Huber suits heavy-tailed noise rather than wrong matches.
     estimate_scale : bool, optional
         Multiply the stated noise by a factor estimated from the residuals. Default:
         only when no noise is stated (the pixels then share an unknown sigma).
@@ -1351,7 +1366,6 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
             information = information - (ET * w2).T @ WT
     else:  # all points, weight 1: the solver's own matrix
         information = state.information * solver_scale2
-    information = 0.5 * (information + information.T)
     factor = scale2 / _EFFICIENCY[loss] if robust else scale2
     cov_solved = _inverse_spd(information) * factor
     if problem.forward:
@@ -1369,8 +1383,9 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
         noise_scale=math.sqrt(scale2) if math.isfinite(scale2) else math.nan,
         scale_estimated=estimate,
         convergence=Convergence(state.iterations, state.evaluations, state.cost * rescale,
-                                float(np.linalg.norm(state.gradient)) * 2.0 * rescale, robust),
-        _theta_n=theta_f, _cov_n=0.5 * (cov_n + cov_n.T), _T_floor=problem.T_floor,
+                                math.sqrt(state.gradient @ state.gradient) * 2.0 * rescale,
+                                max(float(state.decrease), 0.0) * rescale, robust),
+        _theta_n=theta_f, _cov_n=cov_n, _T_floor=problem.T_floor,
         _T_image=problem.T_image, _front_n=front_n, _X_n=X_n if problem.model == "both" else None,
     )
 
