@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -127,9 +127,9 @@ def _noise_sigma(gray: np.ndarray) -> float:
 class _Pyramid:
     """Gaussian pyramid (``cv2.pyrDown``): a level-l pixel u sits at level-0 ``2**l * u``."""
 
-    def __init__(self, gray: np.ndarray):
+    def __init__(self, gray: np.ndarray, noise: float):
         self.levels = [gray]
-        self._samplers: dict[int, np.ndarray] = {}
+        self.noise = noise
 
     def level(self, l: int) -> np.ndarray:
         import cv2
@@ -138,19 +138,140 @@ class _Pyramid:
             self.levels.append(cv2.pyrDown(self.levels[-1]))
         return self.levels[l]
 
+    def shape(self, l: int) -> tuple[int, int]:
+        return self.level(l).shape[:2]
+
+    def level_noise(self, l: int) -> float:
+        """Pixel noise at level l: pyrDown's 5 x 5 kernel passes 70/256 of white noise."""
+        return self.noise * (70.0 / 256.0) ** l
+
+
+# The gray feature is high-passed: a Gaussian of this width (level px) is subtracted,
+# which removes lighting, highlights and the tone of whole tiles, not lines and edges.
+_HIGHPASS_PX = 3.0
+# The orientation feature: gradients of the gray smoothed by _GRAD_PX, the structure
+# tensor averaged over _RHO_PX (level px).
+_GRAD_PX = 1.0
+_RHO_PX = 2.5
+# The gradient energy of white noise of unit variance after that smoothing (measured:
+# 0.041); regions with less than _ENERGY_FLOOR times this get no orientation.
+_NOISE_GRADIENT_ENERGY = 0.041
+_ENERGY_FLOOR = 4.0
+
+
+def _structure_tensor(F: np.ndarray, noise: float, rho: float = _RHO_PX):
+    """The structure tensor (jpp, jpq, jqq) of the gradient directions of F.
+
+    The gradients (of F smoothed by _GRAD_PX) are scaled to unit length where they stand
+    well above the noise (weight |g|^2 / (|g|^2 + tau^2), tau a few times the noise's
+    gradient): every textured region then weighs the same, whatever its contrast, and
+    the border between two grain directions lies where their areas balance, on the
+    true block edge.
+    """
+    import cv2
+
+    G = cv2.GaussianBlur(F, (0, 0), _GRAD_PX)
+    gp = cv2.Sobel(G, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gq = cv2.Sobel(G, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    g2 = gp * gp + gq * gq
+    tau2 = np.float32(_ENERGY_FLOOR * _NOISE_GRADIENT_ENERGY * noise**2 + 1e-12)
+    scale = 1.0 / (g2 + tau2)
+    return (cv2.GaussianBlur(gp * gp * scale, (0, 0), rho), cv2.GaussianBlur(gp * gq * scale, (0, 0), rho),
+            cv2.GaussianBlur(gq * gq * scale, (0, 0), rho))
+
+
+def _orientation_field(F: np.ndarray, noise: float, rho: float = _RHO_PX) -> tuple[np.ndarray, np.ndarray]:
+    """The double-angle orientation field (o1, o2) = (j_pp - j_qq, 2 j_pq) of the unit
+    gradients: coherence times (cos 2t, sin 2t), times the textured fraction."""
+    jpp, jpq, jqq = _structure_tensor(F, noise, rho)
+    return jpp - jqq, 2.0 * jpq
+
+
+def _lattice_orientation(F: np.ndarray, noise: float, H: np.ndarray, scale: float) -> np.ndarray:
+    """Orientation in the lattice frame: (T_ii - T_jj) / (T_ii + T_jj + floor), where T is
+    the structure tensor of the gradient with respect to lattice coordinates (i, j).
+
+    A parquet block whose grain runs along i gives +coherence, one along j -coherence,
+    whatever the perspective: the field is a checkerboard symmetric about each corner.
+    `H` maps the lattice to level-0 px; F is at a level whose px are `scale` level-0 px.
+    """
+    jpp, jpq, jqq = _structure_tensor(F, noise)
+    hgt, wid = F.shape
+    q, p = np.mgrid[0:hgt, 0:wid].astype(np.float32)
+    p *= scale
+    q *= scale
+    Hi = np.linalg.inv(H)
+    w = Hi[2, 0] * p + Hi[2, 1] * q + Hi[2, 2]
+    x = (Hi[0, 0] * p + Hi[0, 1] * q + Hi[0, 2]) / w
+    y = (Hi[1, 0] * p + Hi[1, 1] * q + Hi[1, 2]) / w
+    d = H[2, 0] * x + H[2, 1] * y + H[2, 2]
+    pp, qq = (H[0, 0] * x + H[0, 1] * y + H[0, 2]) / d, (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / d
+    # d(p, q)/d(i, j) in level px: the gradient with respect to i is J[:, 0] . grad.
+    a, b = (H[0, 0] - pp * H[2, 0]) / d / scale, (H[0, 1] - pp * H[2, 1]) / d / scale
+    c, e = (H[1, 0] - qq * H[2, 0]) / d / scale, (H[1, 1] - qq * H[2, 1]) / d / scale
+    t_ii = a * a * jpp + 2 * a * c * jpq + c * c * jqq
+    t_jj = b * b * jpp + 2 * b * e * jpq + e * e * jqq
+    # The trace of the unit-gradient tensor is the fraction of textured pixels (<= 1):
+    # normalizing by a constant keeps the field linear in the areas of the two grains.
+    return ((t_ii - t_jj) / (t_ii + t_jj + 1e-30) * (jpp + jqq)).astype(np.float32)
+
+
+class _Feature:
+    """What refinement and patches look at, level by level: the high-passed gray image
+    ("gray": edges and grout lines) or the orientation field ("orientation": the grain
+    direction of parquet, where a block's edge may not show).
+
+    The orientation has two channels (the double angle in the image) until a lattice
+    homography `H` is given; then it is one channel, the orientation in the lattice frame.
+    """
+
+    def __init__(self, pyr: _Pyramid, kind: str, H: np.ndarray | None = None):
+        self.pyr, self.kind, self.H = pyr, kind, H
+        self.channels = 2 if (kind == "orientation" and H is None) else 1
+        self._images: dict[int, np.ndarray] = {}
+        self._samplers: dict[int, np.ndarray] = {}
+
+    def with_lattice(self, H: np.ndarray) -> _Feature:
+        """The same feature, in the frame of lattice H where that matters."""
+        if self.kind == "gray":
+            return self
+        return _Feature(self.pyr, self.kind, H)
+
+    def image(self, l: int) -> np.ndarray:
+        """(H, W, C) float32."""
+        import cv2
+
+        if l not in self._images:
+            F = self.pyr.level(l)
+            if self.kind == "gray":
+                out = (F - cv2.GaussianBlur(F, (0, 0), _HIGHPASS_PX))[:, :, None]
+            elif self.H is None:
+                out = np.dstack(_orientation_field(F, self.pyr.level_noise(l)))
+            else:
+                out = _lattice_orientation(F, self.pyr.level_noise(l), self.H, 2.0**l)[:, :, None]
+            self._images[l] = np.ascontiguousarray(out)
+        return self._images[l]
+
     def sampler(self, l: int) -> np.ndarray:
-        """(H, W, 3) float32: the level's values and their p and q derivatives."""
+        """(H, W, 3C) float32: the C channels, their p derivatives, their q derivatives."""
         import cv2
 
         if l not in self._samplers:
-            F = self.level(l)
-            gp = cv2.Sobel(F, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
-            gq = cv2.Sobel(F, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
-            self._samplers[l] = cv2.merge([F, gp, gq])
+            F = self.image(l)
+            # Scharr's derivative: nearly free of the orientation bias that central
+            # differences show on sharp edges (the line directions of seeds use it).
+            gp = [cv2.Scharr(F[:, :, c], cv2.CV_32F, 1, 0, scale=1.0 / 32.0) for c in range(self.channels)]
+            gq = [cv2.Scharr(F[:, :, c], cv2.CV_32F, 0, 1, scale=1.0 / 32.0) for c in range(self.channels)]
+            self._samplers[l] = cv2.merge([F[:, :, c] for c in range(self.channels)] + gp + gq)
         return self._samplers[l]
 
-    def shape(self, l: int) -> tuple[int, int]:
-        return self.level(l).shape[:2]
+    def noise(self, l: int) -> float:
+        """Noise of the feature at level l (gray units; for the orientation, the
+        coherence of noise alone, about 1 / (2 sqrt(pi) rho) for a structure tensor
+        averaged over rho)."""
+        if self.kind == "gray":
+            return self.pyr.level_noise(l)
+        return 1.0 / (2.0 * np.sqrt(np.pi) * _RHO_PX)
 
 
 def _sample(image: np.ndarray, pq: np.ndarray) -> np.ndarray:
@@ -177,22 +298,6 @@ def _sample(image: np.ndarray, pq: np.ndarray) -> np.ndarray:
 
 
 # -- candidates ----------------------------------------------------------------------
-
-
-def _orientation_field(F: np.ndarray, noise: float, rho: float) -> tuple[np.ndarray, np.ndarray]:
-    """The double-angle orientation field (o1, o2) = coherence * (cos 2t, sin 2t)."""
-    import cv2
-
-    gp = cv2.Sobel(F, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gq = cv2.Sobel(F, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    jpp = cv2.GaussianBlur(gp * gp, (0, 0), rho)
-    jqq = cv2.GaussianBlur(gq * gq, (0, 0), rho)
-    jpq = cv2.GaussianBlur(gp * gq, (0, 0), rho)
-    # Regions whose gradient energy is at the noise level get no orientation: the
-    # Sobel gradient of white noise sigma has variance about 0.19 sigma^2 per component.
-    floor = np.float32(2.0 * 0.19 * noise**2 + 1e-12)
-    energy = jpp + jqq + floor
-    return (jpp - jqq) / energy, 2.0 * jpq / energy
 
 
 def _saddle_response(channels, sigma: float) -> np.ndarray:
@@ -236,20 +341,23 @@ def _peaks(R: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
     return np.column_stack([p[order], q[order]]).astype(float), s[order]
 
 
-def _candidates(pyr: _Pyramid, noise: float, first: int, last: int, per_level: int) -> _Candidates:
-    import cv2
-
+def _candidates(pyr: _Pyramid, first: int, last: int, per_level: int) -> _Candidates:
+    """Local maxima of the two saddle responses at pyramid levels first..last: at most
+    one per 300 level px^2 (a lattice cell is larger) and at least 5 % of the level's
+    strongest response."""
     pqs, levels, kinds, ranks = [], [], [], []
     for l in range(first, last + 1):
         F = pyr.level(l)
         if min(F.shape) < 24:
             break
+        count = int(min(per_level, F.size / 300.0))
         responses = (
             _saddle_response((F,), sigma=1.5),
-            _saddle_response(_orientation_field(F, _level_noise(noise, l), rho=1.5), sigma=1.5),
+            _saddle_response(_orientation_field(F, pyr.level_noise(l), rho=1.5), sigma=1.5),
         )
         for kind, R in enumerate(responses):
-            pq, _ = _peaks(R, per_level)
+            pq, strength = _peaks(R, count)
+            pq = pq[strength >= 0.05 * strength.max()] if len(pq) else pq
             pqs.append(pq * 2.0**l)
             levels.append(np.full(len(pq), l))
             kinds.append(np.full(len(pq), kind))
@@ -258,11 +366,6 @@ def _candidates(pyr: _Pyramid, noise: float, first: int, last: int, per_level: i
         return _Candidates(np.zeros((0, 2)), np.zeros(0, int), np.zeros(0, int), np.zeros(0, int))
     return _Candidates(np.concatenate(pqs), np.concatenate(levels), np.concatenate(kinds),
                        np.concatenate(ranks))
-
-
-def _level_noise(noise: float, level: int) -> float:
-    """Pixel noise at a pyramid level: pyrDown's 5 x 5 kernel passes 70/256 of white noise."""
-    return noise * (70.0 / 256.0) ** level
 
 
 # -- homographies of the lattice -----------------------------------------------------
@@ -349,6 +452,8 @@ class _Refined:
     valid: np.ndarray  # (N,) fraction of sample pairs inside the image
     ok: np.ndarray  # (N,) the fit converged with enough data
     x: np.ndarray = None  # (N, 2) lattice coordinates of the refined corners
+    offsets: np.ndarray = None  # (N,) largest brightness offset between opposite
+    #                             quadrants, over the window's standard deviation
 
 
 def _cell_px(J: np.ndarray) -> np.ndarray:
@@ -356,29 +461,65 @@ def _cell_px(J: np.ndarray) -> np.ndarray:
     return np.minimum(np.linalg.norm(J[:, :, 0], axis=1), np.linalg.norm(J[:, :, 1], axis=1))
 
 
-def _level_for(J: np.ndarray, target: float, pyr: _Pyramid) -> np.ndarray:
-    """Pyramid level where the longer lattice step (level-0 px) spans target..2*target
-    px, or a finer one if the shorter step would fall below 3 px there."""
-    long_ = np.maximum(np.linalg.norm(J[:, :, 0], axis=1), np.linalg.norm(J[:, :, 1], axis=1))
+def _line_spacing_px(J: np.ndarray) -> np.ndarray:
+    """Distance between neighbouring grid lines near each corner, the smaller of the
+    two families (px): the cell's area over its longer side."""
+    area = np.abs(J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0])
+    longest = np.maximum(np.linalg.norm(J[:, :, 0], axis=1), np.linalg.norm(J[:, :, 1], axis=1))
+    return area / np.maximum(longest, 1e-12)
+
+
+def _level_for(J: np.ndarray, target: float, pyr) -> np.ndarray:
+    """Pyramid level where the shorter lattice step (level-0 px) spans target..2*target
+    px (or level 0 if it is shorter)."""
     short = _cell_px(J)
+    pyr = getattr(pyr, "pyr", pyr)
     top = max(0, int(np.log2(max(min(pyr.shape(0)), 2) / 16.0)))
     with np.errstate(divide="ignore"):
-        by_long = np.floor(np.log2(np.maximum(long_, 1e-9) / target))
-        by_short = np.floor(np.log2(np.maximum(short, 1e-9) / 3.0))
-    return np.clip(np.minimum(by_long, by_short), 0, top).astype(int)
+        level = np.floor(np.log2(np.maximum(short, 1e-9) / target))
+    return np.clip(level, 0, top).astype(int)
 
 
 def _map(H: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Images (N, K, 2) and Jacobians (N, K, 2, 2) of lattice points x (N, K, 2) under
-    per-corner homographies H (N, 3, 3)."""
-    h = np.einsum("nab,nkb->nka", H[:, :, :2], x) + H[:, None, :, 2]
-    w = h[..., 2:3]
-    pq = h[..., :2] / w
-    J = (H[:, None, :2, :2] - pq[..., :, None] * H[:, None, 2:3, :2]) / w[..., None]
-    return pq, J
+    per-corner homographies H (N, 3, 3); the Jacobian's column b is d(pq)/d(x_b)."""
+    h = H[:, None, :, :]
+    u, v = x[..., 0], x[..., 1]
+    w = h[..., 2, 0] * u + h[..., 2, 1] * v + h[..., 2, 2]
+    p = (h[..., 0, 0] * u + h[..., 0, 1] * v + h[..., 0, 2]) / w
+    q = (h[..., 1, 0] * u + h[..., 1, 1] * v + h[..., 1, 2]) / w
+    J = np.empty(x.shape[:-1] + (2, 2))
+    J[..., 0, 0] = (h[..., 0, 0] - p * h[..., 2, 0]) / w
+    J[..., 0, 1] = (h[..., 0, 1] - p * h[..., 2, 1]) / w
+    J[..., 1, 0] = (h[..., 1, 0] - q * h[..., 2, 0]) / w
+    J[..., 1, 1] = (h[..., 1, 1] - q * h[..., 2, 1]) / w
+    return np.stack([p, q], axis=-1), J
 
 
-def _refine(pyr: _Pyramid, H: np.ndarray, x0: np.ndarray, noise: float, *,
+# Tukey's biweight constant (95 % efficiency for Gaussian residuals).
+_TUKEY_C = 4.685
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Row-wise weighted median of (N, K) values."""
+    order = np.argsort(values, axis=1)
+    v = np.take_along_axis(values, order, axis=1)
+    w = np.take_along_axis(weights, order, axis=1)
+    c = np.cumsum(w, axis=1)
+    half = 0.5 * c[:, -1:]
+    k = np.minimum((c < half).sum(axis=1), values.shape[1] - 1)
+    return v[np.arange(len(v)), k]
+
+
+def _inverse(A: np.ndarray) -> np.ndarray:
+    """Inverses of a stack of matrices; the pseudo-inverse for the singular ones."""
+    try:
+        return np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(A)
+
+
+def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
             target: float = 12.0, samples: int = 24, iterations: int = 4,
             level: int | None = None, max_radius_px: float = np.inf) -> _Refined:
     """Move each corner to the centre of symmetry of the floor pattern around it.
@@ -390,12 +531,13 @@ def _refine(pyr: _Pyramid, H: np.ndarray, x0: np.ndarray, noise: float, *,
 
     Parameters
     ----------
+    feat : _Feature
+        The image feature to make symmetric (its channels are projected, per corner, on
+        their principal direction over the window).
     H : (N, 3, 3) or (3, 3) array
         Lattice (i, j) to level-0 pixels, per corner or shared.
     x0 : (N, 2) array, lattice units
         Starting positions.
-    noise : float
-        Pixel noise of level 0, gray units.
     target : float
         Longer lattice step, level px, at the pyramid level used (target..2*target).
     samples : int
@@ -423,15 +565,21 @@ def _refine(pyr: _Pyramid, H: np.ndarray, x0: np.ndarray, noise: float, *,
     out = _Refined(np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full(n, np.inf),
                    np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool))
     out.x = np.array(x0, float)
+    out.offsets = np.zeros(n)
     if n == 0:
         return out
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
     x = np.array(x0, float)
     pq0, J0 = _map(H, x[:, None, :])
     pq0, J0 = pq0[:, 0], J0[:, 0]
-    levels = _level_for(J0, target, pyr) if level is None else np.full(n, level)
+    levels = _level_for(J0, target, feat) if level is None else np.full(n, level)
     long_ = np.maximum(np.linalg.norm(J0[:, :, 0], axis=1), np.linalg.norm(J0[:, :, 1], axis=1))
-    shrink = np.minimum(1.0, max_radius_px / (_WINDOW_CELLS * long_))
+    # The window spans +-_WINDOW_CELLS cells along each lattice direction, but at most
+    # max_radius_px and at most twice the extent along the shorter step: the samples
+    # then stay about as dense along both directions.
+    steps = np.stack([np.linalg.norm(J0[:, :, 0], axis=1), np.linalg.norm(J0[:, :, 1], axis=1)], axis=1)
+    reach = np.minimum(max_radius_px, 2.0 * steps.min(axis=1, keepdims=True) * _WINDOW_CELLS)
+    shrink = np.minimum(1.0, reach / (_WINDOW_CELLS * steps))  # (n, 2)
     u = (np.arange(samples) + 0.5) / samples * 2 * _WINDOW_CELLS - _WINDOW_CELLS
     du, dv = np.meshgrid(u, u, indexing="ij")
     half = du > 0  # one of each symmetric pair
@@ -446,13 +594,16 @@ def _refine(pyr: _Pyramid, H: np.ndarray, x0: np.ndarray, noise: float, *,
     for l in np.unique(levels):
         idx = np.flatnonzero(levels == l)
         m = len(idx)
-        S = pyr.sampler(int(l))
+        S = feat.sampler(int(l))
+        C = feat.channels
         hgt, wid = S.shape[:2]
+        project = None
+        noise_l = feat.noise(int(l))
         scale = 2.0**-l
         Hl = H[idx].copy()
         Hl[:, :2, :] *= scale
         xl = x[idx]
-        dl = delta[None, :, :] * shrink[idx, None, None]  # (m, K, 2) cells
+        dl = delta[None, :, :] * shrink[idx, None, :]  # (m, K, 2) cells
         rows = np.empty((m, K, 6))
         rows[..., 2] = -quadrant
         rows[..., 3] = quadrant - 1.0
@@ -467,18 +618,39 @@ def _refine(pyr: _Pyramid, H: np.ndarray, x0: np.ndarray, noise: float, *,
                 & (minus[..., 1] >= 0) & (minus[..., 1] <= hgt - 1)
             )
             sp, sm = _sample(S, plus), _sample(S, minus)
+            if C > 1:
+                if project is None:
+                    # The feature's principal direction over the window (the axis
+                    # between the two kinds of parquet block, for the orientation).
+                    v = np.concatenate([sp[..., :C], sm[..., :C]], axis=1)
+                    v = v - v.mean(axis=1, keepdims=True)
+                    cov = np.matmul(v.transpose(0, 2, 1), v)
+                    project = np.linalg.eigh(cov)[1][:, :, -1]  # (m, C)
+                pr = project[:, None, :]
+                sp = np.stack([(sp[..., k * C:(k + 1) * C] * pr).sum(-1) for k in range(3)], axis=-1)
+                sm = np.stack([(sm[..., k * C:(k + 1) * C] * pr).sum(-1) for k in range(3)], axis=-1)
             # d r / d x: image gradients pulled back through the homography.
-            rows[..., :2] = (np.einsum("nka,nkab->nkb", sp[..., 1:], Jp)
-                             - np.einsum("nka,nkab->nkb", sm[..., 1:], Jm))
+            rows[..., 0] = (sp[..., 1] * Jp[..., 0, 0] + sp[..., 2] * Jp[..., 1, 0]
+                            - sm[..., 1] * Jm[..., 0, 0] - sm[..., 2] * Jm[..., 1, 0])
+            rows[..., 1] = (sp[..., 1] * Jp[..., 0, 1] + sp[..., 2] * Jp[..., 1, 1]
+                            - sm[..., 1] * Jm[..., 0, 1] - sm[..., 2] * Jm[..., 1, 1])
             e = sp[..., 0] - sm[..., 0] + (rows[..., 2:] * theta[:, None, 2:]).sum(axis=2)
             w = weight[None, :] * inside
+            if it > 0:
+                # Tukey's biweight on the residuals, scaled by their robust spread and
+                # the noise: pairs that reach a wall, a chair leg or a highlight lose
+                # their weight instead of pulling the corner.
+                spread = np.sqrt(_weighted_median(e**2, w) / 0.455 + (2.0 * noise_l) ** 2)
+                u = e / (_TUKEY_C * spread[:, None])
+                w = w * np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
             Rw = rows * w[..., None]
             A = np.matmul(Rw.transpose(0, 2, 1), rows)  # (m, 6, 6)
             A += np.eye(6) * (1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] + 1e-30)
-            Ainv = np.linalg.inv(A)
+            Ainv = _inverse(A)
             if it == iterations:
                 break
-            step = -np.einsum("nab,nb->na", Ainv, np.einsum("nka,nk->na", Rw, e))
+            step = -np.matmul(Ainv, np.matmul(Rw.transpose(0, 2, 1), e[..., None]))[..., 0]
+            step[inside.mean(axis=1) < 0.15] = 0.0  # too little of the window in the image
             # Half turns about the corner also map cell centres and edge midpoints onto
             # themselves; a step longer than a tenth of a cell would head there.
             norm = np.linalg.norm(step[:, :2], axis=1)
@@ -501,89 +673,186 @@ def _refine(pyr: _Pyramid, H: np.ndarray, x0: np.ndarray, noise: float, *,
         cov = np.matmul(np.matmul(Jc, cov_x), Jc.transpose(0, 2, 1))
         # Information about the position alone (in pixels): the inverse of its covariance
         # block, without the residual scale.
-        info = np.linalg.inv(np.matmul(np.matmul(Jc, Ainv[:, :2, :2]), Jc.transpose(0, 2, 1))
-                             + 1e-30 * np.eye(2))
+        info = _inverse(np.matmul(np.matmul(Jc, Ainv[:, :2, :2]), Jc.transpose(0, 2, 1))
+                        + 1e-30 * np.eye(2))
         tr = info[:, 0, 0] + info[:, 1, 1]
         det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] * info[:, 1, 0]
         disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
         ratio = (tr / 2 - disc) / np.maximum(tr / 2 + disc, 1e-30)
         out.x[idx] = xl
+        out.offsets[idx] = np.abs(theta[:, 2:4]).max(axis=1) / np.maximum(np.sqrt(var), 1e-12)
         out.pq[idx] = pq / scale
         out.cov[idx] = cov / scale**2
         out.asymmetry[idx] = rss / np.maximum(wsum * 2.0 * var, 1e-30)
         out.contrast[idx] = np.sqrt(var)
-        out.snr[idx] = np.sqrt(var) / max(_level_noise(noise, int(l)), 1e-6)
+        out.snr[idx] = np.sqrt(var) / max(feat.noise(int(l)), 1e-6)
         out.crossing[idx] = ratio / np.maximum(expected_ratio[idx], 1e-3)
         out.valid[idx] = inside.mean(axis=1)
         out.ok[idx] = np.isfinite(xl).all(axis=1) & (det > 0) & np.isfinite(cov).all(axis=(1, 2))
     return out
 
 
-def _refine_fine(pyr: _Pyramid, H: np.ndarray, x0: np.ndarray, noise: float, *,
-                 final_level: int = 0, max_radius_px: float = 16.0, samples: int = 32,
+def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
+                 final_level: int = 0, radius: float = 12.0, samples: int = 24,
                  iterations: int = 3) -> _Refined:
-    """Coarse to fine: refine at the level suited to the cell size, then at every finer
-    level down to `final_level` with a window of at most `max_radius_px`.
+    """Coarse to fine: refine at the level where the cells span target..2*target px,
+    then at every finer level down to `final_level`, in windows of at most `radius`
+    px of that level.
 
-    Thin lines (grout) carry their position in a pixel or two; the coarse levels bring
-    each corner within that reach, the fine ones use it.
+    Thin lines (grout) carry their position in a pixel or two, and texture weighs more
+    in a larger window: the coarse level brings each corner within reach, the fine ones
+    use the lines where they are sharp.
     """
     n = len(x0)
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
-    ref = _refine(pyr, H, x0, noise, iterations=iterations)
+    ref = _refine(feat, H, x0, iterations=iterations, target=target, samples=samples)
     _, J = _map(H, np.asarray(x0, float)[:, None, :])
-    start = _level_for(J[:, 0], 12.0, pyr)
+    start = _level_for(J[:, 0], target, feat)
     for l in range(int(start.max()) - 1, final_level - 1, -1):
         idx = np.flatnonzero(start > l)
         if len(idx) == 0:
             continue
-        sub = _refine(pyr, H[idx], ref.x[idx], noise, iterations=iterations, level=l,
-                      samples=samples, max_radius_px=max_radius_px)
-        for name in ("pq", "cov", "asymmetry", "contrast", "snr", "crossing", "valid", "ok", "x"):
+        sub = _refine(feat, H[idx], ref.x[idx], iterations=iterations, level=l,
+                      samples=samples, max_radius_px=radius * 2.0**l)
+        for name in ("pq", "cov", "asymmetry", "contrast", "snr", "crossing", "valid", "ok", "x", "offsets"):
             getattr(ref, name)[idx] = getattr(sub, name)
     return ref
 
 
 _PATCH = 10  # rectified patches are _PATCH x _PATCH samples over one cell
+# Patches are compared at this blur (Gaussian sigma, cells); a level px is taken to be
+# blurred by _PIXEL_BLUR_PX already (the pixel box, the optics, the pyramid).
+_PATCH_BLUR_CELLS = 0.12
+_PIXEL_BLUR_PX = 0.8
 
 
-def _patches(pyr: _Pyramid, pq0: np.ndarray, J0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rectified patches of the image over one cell centred on each corner.
+def _patches(feat: _Feature, H: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rectified patches of the feature over one cell centred on each corner.
 
-    Returns the patches (N, m*m), each normalized to zero mean and unit norm over its
-    valid samples, and the mask of samples inside the image (N, m*m).
+    Parameters
+    ----------
+    H : (N, 3, 3) or (3, 3), lattice to level-0 px.
+    x : (N, 2), lattice coordinates of the corners.
+
+    Returns the patches (N, m*m*C), each normalized to zero mean (per channel) and unit
+    norm over its valid samples, and the mask of samples inside the image.
     """
-    m = _PATCH
-    n = len(pq0)
-    out = np.zeros((n, m * m))
+    m, C = _PATCH, feat.channels
+    n = len(x)
+    out = np.zeros((n, m * m, C))
     mask = np.zeros((n, m * m), bool)
     if n == 0:
-        return out, mask
-    levels = _level_for(J0, float(m), pyr)
+        return out.reshape(n, -1), np.zeros((n, m * m * C), bool)
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    _, J0 = _map(H, np.asarray(x, float)[:, None, :])
+    levels = _level_for(J0[:, 0], float(m), feat)
     u = (np.arange(m) + 0.5) / m - 0.5
     du, dv = np.meshgrid(u, u, indexing="ij")
     delta = np.column_stack([du.ravel(), dv.ravel()])
     for l in np.unique(levels):
         idx = np.flatnonzero(levels == l)
-        F = pyr.level(int(l))
-        hgt, wid = F.shape
-        scale = 2.0**-l
-        pts = pq0[idx, None, :] * scale + np.einsum("nab,kb->nka", J0[idx] * scale, delta)
-        out[idx] = _sample(F, pts)[..., 0]
+        F = feat.image(int(l))
+        hgt, wid = F.shape[:2]
+        pts, _ = _map(H[idx], x[idx, None, :] + delta[None])
+        pts = pts * 2.0**-l
+        out[idx] = _sample(F, pts)
         mask[idx] = (pts[..., 0] >= 0) & (pts[..., 0] <= wid - 1) & (pts[..., 1] >= 0) & (pts[..., 1] <= hgt - 1)
-    cnt = np.maximum(mask.sum(axis=1, keepdims=True), 1)
-    out = np.where(mask, out - (out * mask).sum(axis=1, keepdims=True) / cnt, 0.0)
+    # Bring every patch to the same blur in cell units, _PATCH_BLUR_CELLS: a far corner,
+    # seen a few px wide, is already that blurred; a near one is smoothed to match.
+    step = np.array([_cell_px(J0[k:k + 1, 0])[0] * 2.0 ** -levels[k] for k in range(n)])
+    have = _PIXEL_BLUR_PX / np.maximum(step, 1e-9)
+    extra = np.sqrt(np.maximum(_PATCH_BLUR_CELLS**2 - have**2, 0.0)) * m  # patch samples
+    grid_k = np.arange(m)
+    G = np.exp(-0.5 * (grid_k[None, :, None] - grid_k[None, None, :]) ** 2
+               / np.maximum(extra, 1e-3)[:, None, None] ** 2)
+    G /= G.sum(axis=2, keepdims=True)
+    w = mask.reshape(n, m, m).astype(float)
+    for c in range(C):
+        P = out[:, :, c].reshape(n, m, m) * w
+        out[:, :, c] = (G @ P @ G.transpose(0, 2, 1)).reshape(n, -1)
+    wsm = (G @ w @ G.transpose(0, 2, 1)).reshape(n, -1)
+    out = np.where(mask[..., None], out / np.maximum(wsm, 1e-9)[..., None], 0.0)
+    cnt = np.maximum(mask.sum(axis=1), 1)[:, None]
+    mean = (out * mask[..., None]).sum(axis=1) / cnt
+    out = np.where(mask[..., None], out - mean[:, None, :], 0.0).reshape(n, -1)
     out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
-    return out, mask
+    return out, np.repeat(mask[:, :, None], C, axis=2).reshape(n, -1)
 
 
 def _correlate(patches: np.ndarray, mask: np.ndarray, templates: np.ndarray) -> np.ndarray:
-    """Correlation of each patch with its template (N, m*m) over the patch's valid samples."""
-    T = np.where(mask, templates, 0.0)
-    cnt = np.maximum(mask.sum(axis=1, keepdims=True), 1)
-    T = np.where(mask, T - T.sum(axis=1, keepdims=True) / cnt, 0.0)
-    T /= np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-12)
-    return (patches * T).sum(axis=1)
+    """Correlation of each patch with its template (N, m*m*C) over the patch's valid
+    samples, robust to a part of the patch that something else covers (a wall, a leg):
+    samples the template explains worst (beyond 3 robust standard deviations) are left
+    out of a second pass."""
+    def once(valid):
+        cnt = np.maximum(valid.sum(axis=1, keepdims=True), 1)
+        P = np.where(valid, patches, 0.0)
+        P = np.where(valid, P - P.sum(axis=1, keepdims=True) / cnt, 0.0)
+        T = np.where(valid, templates, 0.0)
+        T = np.where(valid, T - T.sum(axis=1, keepdims=True) / cnt, 0.0)
+        P /= np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-12)
+        T /= np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-12)
+        return (P * T).sum(axis=1), P, T
+
+    corr, P, T = once(mask)
+    resid = np.abs(P - corr[:, None] * T)
+    spread = np.array([np.median(r[m]) if m.any() else 0.0 for r, m in zip(resid, mask)]) / 0.6745
+    keep = mask & (resid <= 3.0 * spread[:, None] + 1e-12)
+    return np.maximum(corr, once(keep)[0])
+
+
+def _line_energy(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Edge energy along the lattice lines through each node and along the parallels
+    half a cell away (through the cell centres).
+
+    For each node x (N, 2) and family of lines (0: the line i = x_i, 1: j = x_j), the
+    mean squared derivative of the feature across the line, over a band a few px wide
+    and one cell long, on the line through x and on the two lines half a cell to either
+    side. Returns (N, 2, 2): [node, family, (on the lattice line, half a cell away)].
+    A lattice corner has its lines where the pattern is (grout, edges, joints); a cell
+    centre, an edge midpoint or a patch of texture has not.
+    """
+    n = len(x)
+    out = np.zeros((n, 2, 2))
+    if n == 0:
+        return out
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    _, J0 = _map(H, x[:, None, :].astype(float))
+    levels = _level_for(J0[:, 0], 12.0, feat)
+    t = np.linspace(-0.4, 0.4, 9)
+    C = feat.channels
+    for l in np.unique(levels):
+        idx = np.flatnonzero(levels == l)
+        m = len(idx)
+        S = feat.sampler(int(l))
+        scale = 2.0**-l
+        cell_l = _cell_px(J0[idx, 0]) * scale
+        # Band across the line: +-0.06 cells, at least +-1.5 level px.
+        half = np.maximum(0.06, 1.5 / np.maximum(cell_l, 1e-9))
+        s = np.linspace(-1.0, 1.0, 7)[None, :] * half[:, None]  # (m, 7) cells
+        for family in (0, 1):
+            for k, offsets in enumerate(((0.0,), (-0.5, 0.5))):
+                total = np.zeros(m)
+                for offset in offsets:
+                    y = np.zeros((m, len(t), 7, 2))
+                    y[..., family] = x[idx, family, None, None] + offset + s[:, None, :]
+                    y[..., 1 - family] = x[idx, 1 - family, None, None] + t[None, :, None]
+                    pts, Jp = _map(H[idx], y.reshape(m, -1, 2))
+                    g = _sample(S, pts * scale)
+                    # Image normal of the line: the gradient of the lattice coordinate.
+                    normal = _inverse(Jp * scale)[..., family, :]
+                    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+                    d = g[..., C:2 * C] * normal[..., :1] + g[..., 2 * C:] * normal[..., 1:]
+                    total += (d**2).mean(axis=(1, 2)) / len(offsets)
+                out[idx, family, k] = total
+    return out
+
+
+def _line_contrast(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(N, 2): per node and family, the edge energy on the lattice line over that half
+    a cell away (see _line_energy)."""
+    e = _line_energy(feat, H, x)
+    return e[..., 0] / np.maximum(e[..., 1], 1e-30)
 
 
 # -- tests of a corner ---------------------------------------------------------------
@@ -591,9 +860,9 @@ def _correlate(patches: np.ndarray, mask: np.ndarray, templates: np.ndarray) -> 
 
 @dataclass(frozen=True)
 class _Settings:
-    # Growth stops where the smaller lattice step is below this (level-0 px): the
-    # symmetric window is then under 4 px wide and the image no longer resolves it.
-    min_cell_px: float = 4.0
+    # Growth stops where neighbouring grid lines come closer than this (px): the
+    # symmetric window is then under 3 px wide and the image no longer resolves it.
+    min_spacing_px: float = 3.0
     # A corner's window must be this point-symmetric: sum r^2 / (2 sum var) (0 perfect,
     # 1 for unrelated halves).
     max_asymmetry: float = 0.35
@@ -604,31 +873,59 @@ class _Settings:
     min_snr: float = 4.0
     # Its contrast, relative to the median of the corners found so far.
     min_contrast_ratio: float = 0.2
-    # Correlation of its rectified patch with the template learned from the lattice.
-    min_correlation: float = 0.5
+    # Correlation of its rectified patch with the template learned from the lattice: at
+    # least this, and at least the median of the corners found so far less
+    # correlation_margin for X-corners (a printed board's border corners correlate at
+    # 0.65-0.7 with a template its inner corners all match at 0.95-1), or less
+    # correlation_margin_loose for others (tile corners spread from 0.3 to 0.95).
+    min_correlation: float = 0.3
+    correlation_margin: float = 0.2
+    correlation_margin_loose: float = 0.5
+    # During growth the asymmetry bound is this factor times the median of the corners
+    # found so far, within [min_asymmetry_bound, max_asymmetry]: a printed board's
+    # corners are symmetric to 0.02, its border corners only to 0.1.
+    asymmetry_factor: float = 5.0
+    min_asymmetry_bound: float = 0.05
+    # Growth refines down to this pyramid level (0: full resolution).
+    growth_level: int = 0
+    # Largest brightness offset between opposite quadrants, over the window's standard
+    # deviation: a lattice corner has its opposite cells alike (up to tile shades); the
+    # corner of a board's border, a black square against a white margin, has not.
+    max_offset: float = 1.2
     # How far refinement may move a predicted corner, in cells.
     max_shift_cells: float = 0.25
     # Smallest fraction of the window's sample pairs inside the image.
     min_valid: float = 0.25
+    # A seed's lattice lines must carry this many times the edge energy of the lines
+    # half a cell away (each family).
+    min_line_contrast: float = 2.0
 
 
 class _Templates:
     """Mean rectified patch of the accepted corners, one per lattice parity (i + j)."""
 
     def __init__(self):
-        self.sums = np.zeros((2, _PATCH * _PATCH))
+        self.sums = None
 
     def add(self, patches: np.ndarray, parity: np.ndarray) -> None:
+        if self.sums is None:
+            self.sums = np.zeros((2, patches.shape[1]))
         for k in (0, 1):
             self.sums[k] += patches[parity == k].sum(axis=0)
+
+    def alternating(self) -> bool:
+        """Whether the two parities look like negatives of each other (X-corners)."""
+        T = self.get(np.array([0, 1]))
+        return bool(T[0] @ T[1] < -0.5)
 
     def get(self, parity: np.ndarray) -> np.ndarray:
         T = self.sums / np.maximum(np.linalg.norm(self.sums, axis=1, keepdims=True), 1e-12)
         return T[parity]
 
 
-def _local_tests(ref: _Refined, start: np.ndarray, J: np.ndarray, settings: _Settings) -> np.ndarray:
-    shift = np.linalg.norm(ref.pq - start, axis=1) / _cell_px(J)
+def _local_tests(ref: _Refined, x_start: np.ndarray, settings: _Settings) -> np.ndarray:
+    """The tests a refined corner must pass on its own (see _Settings)."""
+    shift = np.linalg.norm(ref.x - x_start, axis=1)
     return (
         ref.ok
         & (ref.valid >= settings.min_valid)
@@ -636,70 +933,309 @@ def _local_tests(ref: _Refined, start: np.ndarray, J: np.ndarray, settings: _Set
         & (ref.crossing >= settings.min_crossing)
         & (ref.snr >= settings.min_snr)
         & (shift <= settings.max_shift_cells)
+        & (ref.offsets <= settings.max_offset)
     )
 
 
 # -- seeds ---------------------------------------------------------------------------
 
 _NEIGHBOURS_3x3 = np.array([(m, n) for m in (-1, 0, 1) for n in (-1, 0, 1) if (m, n) != (0, 0)])
-_SEED_IJ = np.vstack([[0, 0], _NEIGHBOURS_3x3])
+_SEED_IJ = np.vstack([[0, 0], _NEIGHBOURS_3x3]).astype(float)
 _DEBUG = False
 
 
-def _seed_at(pyr, noise, cand, trees, c, settings, k: int = 8):
+@dataclass
+class _Seed:
+    ij: np.ndarray  # (9, 2) lattice indices
+    pq: np.ndarray  # (9, 2) level-0 px
+    H: np.ndarray  # (3, 3) lattice -> level-0 px
+    templates: _Templates
+
+
+def _directions(feat: _Feature, pq: np.ndarray, level: int, radius: float) -> np.ndarray | None:
+    """The two line directions (2, 2) through a corner at `pq` (level-0 px): the two
+    strongest orientations of the feature's gradients in an annulus around it (a
+    histogram of their double angle, then the weighted mean direction near each peak)."""
+    S = feat.sampler(level)
+    C = feat.channels
+    scale = 2.0**-level
+    r = np.linspace(0.3, 1.0, 8)[:, None] * radius * scale
+    angle = np.linspace(0.0, 2 * np.pi, 96, endpoint=False)[None, :]
+    pts = pq * scale + np.stack([r * np.cos(angle), r * np.sin(angle)], axis=-1)
+    g = _sample(S, pts.reshape(1, -1, 2))[0]
+    gp, gq = g[:, C:2 * C].ravel(), g[:, 2 * C:].ravel()
+    weight = gp**2 + gq**2
+    double = np.arctan2(2 * gp * gq, gp**2 - gq**2)  # twice the gradient angle
+    bins = 72
+    hist = np.bincount(((double % (2 * np.pi)) / (2 * np.pi) * bins).astype(int) % bins, weight, bins)
+    hist = hist + 0.5 * np.roll(hist, 1) + 0.5 * np.roll(hist, -1)
+    peaks = []
+    masked = hist.copy()
+    for _ in range(2):
+        k = int(np.argmax(masked))
+        if peaks and masked[k] < 0.2 * hist[peaks[0]]:
+            return None
+        peaks.append(k)
+        for m in range(-9, 10):  # the second peak at least 25 degrees (of line angle) away
+            masked[(k + m) % bins] = 0.0
+    normals, share = [], []
+    for k in peaks:
+        centre = (k + 0.5) * 2 * np.pi / bins
+        near = np.abs(np.angle(np.exp(1j * (double - centre)))) < np.radians(24)
+        z = (weight[near] * np.exp(1j * double[near])).sum()
+        normals.append(np.angle(z) / 2.0)
+        share.append(weight[near].sum())
+    normals = np.array(normals)
+    _directions.share = (min(share) / max(weight.sum(), 1e-30), sum(share) / max(weight.sum(), 1e-30))
+    # A line runs perpendicular to its gradients.
+    return np.stack([-np.sin(normals), np.cos(normals)], axis=1)
+
+
+def _crossings(feat: _Feature, pq: np.ndarray, d: np.ndarray, n: np.ndarray, level: int,
+               t_min: float, t_max: float) -> np.ndarray:
+    """Distances (level-0 px) along +d from `pq` to the lines of the other family: peaks
+    of the feature's derivative along `n` (the other family's normal), sampled on three
+    parallels to d, in order of distance, the significant ones only."""
+    S = feat.sampler(level)
+    C = feat.channels
+    scale = 2.0**-level
+    t = np.arange(t_min * scale, t_max * scale, 0.5)
+    if len(t) < 4:
+        return np.zeros(0)
+    side = np.cross(np.r_[d, 0.0], [0.0, 0.0, 1.0])[:2]
+    offsets = np.array([-2.0, 0.0, 2.0])
+    pts = (pq * scale + t[None, :, None] * d + offsets[:, None, None] * side)
+    g = _sample(S, pts.reshape(1, -1, 2))[0]
+    along = (g[:, C:2 * C] * n[0] + g[:, 2 * C:] * n[1]) ** 2
+    profile = along.sum(axis=1).reshape(len(offsets), len(t)).sum(axis=0)
+    # Smooth over 3 level px: the two edges of a grout line make one peak.
+    kernel = np.exp(-0.5 * (np.arange(-6, 7) * 0.5 / 1.5) ** 2)
+    profile = np.convolve(profile, kernel / kernel.sum(), mode="same")
+    # Skip the lines through the corner itself: start after the first minimum.
+    valleys = np.flatnonzero((profile[1:-1] <= profile[:-2]) & (profile[1:-1] < profile[2:])) + 1
+    if len(valleys) == 0:
+        return np.zeros(0)
+    start = valleys[0]
+    peaks = np.flatnonzero((profile[1:-1] >= profile[:-2]) & (profile[1:-1] > profile[2:])) + 1
+    peaks = peaks[peaks > start]
+    if len(peaks) == 0:
+        return np.zeros(0)
+    strong = peaks[profile[peaks] >= 0.3 * profile[peaks].max()]
+    return t[strong] / scale
+
+
+def _across(feat: _Feature, pq: np.ndarray, d: np.ndarray, level: int, half: float) -> float:
+    """Offset (level-0 px, along the normal of d) of the line of direction d nearest to
+    `pq`: the strongest peak of the feature's derivative across it within +-half."""
+    S = feat.sampler(level)
+    C = feat.channels
+    scale = 2.0**-level
+    n = np.array([-d[1], d[0]])
+    s = np.arange(-half * scale, half * scale + 0.25, 0.5)
+    along = np.array([-1.0, 0.0, 1.0])
+    pts = pq * scale + s[None, :, None] * n + along[:, None, None] * d
+    g = _sample(S, pts.reshape(1, -1, 2))[0]
+    energy = ((g[:, C:2 * C] * n[0] + g[:, 2 * C:] * n[1]) ** 2).sum(axis=1)
+    profile = energy.reshape(len(along), len(s)).sum(axis=0)
+    kernel = np.exp(-0.5 * (np.arange(-6, 7) * 0.5 / 1.5) ** 2)
+    profile = np.convolve(profile, kernel / kernel.sum(), mode="same")
+    return float(s[int(np.argmax(profile))] / scale)
+
+
+@dataclass
+class _Corners:
+    """Candidates that passed the local tests in a small window of their own."""
+
+    pq: np.ndarray  # (N, 2) level-0 px
+    dirs: np.ndarray  # (N, 2, 2) the two line directions (rows), unit vectors
+    level: np.ndarray  # (N,)
+    asymmetry: np.ndarray  # (N,)
+
+
+def _verified(feat: _Feature, cand: _Candidates, settings: _Settings) -> _Corners:
+    """Refine every candidate in a window of 6 level px along its two line directions
+    and keep those that pass the local tests: a set of corners, each with its lines.
+
+    The window needs no cell size: the lattice is point-symmetric about each corner
+    however far the window reaches, as long as perspective changes little across it.
+    """
+    n = len(cand.pq)
+    dirs = np.full((n, 2, 2), np.nan)
+    shares = np.zeros((n, 2))
+    for c in range(n):
+        d = _directions(feat, cand.pq[c], int(cand.level[c]), 8.0 * 2.0 ** cand.level[c])
+        if d is not None:
+            dirs[c] = d
+            shares[c] = _directions.share
+    _verified.shares = shares
+    good = np.flatnonzero(np.isfinite(dirs).all(axis=(1, 2)))
+    if len(good) == 0:
+        return _Corners(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, int), np.zeros(0))
+    reach = 6.0 * 2.0 ** cand.level[good]
+    H = np.zeros((len(good), 3, 3))
+    H[:, :2, 0] = dirs[good, 0] * reach[:, None]
+    H[:, :2, 1] = dirs[good, 1] * reach[:, None]
+    H[:, :2, 2] = cand.pq[good]
+    H[:, 2, 2] = 1.0
+    out_pq, out_asym, keep = np.zeros((len(good), 2)), np.zeros(len(good)), np.zeros(len(good), bool)
+    for l in np.unique(cand.level[good]):
+        idx = np.flatnonzero(cand.level[good] == l)
+        x0 = np.zeros((len(idx), 2))
+        ref = _refine(feat, H[idx], x0, iterations=3, level=int(l), samples=16)
+        keep[idx] = _local_tests(ref, x0, replace(settings, max_shift_cells=0.5))
+        out_pq[idx], out_asym[idx] = ref.pq, ref.asymmetry
+    # Candidates of several levels meet at the same corner: keep the most symmetric.
+    sel = np.flatnonzero(keep)
+    sel = sel[np.argsort(out_asym[sel])]
+    chosen: list[int] = []
+    for k in sel:
+        if all(np.hypot(*(out_pq[k] - out_pq[m])) > 1.5 * 2.0 ** min(cand.level[good][k], cand.level[good][m])
+               for m in chosen):
+            chosen.append(k)
+    chosen = np.array(chosen, int)
+    return _Corners(out_pq[chosen], dirs[good][chosen], cand.level[good][chosen], out_asym[chosen])
+
+
+def _same_lines(a: np.ndarray, b: np.ndarray, tol_deg: float) -> bool:
+    """Whether two pairs of line directions (2, 2) agree, in some order, up to sign."""
+    cos = np.abs(a @ b.T)
+    tol = np.cos(np.radians(tol_deg))
+    return bool((cos[0, 0] > tol and cos[1, 1] > tol) or (cos[0, 1] > tol and cos[1, 0] > tol))
+
+
+def _seed_at(feat: _Feature, corners: _Corners, tree, k: int, settings: _Settings) -> _Seed | None:
+    """A verified 3 x 3 patch of lattice around corner k, or None.
+
+    Along each of its two lines, in both directions, the nearest verified corner with
+    the same two lines is a neighbour; a homography through the five points predicts the
+    diagonal corners, and the nine are refined and tested.
+    """
+    pq, dirs = corners.pq[k], corners.dirs[k]
+    others = tree.query_ball_point(pq, r=64.0 * 2.0 ** corners.level[k])
+    others = np.array([o for o in others if o != k], int)
+    if len(others) < 4:
+        return None
+    w = corners.pq[others] - pq
+    dist = np.linalg.norm(w, axis=1)
+    hops = []
+    for axis in (0, 1):
+        d = dirs[axis]
+        along = w @ d
+        lateral = np.abs(w @ np.array([-d[1], d[0]]))
+        for sign in (1.0, -1.0):
+            ok = (sign * along > 0) & (lateral < np.maximum(2.0, 0.06 * dist))
+            ok &= np.array([_same_lines(dirs, corners.dirs[o], 12.0) for o in others])
+            if not ok.any():
+                return None
+            hops.append(corners.pq[others[np.flatnonzero(ok)[np.argmin(dist[ok])]]])
+    src = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], float)
+    H = _fit_homography(src, np.vstack([pq, hops]))
+    x0 = _SEED_IJ.copy()
+    ref = _refine(feat, H, x0, iterations=3, target=24.0)
+    if not np.isfinite(ref.pq).all():
+        return None
+    H = _fit_homography(_SEED_IJ, ref.pq)
+    x0 = _SEED_IJ.copy()
+    ref = _refine(feat, H, x0, iterations=3, target=24.0)
+    ok = _local_tests(ref, x0, settings)
+    if _DEBUG:
+        print("seed", pq, ok.astype(int), ref.asymmetry.round(2), ref.crossing.round(2))
+    if not ok.all():
+        return None
+    H = _fit_homography(_SEED_IJ, ref.pq)
+    cell = _cell_px(_jacobian(H, _SEED_IJ)).min()
+    if np.linalg.norm(_apply(H, _SEED_IJ) - ref.pq, axis=1).max() > 0.08 * cell:
+        return None
+    patches, mask = _patches(feat, H, _SEED_IJ)
+    templates = _Templates()
+    parity = (_SEED_IJ.sum(axis=1) % 2).astype(int)
+    templates.add(patches, parity)
+    if _correlate(patches, mask, templates.get(parity)).min() < settings.min_correlation:
+        return None
+    return _Seed(_SEED_IJ.astype(int), ref.pq, H, templates)
+
+
+def _apply_affine(H: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(N, K, 2) images of lattice points x (K, 2) under affine maps H (N, 3, 3)."""
+    return np.einsum("nab,kb->nka", H[:, :2, :2], x) + H[:, None, :2, 2]
+
+
+def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings: _Settings) -> _Seed | None:
     """A verified 3 x 3 patch of lattice around candidate `c`, or None.
 
-    Every pair of vectors to two of the k nearest candidates of the same level and kind
-    is a hypothesis for the two lattice steps; the hypotheses that predict other
-    candidates are refined in the image, and the smallest cell whose nine corners all
-    pass the local tests and look alike wins.
+    The two line directions through the candidate come from the gradients around it.
+    Along each line, in both directions, the two nearest candidates of the same level
+    near the line are the possible neighbours; each combination is a hypothesis for the
+    five points on the two lines. Those whose five points pass the local tests give a
+    homography that predicts the four diagonal corners, and the smallest cell whose nine
+    corners pass, look alike and have their lines where the pattern is wins.
     """
-    tree, sel = trees[(cand.level[c], cand.kind[c])]
-    if len(sel) < 5:
+    import itertools
+
+    level = int(cand.level[c])
+    dirs = _directions(feat, cand.pq[c], level, 8.0 * 2.0**level)
+    if dirs is None:
         return None
-    _, nb = tree.query(cand.pq[c], k=min(k + 1, len(sel)))
-    vec = cand.pq[sel[nb[1:]]] - cand.pq[c]
-    length = np.linalg.norm(vec, axis=1)
-    keep = length >= 6.0 * 2.0 ** cand.level[c]
-    vec, length = vec[keep], length[keep]
-    x, y = np.triu_indices(len(vec), 1)
-    a, b = vec[x], vec[y]
-    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    short, long_ = np.minimum(length[x], length[y]), np.maximum(length[x], length[y])
-    good = (np.abs(cross) >= 0.35 * length[x] * length[y]) & (long_ <= 2.5 * short)
-    a, b, short, cross = a[good], b[good], short[good], cross[good]
-    if len(a) == 0:
-        return None
-    pts = cand.pq[c] + _SEED_IJ[None, :, :1] * a[:, None, :] + _SEED_IJ[None, :, 1:] * b[:, None, :]
-    d, _ = tree.query(pts[:, 1:].reshape(-1, 2))
-    votes = (d.reshape(len(a), 8) < 0.25 * short[:, None]).sum(axis=1)
-    hyp = np.flatnonzero(votes >= 3)
-    if len(hyp) == 0:
-        return None
-    hyp = hyp[np.lexsort((np.abs(cross[hyp]), -votes[hyp]))][:12]
-    J = np.stack([a[hyp], b[hyp]], axis=-1)  # (P, 2, 2)
-    Jr = np.repeat(J, 9, axis=0)
-    start = pts[hyp].reshape(-1, 2)
-    ref = _refine(pyr, start, Jr, noise)
-    ok = _local_tests(ref, start, Jr, settings).reshape(len(hyp), 9)
+    tree, sel = trees[cand.level[c]]
+    w = cand.pq[sel] - cand.pq[c]
+    dist = np.linalg.norm(w, axis=1)
+    options = []
+    for axis in (0, 1):
+        d = dirs[axis]
+        along = w @ d
+        lateral = np.abs(w @ np.array([-d[1], d[0]]))
+        for sign in (1.0, -1.0):
+            ok = (sign * along > 1.5 * settings.min_spacing_px) & (lateral < np.maximum(2.5 * 2.0**level, 0.12 * dist))
+            near = np.flatnonzero(ok)[np.argsort(dist[ok])][:2]
+            if len(near) == 0:
+                return None
+            options.append(cand.pq[sel[near]])
+    combos = list(itertools.product(*options))
+    five_ij = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], float)
+    pts = np.array([np.vstack([cand.pq[c], *combo]) for combo in combos])  # (P, 5, 2)
+    P = len(pts)
+    Hs = np.array([_fit_homography(five_ij, q) for q in pts])
+    # Too skewed or too unequal steps on the two sides: not a lattice.
+    a1, a2 = pts[:, 1] - pts[:, 0], pts[:, 0] - pts[:, 2]
+    b1, b2 = pts[:, 3] - pts[:, 0], pts[:, 0] - pts[:, 4]
+    la1, la2, lb1, lb2 = (np.linalg.norm(v, axis=1) for v in (a1, a2, b1, b2))
+    plausible = (np.maximum(la1, la2) < 2.0 * np.minimum(la1, la2)) & (np.maximum(lb1, lb2) < 2.0 * np.minimum(lb1, lb2))
+    area = np.abs((a1 + a2)[:, 0] * (b1 + b2)[:, 1] - (a1 + a2)[:, 1] * (b1 + b2)[:, 0])
+    x5 = np.tile(five_ij, (P, 1))
+    ref = _refine(feat, np.repeat(Hs, 5, axis=0), x5, iterations=4, target=12.0)
+    ok5 = _local_tests(ref, x5, settings).reshape(P, 5).all(axis=1) & plausible
     if _DEBUG:
-        print("seed", c, cand.level[c], cand.kind[c], ok.sum(axis=1))
-    for h in np.flatnonzero(ok.all(axis=1))[np.argsort(np.abs(cross[hyp][ok.all(axis=1)]))]:
-        pq = ref.pq.reshape(len(hyp), 9, 2)[h]
-        H = _fit_homography(_SEED_IJ, pq)
-        Jh = _jacobian(H, _SEED_IJ)
-        if np.linalg.norm(_apply(H, _SEED_IJ) - pq, axis=1).max() > 0.08 * _cell_px(Jh).min():
+        print("rays", cand.pq[c], level, P, ok5.sum())
+    for h in np.flatnonzero(ok5)[np.argsort(area[ok5])]:
+        H = _fit_homography(five_ij, ref.pq.reshape(P, 5, 2)[h])
+        x1 = _SEED_IJ.copy()
+        ref2 = _refine(feat, H, x1, iterations=4, target=12.0)
+        if not np.isfinite(ref2.pq).all():
             continue
-        patches, mask = _patches(pyr, pq, Jh)
-        templates = _Templates()
-        parity = _SEED_IJ.sum(axis=1) % 2
-        templates.add(patches, parity)
-        corr = _correlate(patches, mask, templates.get(parity))
+        H = _fit_homography(_SEED_IJ, ref2.pq)
+        ref2 = _refine(feat, H, x1, iterations=3, target=12.0)
+        ok2 = _local_tests(ref2, x1, settings)
         if _DEBUG:
-            print("  corr", np.round(corr, 2))
-        if corr.min() < settings.min_correlation:
+            print("   nine", ok2.astype(int), ref2.asymmetry.round(2))
+        if not ok2.all():
             continue
-        return _SEED_IJ.copy(), pq, templates
+        H = _fit_homography(_SEED_IJ, ref2.pq)
+        cell = _cell_px(_jacobian(H, _SEED_IJ)).min()
+        if np.linalg.norm(_apply(H, _SEED_IJ) - ref2.pq, axis=1).max() > 0.08 * cell:
+            continue
+        e = _line_energy(feat, H, _SEED_IJ).sum(axis=0)
+        contrast = e[:, 0] / np.maximum(e[:, 1], 1e-30)
+        if _DEBUG:
+            print("   lines", contrast.round(2))
+        if contrast.min() < settings.min_line_contrast:
+            continue
+        patches, mask = _patches(feat, H, _SEED_IJ)
+        templates = _Templates()
+        parity = (_SEED_IJ.sum(axis=1) % 2).astype(int)
+        templates.add(patches, parity)
+        if _correlate(patches, mask, templates.get(parity)).min() < settings.min_correlation:
+            continue
+        return _Seed(_SEED_IJ.astype(int), ref2.pq, H, templates)
     return None
 
 
@@ -784,11 +1320,23 @@ def _fit_lattice(ij: np.ndarray, pq: np.ndarray) -> np.ndarray:
     return _fit_homography(ij[sub], pq[sub])
 
 
-def _grow(pyr, noise, shape, ij, pq, templates, settings, max_rounds: int = 100_000):
+def _to_lattice(H: np.ndarray, pq: np.ndarray) -> np.ndarray:
+    return _apply(np.linalg.inv(H), pq)
+
+
+def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: int = 100_000):
+    """Grow the lattice ring by ring from a seed; returns the grid and the round count."""
     grid = _Grid()
-    grid.set(ij, _ACCEPTED, pq)
+    grid.set(seed.ij, _ACCEPTED, seed.pq)
+    templates = seed.templates
     height, width = shape[:2]
-    contrasts = list(_refine(pyr, pq, _jacobian(_fit_lattice(ij, pq), ij), noise).contrast)
+    # X-corners (a checkerboard: the two parities are negatives of each other) all look
+    # alike; line crossings and grain changes vary with texture and distance.
+    margin = settings.correlation_margin if templates.alternating() else settings.correlation_margin_loose
+    first = _refine(feat, seed.H, seed.ij.astype(float), iterations=0)
+    contrasts, asymmetries = list(first.contrast), list(first.asymmetry)
+    patches, mask = _patches(feat, seed.H, seed.ij.astype(float))
+    correlations = list(_correlate(patches, mask, templates.get(seed.ij.sum(axis=1) % 2)))
     rounds = 0
     while rounds < max_rounds:
         rounds += 1
@@ -805,64 +1353,85 @@ def _grow(pyr, noise, shape, ij, pq, templates, settings, max_rounds: int = 100_
             infront & np.isfinite(pred).all(axis=1)
             & (pred[:, 0] >= -0.5) & (pred[:, 0] <= width - 0.5)
             & (pred[:, 1] >= -0.5) & (pred[:, 1] <= height - 0.5)
-            & (_cell_px(J) >= settings.min_cell_px)
+            & (_line_spacing_px(J) >= settings.min_spacing_px)
         )
         grid.set(front[~inside], _OUT)
-        front, pred, J = front[inside], pred[inside], J[inside]
+        front, pred = front[inside], pred[inside]
         if len(front) == 0:
             continue
-        ref = _refine(pyr, pred, J, noise)
-        ok = _local_tests(ref, pred, J, settings)
+        x0 = _to_lattice(H, pred)
+        ref = _refine_fine(feat, H, x0, final_level=settings.growth_level)
+        # Look like the corners found so far: as symmetric (within a factor), as
+        # contrasted (within a factor), as alike the template (within a margin).
+        local = replace(settings, max_asymmetry=float(np.clip(
+            settings.asymmetry_factor * np.median(asymmetries), settings.min_asymmetry_bound,
+            settings.max_asymmetry)))
+        ok = _local_tests(ref, x0, local)
         ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
-        patches, mask = _patches(pyr, ref.pq, J)
+        patches, mask = _patches(feat, H, ref.x)
         parity = front.sum(axis=1) % 2
         corr = _correlate(patches, mask, templates.get(parity))
-        ok &= corr >= settings.min_correlation
+        med = float(np.median(correlations))
+        ok &= corr >= max(settings.min_correlation, med - margin)
         grid.set(front[ok], _ACCEPTED, ref.pq[ok])
         grid.set(front[~ok], _REJECTED)
         templates.add(patches[ok], parity[ok])
         contrasts.extend(ref.contrast[ok][:100])
+        correlations.extend(corr[ok][:100])
+        asymmetries.extend(ref.asymmetry[ok][:100])
     return grid, rounds
 
 
-def _find_lattice(gray, settings, diagnostics):
+@dataclass
+class _Lattice:
+    feature: _Feature
+    ij: np.ndarray
+    pq: np.ndarray
+    H: np.ndarray
+    rounds: int
+    templates: _Templates
+
+
+def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> tuple[_Pyramid, _Lattice | None]:
     from scipy.spatial import cKDTree
 
-    noise = _noise_sigma(gray)
-    pyr = _Pyramid(gray)
+    pyr = _Pyramid(gray, _noise_sigma(gray))
     first = max(0, int(np.ceil(np.log2(max(gray.shape) / 1024.0))))
     t = time.perf_counter()
-    cand = _candidates(pyr, noise, first, first + 3, per_level=300)
+    cand = _candidates(pyr, first, first + 4, per_level=300)
     diagnostics["candidates"] = int(len(cand.pq))
     diagnostics["time_candidates_s"] = time.perf_counter() - t
     trees = {}
-    for key in set(zip(cand.level.tolist(), cand.kind.tolist())):
-        sel = np.flatnonzero((cand.level == key[0]) & (cand.kind == key[1]))
-        trees[key] = (cKDTree(cand.pq[sel]), sel)
-    order = np.lexsort((cand.level, cand.rank))
-    order = order[cand.rank[order] < 40]
-    best = None
+    for l in np.unique(cand.level):
+        sel = np.flatnonzero(cand.level == l)
+        trees[l] = (cKDTree(cand.pq[sel]), sel)
+    order = np.lexsort((-cand.level, cand.rank))
+    best: _Lattice | None = None
     tried = grown = 0
     t = time.perf_counter()
-    for c in order:
+    features = [_Feature(pyr, kind) for kind in ("gray", "orientation")]
+    for c in order[:120]:
         if best is not None:
-            u = np.round(_apply(np.linalg.inv(best[2]), cand.pq[c][None])).astype(int)
-            if best[0].get(u)[0] != _UNSEEN:
+            u = np.round(_to_lattice(best.H, cand.pq[c][None])).astype(int)
+            if (np.abs(u - best.ij).sum(axis=1) <= 1).any():
                 continue
         tried += 1
-        seed = _seed_at(pyr, noise, cand, trees, c, settings)
+        for feat in features:
+            seed = _seed_rays(feat, cand, trees, c, settings)
+            if seed is not None:
+                break
         if seed is None:
             if tried >= 60:
                 break
             continue
-        grid, rounds = _grow(pyr, noise, gray.shape, *seed, settings)
+        grid, rounds = _grow(feat, gray.shape, seed, settings)
         grown += 1
         ij, pq = grid.accepted()
-        if best is None or len(ij) > len(best[1]):
-            best = (grid, ij, _fit_lattice(ij, pq), pq, rounds)
+        if best is None or len(ij) > len(best.ij):
+            best = _Lattice(feat, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates)
         if grown >= 3 or tried >= 60:
             break
     diagnostics["seeds_tried"] = tried
     diagnostics["lattices_grown"] = grown
     diagnostics["time_growth_s"] = time.perf_counter() - t
-    return pyr, noise, best
+    return pyr, best
