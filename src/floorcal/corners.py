@@ -693,21 +693,38 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
 
 
 def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
-                 final_level: int = 0, radius: float = 12.0, samples: int = 24,
-                 iterations: int = 3) -> _Refined:
-    """Coarse to fine: refine at the level where the cells span target..2*target px,
-    then at every finer level down to `final_level`, in windows of at most `radius`
-    px of that level.
+                 final_level: int = 0, radius: float = 8.0, samples: int = 24,
+                 iterations: int = 3, uncertainty_px=None) -> _Refined:
+    """Coarse to fine: refine at a coarse level, then at every finer level down to
+    `final_level`, in windows of at most `radius` px of that level.
 
-    Thin lines (grout) carry their position in a pixel or two, and texture weighs more
-    in a larger window: the coarse level brings each corner within reach, the fine ones
-    use the lines where they are sharp.
+    The coarse level is where the cells span target..2*target px, or, given the
+    uncertainty of the starting positions (level-0 px), the finest level where that
+    uncertainty is about a pixel. Thin lines (grout) carry their position in a pixel
+    or two, and texture and clutter weigh more in a larger window: the coarse level
+    brings each corner within reach, the fine ones use the lines where they are sharp.
     """
     n = len(x0)
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
-    ref = _refine(feat, H, x0, iterations=iterations, target=target, samples=samples)
     _, J = _map(H, np.asarray(x0, float)[:, None, :])
     start = _level_for(J[:, 0], target, feat)
+    if uncertainty_px is not None:
+        u = np.broadcast_to(np.asarray(uncertainty_px, float), (n,))
+        start = np.minimum(start, np.maximum(0, np.ceil(np.log2(np.maximum(u, 1e-9)))).astype(int))
+    start = np.maximum(start, final_level)
+    ref = _refine(feat, H, x0, iterations=iterations, samples=samples,
+                  level=None if uncertainty_px is None else int(start.max()),
+                  target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
+    if uncertainty_px is not None:
+        # Corners that start finer than the coarsest start are redone at their own level.
+        for l in np.unique(start):
+            idx = np.flatnonzero(start == l)
+            if l == start.max() or len(idx) == 0:
+                continue
+            sub = _refine(feat, H[idx], np.asarray(x0, float)[idx], iterations=iterations, level=int(l),
+                          samples=samples, max_radius_px=radius * 2.0**l)
+            for name in ("pq", "cov", "asymmetry", "contrast", "snr", "crossing", "valid", "ok", "x", "offsets"):
+                getattr(ref, name)[idx] = getattr(sub, name)
     for l in range(int(start.max()) - 1, final_level - 1, -1):
         idx = np.flatnonzero(start > l)
         if len(idx) == 0:
@@ -723,6 +740,9 @@ _PATCH = 10  # rectified patches are _PATCH x _PATCH samples over one cell
 # Patches are compared at this blur (Gaussian sigma, cells); a level px is taken to be
 # blurred by _PIXEL_BLUR_PX already (the pixel box, the optics, the pyramid).
 _PATCH_BLUR_CELLS = 0.12
+_PATCH_U = (np.arange(_PATCH) + 0.5) / _PATCH - 0.5
+# The samples within 0.3 cells of the corner (the patch is flattened as (u, v, channel)).
+_PATCH_CENTRE = ((np.abs(_PATCH_U)[:, None] <= 0.3) & (np.abs(_PATCH_U)[None, :] <= 0.3)).ravel()
 _PIXEL_BLUR_PX = 0.8
 
 
@@ -794,6 +814,9 @@ def _correlate(patches: np.ndarray, mask: np.ndarray, templates: np.ndarray) -> 
         T /= np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-12)
         return (P * T).sum(axis=1), P, T
 
+    # The central part of the cell only: a wall or a skirting board beside the corner
+    # covers the rim of the patch first.
+    mask = mask & np.repeat(_PATCH_CENTRE, mask.shape[1] // _PATCH_CENTRE.size)[None, :]
     corr, P, T = once(mask)
     resid = np.abs(P - corr[:, None] * T)
     spread = np.array([np.median(r[m]) if m.any() else 0.0 for r, m in zip(resid, mask)]) / 0.6745
@@ -892,8 +915,12 @@ class _Settings:
     # deviation: a lattice corner has its opposite cells alike (up to tile shades); the
     # corner of a board's border, a black square against a white margin, has not.
     max_offset: float = 1.2
-    # How far refinement may move a predicted corner, in cells.
+    # How far refinement may move a seed's corner from its first guess, in cells, and a
+    # corner predicted by the lattice during growth (the prediction, corrected by the
+    # neighbours' residuals, is good to a few hundredths of a cell; a corner that moves
+    # farther slides along a line whose crossing line does not show).
     max_shift_cells: float = 0.25
+    max_growth_shift_cells: float = 0.1
     # Smallest fraction of the window's sample pairs inside the image.
     min_valid: float = 0.25
     # A seed's lattice lines must carry this many times the edge energy of the lines
@@ -1335,6 +1362,8 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
     margin = settings.correlation_margin if templates.alternating() else settings.correlation_margin_loose
     first = _refine(feat, seed.H, seed.ij.astype(float), iterations=0)
     contrasts, asymmetries = list(first.contrast), list(first.asymmetry)
+    # How far refinement moved the predictions lately (px): sets the coarsest level.
+    moves = [0.5]
     patches, mask = _patches(feat, seed.H, seed.ij.astype(float))
     correlations = list(_correlate(patches, mask, templates.get(seed.ij.sum(axis=1) % 2)))
     rounds = 0
@@ -1360,12 +1389,14 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         if len(front) == 0:
             continue
         x0 = _to_lattice(H, pred)
-        ref = _refine_fine(feat, H, x0, final_level=settings.growth_level)
+        # Prediction uncertainty: twice the recent moves, and at least 3 % of a cell.
+        uncertainty = np.maximum(2.0 * float(np.sqrt(np.mean(np.square(moves)))), 0.03 * _cell_px(J[inside]))
+        ref = _refine_fine(feat, H, x0, final_level=settings.growth_level, uncertainty_px=uncertainty)
         # Look like the corners found so far: as symmetric (within a factor), as
         # contrasted (within a factor), as alike the template (within a margin).
         local = replace(settings, max_asymmetry=float(np.clip(
             settings.asymmetry_factor * np.median(asymmetries), settings.min_asymmetry_bound,
-            settings.max_asymmetry)))
+            settings.max_asymmetry)), max_shift_cells=settings.max_growth_shift_cells)
         ok = _local_tests(ref, x0, local)
         ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
         patches, mask = _patches(feat, H, ref.x)
@@ -1379,6 +1410,8 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         contrasts.extend(ref.contrast[ok][:100])
         correlations.extend(corr[ok][:100])
         asymmetries.extend(ref.asymmetry[ok][:100])
+        if ok.any():
+            moves = list(np.linalg.norm(ref.pq[ok] - pred[ok], axis=1)[:200]) + moves[:200]
     return grid, rounds
 
 
