@@ -157,6 +157,8 @@ _RHO_PX = 2.5
 # 0.041); regions with less than _ENERGY_FLOOR times this get no orientation.
 _NOISE_GRADIENT_ENERGY = 0.041
 _ENERGY_FLOOR = 4.0
+# Standard deviation of the orientation field of white noise at the estimated level.
+_ORIENTATION_NOISE = 0.036
 
 
 def _structure_tensor(F: np.ndarray, noise: float, rho: float = _RHO_PX):
@@ -225,8 +227,8 @@ class _Feature:
     homography `H` is given; then it is one channel, the orientation in the lattice frame.
     """
 
-    def __init__(self, pyr: _Pyramid, kind: str, H: np.ndarray | None = None):
-        self.pyr, self.kind, self.H = pyr, kind, H
+    def __init__(self, pyr: _Pyramid, kind: str, H: np.ndarray | None = None, base: int = 0):
+        self.pyr, self.kind, self.H, self.base = pyr, kind, H, base
         self.channels = 2 if (kind == "orientation" and H is None) else 1
         self._images: dict[int, np.ndarray] = {}
         self._samplers: dict[int, np.ndarray] = {}
@@ -235,20 +237,28 @@ class _Feature:
         """The same feature, in the frame of lattice H where that matters."""
         if self.kind == "gray":
             return self
-        return _Feature(self.pyr, self.kind, H)
+        return _Feature(self.pyr, self.kind, H, self.base)
 
     def image(self, l: int) -> np.ndarray:
         """(H, W, C) float32."""
         import cv2
 
         if l not in self._images:
-            F = self.pyr.level(l)
             if self.kind == "gray":
+                F = self.pyr.level(l)
                 out = (F - cv2.GaussianBlur(F, (0, 0), _HIGHPASS_PX))[:, :, None]
-            elif self.H is None:
-                out = np.dstack(_orientation_field(F, self.pyr.level_noise(l)))
+            elif l > self.base:
+                # The orientation of the grain is measured where the grain shows, then
+                # averaged down the pyramid: coarse levels see blocks, not grain.
+                finer = self.image(l - 1)
+                out = np.dstack([cv2.pyrDown(finer[:, :, c]) for c in range(self.channels)])
+                out = out.reshape(out.shape[0], out.shape[1], self.channels)
             else:
-                out = _lattice_orientation(F, self.pyr.level_noise(l), self.H, 2.0**l)[:, :, None]
+                F = self.pyr.level(l)
+                if self.H is None:
+                    out = np.dstack(_orientation_field(F, self.pyr.level_noise(l)))
+                else:
+                    out = _lattice_orientation(F, self.pyr.level_noise(l), self.H, 2.0**l)[:, :, None]
             self._images[l] = np.ascontiguousarray(out)
         return self._images[l]
 
@@ -266,12 +276,11 @@ class _Feature:
         return self._samplers[l]
 
     def noise(self, l: int) -> float:
-        """Noise of the feature at level l (gray units; for the orientation, the
-        coherence of noise alone, about 1 / (2 sqrt(pi) rho) for a structure tensor
-        averaged over rho)."""
+        """Noise of the feature at level l: gray units, or for the orientation the
+        standard deviation of the field over pixel noise alone (measured: 0.036)."""
         if self.kind == "gray":
             return self.pyr.level_noise(l)
-        return 1.0 / (2.0 * np.sqrt(np.pi) * _RHO_PX)
+        return _ORIENTATION_NOISE
 
 
 def _sample(image: np.ndarray, pq: np.ndarray) -> np.ndarray:
@@ -1125,6 +1134,8 @@ def _verified(feat: _Feature, cand: _Candidates, settings: _Settings) -> _Corner
 
 def _same_lines(a: np.ndarray, b: np.ndarray, tol_deg: float) -> bool:
     """Whether two pairs of line directions (2, 2) agree, in some order, up to sign."""
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return False
     cos = np.abs(a @ b.T)
     tol = np.cos(np.radians(tol_deg))
     return bool((cos[0, 0] > tol and cos[1, 1] > tol) or (cos[0, 1] > tol and cos[1, 0] > tol))
@@ -1187,6 +1198,16 @@ def _apply_affine(H: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.einsum("nab,kb->nka", H[:, :2, :2], x) + H[:, None, :2, 2]
 
 
+def _cached_directions(feat: _Feature, cand: _Candidates, k: int) -> np.ndarray:
+    """The line directions at candidate k (see _directions), computed once per feature."""
+    cache = cand.__dict__.setdefault("_dirs", {})
+    key = (id(feat), k)
+    if key not in cache:
+        d = _directions(feat, cand.pq[k], int(cand.level[k]), 8.0 * 2.0 ** cand.level[k])
+        cache[key] = np.full((2, 2), np.nan) if d is None else d
+    return cache[key]
+
+
 def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings: _Settings) -> _Seed | None:
     """A verified 3 x 3 patch of lattice around candidate `c`, or None.
 
@@ -1206,17 +1227,41 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     tree, sel = trees[cand.level[c]]
     w = cand.pq[sel] - cand.pq[c]
     dist = np.linalg.norm(w, axis=1)
-    options = []
+    rays = []
     for axis in (0, 1):
         d = dirs[axis]
         along = w @ d
         lateral = np.abs(w @ np.array([-d[1], d[0]]))
         for sign in (1.0, -1.0):
-            ok = (sign * along > 1.5 * settings.min_spacing_px) & (lateral < np.maximum(2.5 * 2.0**level, 0.12 * dist))
-            near = np.flatnonzero(ok)[np.argsort(dist[ok])][:2]
+            ok = (sign * along > max(1.5 * settings.min_spacing_px, 4.0 * 2.0**level)) & (lateral < np.maximum(2.5 * 2.0**level, 0.12 * dist))
+            near = np.flatnonzero(ok)[np.argsort(dist[ok])][:6]
             if len(near) == 0:
                 return None
-            options.append(cand.pq[sel[near]])
+            same = [m for m in near if _same_lines(dirs, _cached_directions(feat, cand, int(sel[m])), 10.0)]
+            rays.append((axis, sign, cand.pq[sel[np.array(same if same else list(near[:3]))]]))
+    # Refine every possible neighbour as a corner, in a window shaped by the two lines
+    # and the hop's length: the candidates clustered around a corner all move onto it.
+    hops = np.vstack([pts for _, _, pts in rays])
+    owner = np.concatenate([np.full(len(pts), k) for k, (_, _, pts) in enumerate(rays)])
+    length = np.linalg.norm(hops - cand.pq[c], axis=1)
+    Hh = np.zeros((len(hops), 3, 3))
+    for k, (axis, _, _) in enumerate(rays):
+        m = owner == k
+        Hh[m, :2, 0] = dirs[axis] * length[m, None]
+        Hh[m, :2, 1] = dirs[1 - axis] * length[m, None]
+    Hh[:, :2, 2], Hh[:, 2, 2] = hops, 1.0
+    hop_ref = _refine(feat, Hh, np.zeros((len(hops), 2)), iterations=4, target=12.0)
+    hop_ok = _local_tests(hop_ref, np.zeros((len(hops), 2)), settings)
+    options = []
+    for k in range(4):
+        m = np.flatnonzero((owner == k) & hop_ok)
+        if len(m) == 0:
+            return None
+        unique: list[np.ndarray] = []
+        for q in hop_ref.pq[m][np.argsort(length[m])]:
+            if all(np.hypot(*(q - u)) > 0.08 * np.hypot(*(q - cand.pq[c])) for u in unique):
+                unique.append(q)
+        options.append(np.array(unique[:2]))
     combos = list(itertools.product(*options))
     five_ij = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], float)
     pts = np.array([np.vstack([cand.pq[c], *combo]) for combo in combos])  # (P, 5, 2)
@@ -1236,14 +1281,17 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     for h in np.flatnonzero(ok5)[np.argsort(area[ok5])]:
         H = _fit_homography(five_ij, ref.pq.reshape(P, 5, 2)[h])
         x1 = _SEED_IJ.copy()
-        ref2 = _refine(feat, H, x1, iterations=4, target=12.0)
+        cell = _cell_px(_jacobian(H, x1))
+        ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.06 * cell)
         if not np.isfinite(ref2.pq).all():
             continue
         H = _fit_homography(_SEED_IJ, ref2.pq)
-        ref2 = _refine(feat, H, x1, iterations=3, target=12.0)
+        ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell)
         ok2 = _local_tests(ref2, x1, settings)
         if _DEBUG:
-            print("   nine", ok2.astype(int), ref2.asymmetry.round(2))
+            print("   nine", ok2.astype(int), ref2.asymmetry.round(2), "cross", ref2.crossing.round(2),
+                  "snr", ref2.snr.round(0), "shift", np.linalg.norm(ref2.x - x1, axis=1).round(2),
+                  "offs", ref2.offsets.round(2), "valid", ref2.valid.round(2))
         if not ok2.all():
             continue
         H = _fit_homography(_SEED_IJ, ref2.pq)
@@ -1457,11 +1505,17 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             if tried >= 60:
                 break
             continue
-        grid, rounds = _grow(feat, gray.shape, seed, settings)
+        growing = feat.with_lattice(seed.H)
+        if growing is not feat:
+            # Re-measure the seed in the lattice frame it defines.
+            patches, mask = _patches(growing, seed.H, seed.ij.astype(float))
+            seed.templates = _Templates()
+            seed.templates.add(patches, seed.ij.sum(axis=1) % 2)
+        grid, rounds = _grow(growing, gray.shape, seed, settings)
         grown += 1
         ij, pq = grid.accepted()
         if best is None or len(ij) > len(best.ij):
-            best = _Lattice(feat, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates)
+            best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates)
         if grown >= 3 or tried >= 60:
             break
     diagnostics["seeds_tried"] = tried
