@@ -920,6 +920,8 @@ class _Settings:
     min_asymmetry_bound: float = 0.05
     # Growth refines down to this pyramid level (0: full resolution).
     growth_level: int = 0
+    # Seeds tried before the image is declared gridless.
+    max_seed_attempts: int = 150
     # Largest brightness offset between opposite quadrants, over the window's standard
     # deviation: a lattice corner has its opposite cells alike (up to tile shades); the
     # corner of a board's border, a black square against a white margin, has not.
@@ -988,43 +990,53 @@ class _Seed:
     templates: _Templates
 
 
-def _directions(feat: _Feature, pq: np.ndarray, level: int, radius: float) -> np.ndarray | None:
-    """The two line directions (2, 2) through a corner at `pq` (level-0 px): the two
-    strongest orientations of the feature's gradients in an annulus around it (a
-    histogram of their double angle, then the weighted mean direction near each peak)."""
+def _directions_batch(feat: _Feature, pq: np.ndarray, level: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """The two line directions through corners at `pq` (N, 2), level-0 px: the two
+    strongest orientations of the feature's gradients in an annulus of `radius` around
+    each (a histogram of their double angle, then the weighted mean direction near each
+    peak). Returns the directions (N, 2, 2), NaN where there is no second peak, and the
+    share of the gradient energy within the two peaks (N,)."""
+    n = len(pq)
     S = feat.sampler(level)
     C = feat.channels
     scale = 2.0**-level
-    r = np.linspace(0.3, 1.0, 8)[:, None] * radius * scale
-    angle = np.linspace(0.0, 2 * np.pi, 96, endpoint=False)[None, :]
-    pts = pq * scale + np.stack([r * np.cos(angle), r * np.sin(angle)], axis=-1)
-    g = _sample(S, pts.reshape(1, -1, 2))[0]
-    gp, gq = g[:, C:2 * C].ravel(), g[:, 2 * C:].ravel()
+    r = np.linspace(0.3, 1.0, 4)[:, None] * radius * scale
+    angle = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)[None, :]
+    ring = np.stack([r * np.cos(angle), r * np.sin(angle)], axis=-1).reshape(-1, 2)
+    g = _sample(S, pq[:, None, :] * scale + ring[None])
+    gp, gq = g[..., C:2 * C].reshape(n, -1), g[..., 2 * C:].reshape(n, -1)
     weight = gp**2 + gq**2
     double = np.arctan2(2 * gp * gq, gp**2 - gq**2)  # twice the gradient angle
     bins = 72
-    hist = np.bincount(((double % (2 * np.pi)) / (2 * np.pi) * bins).astype(int) % bins, weight, bins)
-    hist = hist + 0.5 * np.roll(hist, 1) + 0.5 * np.roll(hist, -1)
-    peaks = []
+    k = ((double % (2 * np.pi)) / (2 * np.pi) * bins).astype(int) % bins
+    hist = np.zeros((n, bins))
+    np.add.at(hist, (np.repeat(np.arange(n), k.shape[1]), k.ravel()), weight.ravel())
+    hist = hist + 0.5 * np.roll(hist, 1, axis=1) + 0.5 * np.roll(hist, -1, axis=1)
+    first = np.argmax(hist, axis=1)
     masked = hist.copy()
-    for _ in range(2):
-        k = int(np.argmax(masked))
-        if peaks and masked[k] < 0.2 * hist[peaks[0]]:
-            return None
-        peaks.append(k)
-        for m in range(-9, 10):  # the second peak at least 25 degrees (of line angle) away
-            masked[(k + m) % bins] = 0.0
-    normals, share = [], []
-    for k in peaks:
-        centre = (k + 0.5) * 2 * np.pi / bins
-        near = np.abs(np.angle(np.exp(1j * (double - centre)))) < np.radians(24)
-        z = (weight[near] * np.exp(1j * double[near])).sum()
-        normals.append(np.angle(z) / 2.0)
-        share.append(weight[near].sum())
-    normals = np.array(normals)
-    _directions.share = (min(share) / max(weight.sum(), 1e-30), sum(share) / max(weight.sum(), 1e-30))
+    offsets = np.arange(-9, 10)  # the second peak at least 25 degrees (of line angle) away
+    masked[np.arange(n)[:, None], (first[:, None] + offsets[None]) % bins] = 0.0
+    second = np.argmax(masked, axis=1)
+    weak = masked[np.arange(n), second] < 0.2 * hist[np.arange(n), first]
+    normals = np.zeros((n, 2))
+    share = np.zeros(n)
+    total = np.maximum(weight.sum(axis=1), 1e-30)
+    for col, peak in enumerate((first, second)):
+        centre = (peak + 0.5) * 2 * np.pi / bins
+        near = np.cos(double - centre[:, None]) > np.cos(np.radians(24))
+        wn = weight * near
+        normals[:, col] = 0.5 * np.arctan2((wn * np.sin(double)).sum(axis=1), (wn * np.cos(double)).sum(axis=1))
+        share += (weight * near).sum(axis=1) / total
     # A line runs perpendicular to its gradients.
-    return np.stack([-np.sin(normals), np.cos(normals)], axis=1)
+    dirs = np.stack([-np.sin(normals), np.cos(normals)], axis=-1)  # (n, 2 lines, 2)
+    dirs[weak] = np.nan
+    return dirs, share
+
+
+def _directions(feat: _Feature, pq: np.ndarray, level: int, radius: float) -> np.ndarray | None:
+    """The two line directions (2, 2) through one corner (see _directions_batch)."""
+    dirs, _ = _directions_batch(feat, np.asarray(pq, float)[None], level, radius)
+    return None if np.isnan(dirs).any() else dirs[0]
 
 
 def _crossings(feat: _Feature, pq: np.ndarray, d: np.ndarray, n: np.ndarray, level: int,
@@ -1199,13 +1211,19 @@ def _apply_affine(H: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def _cached_directions(feat: _Feature, cand: _Candidates, k: int) -> np.ndarray:
-    """The line directions at candidate k (see _directions), computed once per feature."""
+    """The line directions at candidate k (see _directions_batch), computed for all the
+    candidates of its level at once, once per feature."""
     cache = cand.__dict__.setdefault("_dirs", {})
-    key = (id(feat), k)
+    key = (id(feat), int(cand.level[k]))
     if key not in cache:
-        d = _directions(feat, cand.pq[k], int(cand.level[k]), 8.0 * 2.0 ** cand.level[k])
-        cache[key] = np.full((2, 2), np.nan) if d is None else d
-    return cache[key]
+        sel = np.flatnonzero(cand.level == cand.level[k])
+        dirs, share = _directions_batch(feat, cand.pq[sel], int(cand.level[k]), 8.0 * 2.0 ** cand.level[k])
+        full = np.full((len(cand.pq), 2, 2), np.nan)
+        full[sel] = dirs
+        cache[key] = full
+        shares = cand.__dict__.setdefault("_share", {}).setdefault(id(feat), np.zeros(len(cand.pq)))
+        shares[sel] = share
+    return cache[key][k]
 
 
 def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings: _Settings) -> _Seed | None:
@@ -1221,8 +1239,8 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     import itertools
 
     level = int(cand.level[c])
-    dirs = _directions(feat, cand.pq[c], level, 8.0 * 2.0**level)
-    if dirs is None:
+    dirs = _cached_directions(feat, cand, c)
+    if np.isnan(dirs).any():
         return None
     tree, sel = trees[cand.level[c]]
     w = cand.pq[sel] - cand.pq[c]
@@ -1238,7 +1256,9 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
             if len(near) == 0:
                 return None
             same = [m for m in near if _same_lines(dirs, _cached_directions(feat, cand, int(sel[m])), 10.0)]
-            rays.append((axis, sign, cand.pq[sel[np.array(same if same else list(near[:3]))]]))
+            if not same:
+                return None  # no corner of the same two lines along this line
+            rays.append((axis, sign, cand.pq[sel[np.array(same[:3])]]))
     # Refine every possible neighbour as a corner, in a window shaped by the two lines
     # and the hop's length: the candidates clustered around a corner all move onto it.
     hops = np.vstack([pts for _, _, pts in rays])
@@ -1486,24 +1506,31 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     for l in np.unique(cand.level):
         sel = np.flatnonzero(cand.level == l)
         trees[l] = (cKDTree(cand.pq[sel]), sel)
-    order = np.lexsort((-cand.level, cand.rank))
     best: _Lattice | None = None
     tried = grown = 0
     t = time.perf_counter()
     features = [_Feature(pyr, kind) for kind in ("gray", "orientation")]
-    for c in order[:120]:
+    # The strongest candidates of each level first, coarse levels first, the two
+    # features taking turns.
+    queues = []
+    for feat in features:
+        for l in np.unique(cand.level):
+            _cached_directions(feat, cand, int(np.flatnonzero(cand.level == l)[0]))
+        valid = np.array([not np.isnan(cand._dirs[(id(feat), int(cand.level[k]))][k]).any()
+                          for k in range(len(cand.pq))])
+        ranked = np.lexsort((-cand.level, cand.rank))
+        queues.append([(feat, int(k)) for k in ranked if valid[k]])
+    attempts = [item for pair in zip(*queues) for item in pair]
+    for feat, c in attempts:
+        if tried >= settings.max_seed_attempts:
+            break
         if best is not None:
             u = np.round(_to_lattice(best.H, cand.pq[c][None])).astype(int)
             if (np.abs(u - best.ij).sum(axis=1) <= 1).any():
                 continue
         tried += 1
-        for feat in features:
-            seed = _seed_rays(feat, cand, trees, c, settings)
-            if seed is not None:
-                break
+        seed = _seed_rays(feat, cand, trees, c, settings)
         if seed is None:
-            if tried >= 60:
-                break
             continue
         growing = feat.with_lattice(seed.H)
         if growing is not feat:
@@ -1516,9 +1543,236 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         ij, pq = grid.accepted()
         if best is None or len(ij) > len(best.ij):
             best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates)
-        if grown >= 3 or tried >= 60:
+        if len(best.ij) >= MIN_CORNERS or grown >= 3:
             break
     diagnostics["seeds_tried"] = tried
     diagnostics["lattices_grown"] = grown
     diagnostics["time_growth_s"] = time.perf_counter() - t
     return pyr, best
+
+
+# -- the floor frame -----------------------------------------------------------------
+
+
+def _floor_frame(ij: np.ndarray, pq: np.ndarray, H: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray]:
+    """The lattice indices in floorcal's floor frame, and the map from that frame.
+
+    x runs along the lattice direction closest to the camera's viewing direction on the
+    floor: the floor direction whose vanishing point is the point of the horizon nearest
+    the image centre (the principal point of a camera whose axis crosses the image
+    centre), oriented away from the camera. y is x turned to the left, so that (x, y, z
+    up) is right-handed; the image of such a frame flips orientation (the Jacobian of
+    floor -> pixels has a negative determinant). The origin is the detected corner
+    nearest the bottom centre of the image.
+
+    Returns (grid_ij (N, 2) int, H_image_grid (3, 3)).
+    """
+    height, width = shape[:2]
+    centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+    bottom = np.array([(width - 1) / 2.0, height - 1.0])
+    origin = ij[np.argmin(np.linalg.norm(pq - bottom, axis=1))]
+    horizon = np.linalg.inv(H).T @ np.array([0.0, 0.0, 1.0])  # image line of the lattice's line at infinity
+    a, b, c = horizon
+    n2 = a * a + b * b
+    Hi = np.linalg.inv(H)
+    x0 = origin.astype(float)
+    if n2 > 1e-12 * c * c:
+        # Foot of the perpendicular from the centre to the horizon, homogeneous.
+        s = a * centre[0] + b * centre[1] + c
+        vanishing = np.array([centre[0] * n2 - s * a, centre[1] * n2 - s * b, n2])
+        d = Hi @ vanishing
+        direction = d[:2] if abs(d[2]) < 1e-9 * np.linalg.norm(d[:2]) else d[:2] / d[2] - x0
+    else:
+        # The horizon at infinity: a camera looking straight down; forward is up the image.
+        d = _apply(Hi, _apply(H, x0[None])[0][None] + np.array([[0.0, -1.0]]))[0] - x0
+        direction = d
+    direction = direction / np.linalg.norm(direction)
+    # Forward recedes: the image of x0 + t d approaches the horizon.
+    def distance_to_horizon(x):
+        p = _apply(H, x[None])[0]
+        return abs(a * p[0] + b * p[1] + c) / np.sqrt(max(n2, 1e-300))
+
+    if n2 > 1e-12 * c * c and distance_to_horizon(x0 + 0.1 * direction) > distance_to_horizon(x0):
+        direction = -direction
+    axes = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])
+    ex = axes[int(np.argmax(axes @ direction))]
+    ey = np.array([-ex[1], ex[0]])
+    # Right-handed on the floor: the map (x, y) -> image must flip orientation.
+    J = _jacobian(H, x0[None])[0] @ np.column_stack([ex, ey])
+    if np.linalg.det(J) > 0:
+        ey = -ey
+    R = np.column_stack([ex, ey])  # lattice = origin + R @ floor
+    floor_ij = (ij - origin) @ R  # R is orthogonal: floor = R^T (lattice - origin)
+    T = np.eye(3)
+    T[:2, :2] = R
+    T[:2, 2] = origin
+    return floor_ij.astype(int), H @ T
+
+
+# -- the result ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class GridCorners:
+    """The floor grid's corners found in one image.
+
+    Attributes
+    ----------
+    image_shape : tuple of int
+        Shape of the input image, (H, W) or (H, W, channels); the pixels are not kept.
+    source : str or None
+        The image file's path, when the input was a path.
+    image_pq : (N, 2) ndarray, pixels
+        Corner positions, OpenCV convention (integer values at pixel centres).
+    grid_ij : (N, 2) int ndarray
+        Lattice index of each corner in the grid frame (see `frame`): corner (i, j) is
+        the floor point (i * spacing, j * spacing).
+    covariance : (N, 2, 2) ndarray, px^2
+        Covariance of each position, from the residuals of its symmetry fit.
+    kind : str
+        The corner model that fitted: "checkerboard" (X-corners), "tiles" (crossing
+        grout lines) or "parquet" (a change of grain direction).
+    grid_map : ProjectiveMap
+        The homography fitted to all corners, grid frame (in spacings) to pixels.
+    residual_rms_px : float
+        RMS distance of the corners from that homography, px (lens distortion, and
+        the localization noise, show here).
+    frame : str
+        The grid frame convention, in words (FRAME_CONVENTION).
+    diagnostics : dict
+        Counts and timings (s) of the stages.
+    """
+
+    image_shape: tuple
+    source: str | None
+    image_pq: np.ndarray
+    grid_ij: np.ndarray
+    covariance: np.ndarray
+    kind: str
+    grid_map: ProjectiveMap
+    residual_rms_px: float
+    frame: str = FRAME_CONVENTION
+    diagnostics: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in ("image_pq", "grid_ij", "covariance"):
+            array = np.array(getattr(self, name))
+            array.flags.writeable = False
+            object.__setattr__(self, name, array)
+
+    def __len__(self) -> int:
+        return len(self.image_pq)
+
+    @property
+    def sigma_px(self) -> np.ndarray:
+        """(N,) standard deviation along each corner's least certain direction, px."""
+        return np.sqrt(np.linalg.eigvalsh(self.covariance)[:, 1])
+
+    def floor_xy(self, spacing: float) -> np.ndarray:
+        """(N, 2) floor points of the corners, in the unit of `spacing`."""
+        return self.grid_ij * float(spacing)
+
+    def as_dict(self) -> dict:
+        """A JSON-ready summary."""
+        return {
+            "frame": self.frame,
+            "image_shape": list(self.image_shape),
+            "source": self.source,
+            "kind": self.kind,
+            "corners": len(self),
+            "image_pq_px": self.image_pq.round(4).tolist(),
+            "grid_ij": self.grid_ij.tolist(),
+            "sigma_px": self.sigma_px.round(4).tolist(),
+            "residual_rms_px": round(float(self.residual_rms_px), 4),
+            "diagnostics": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.diagnostics.items()},
+        }
+
+
+# Covariances from the symmetry fit are scaled by this and get this floor (px^2) added:
+# neighbouring samples of the pyramid and of JPEG blocks share noise, and interpolation
+# and aliasing leave errors of about a hundredth of a pixel that no residual shows
+# (calibrated on the benchmark's renders: benchmarks/bench_detect.py).
+_COVARIANCE_SCALE = 1.0
+_COVARIANCE_FLOOR_PX2 = 0.01**2
+
+
+def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
+    """Find the floor grid's corners and their lattice indices in one photo.
+
+    Parameters
+    ----------
+    image : array_like or path
+        (H, W) gray or (H, W, 3|4) colour, uint8, uint16 or float; or the path of an
+        image file OpenCV reads. Colour channels are averaged (their order does not
+        matter).
+
+    Returns
+    -------
+    GridCorners
+        Every corner found, with its pixel position, its index (i, j) in the grid frame
+        (x forward, y to the left, origin at the corner nearest the bottom centre of the
+        image, unit one spacing: see GridCorners.frame) and its covariance.
+
+    Raises
+    ------
+    InputError
+        The input is not an image, or is empty or too small.
+    CornerDetectionError
+        No grid: too few corners in a consistent lattice (planks, a road, a wall, a
+        blank image); ``.found`` and ``.expected`` give the counts.
+
+    Examples
+    --------
+    >>> from floorcal.synthetic import Camera, render
+    >>> r = render(Camera(height=120, pitch_deg=55, focal_px=500, size=(640, 480)),
+    ...            "checkerboard", 4.0, difficulty="easy", seed=3)
+    >>> corners = detect_grid(r.image)
+    >>> corners.kind, len(corners) > 20
+    ('checkerboard', True)
+    """
+    settings = _Settings() if settings is None else settings
+    start = time.perf_counter()
+    gray, shape, source = _load_gray(image)
+    diagnostics: dict = {"time_load_s": time.perf_counter() - start}
+    pyr, best = _find_lattice(gray, settings, diagnostics)
+    found = 0 if best is None else len(best.ij)
+    if best is None or found < MIN_CORNERS:
+        raise CornerDetectionError(
+            f"no floor grid found in the {shape[1]} x {shape[0]} px image: "
+            + ("no 3 x 3 patch of lattice corners anywhere" if best is None else
+               f"the best lattice has only {found} corners")
+            + f" ({diagnostics.get('candidates', 0)} candidate corners examined; "
+            f"at least {MIN_CORNERS} corners in a lattice of {MIN_LINES} x {MIN_LINES} lines are needed)",
+            found=found, expected=MIN_CORNERS,
+        )
+    t = time.perf_counter()
+    feat = best.feature.with_lattice(best.H)
+    x0 = _to_lattice(best.H, best.pq)
+    ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0)
+    keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
+    ij, pq, cov = best.ij[keep], ref.pq[keep], ref.cov[keep]
+    diagnostics["time_refine_s"] = time.perf_counter() - t
+    lines = min(len(np.unique(ij[:, 0])), len(np.unique(ij[:, 1]))) if len(ij) else 0
+    if len(ij) < MIN_CORNERS or lines < MIN_LINES:
+        raise CornerDetectionError(
+            f"no floor grid found in the {shape[1]} x {shape[0]} px image: the best lattice "
+            f"keeps {len(ij)} corners on {lines} lines after refinement (at least "
+            f"{MIN_CORNERS} corners on {MIN_LINES} lines of each family are needed)",
+            found=len(ij), expected=MIN_CORNERS,
+        )
+    H = _fit_lattice(ij, pq)
+    residual = float(np.sqrt(np.mean(np.sum((_apply(H, ij) - pq) ** 2, axis=1))))
+    grid_ij, H_grid = _floor_frame(ij, pq, H, shape)
+    order = np.lexsort((grid_ij[:, 1], grid_ij[:, 0]))
+    cov = cov * _COVARIANCE_SCALE + _COVARIANCE_FLOOR_PX2 * np.eye(2)
+    if feat.kind == "orientation":
+        kind = "parquet"
+    else:
+        kind = "checkerboard" if best.templates.alternating() else "tiles"
+    diagnostics.update({"corners": int(len(ij)), "feature": feat.kind, "rounds": int(best.rounds),
+                        "time_total_s": time.perf_counter() - start})
+    return GridCorners(
+        image_shape=shape, source=source, image_pq=pq[order], grid_ij=grid_ij[order],
+        covariance=cov[order], kind=kind, grid_map=ProjectiveMap.from_matrix(H_grid),
+        residual_rms_px=residual, diagnostics=diagnostics,
+    )
