@@ -4,6 +4,21 @@ The floor-to-image map is the 8-parameter projective map of the plane (Platonov 
 solved exactly from four points, fitted over many, with its uncertainty.
 """
 
+from .bounds import (
+    BoxWorstCase,
+    ErrorField,
+    Majorant,
+    RectangleScan,
+    Variations,
+    box_worst_case,
+    error_field,
+    first_order_variations,
+    floor_sensitivity,
+    majorant,
+    rectangle_scan,
+    sign_vectors,
+)
+from .correspondences import Correspondences
 from .datasets import worked_example
 from .errors import (
     ChainTooShortError,
@@ -14,6 +29,7 @@ from .errors import (
     InputError,
 )
 from .exact import closed_form, exact_map, four_point_map, triangular_complexes
+from .fit import CramerRaoBound, FitResult, UncertaintyField, cramer_rao_bound, fit_map, fit_points
 from .projective import PARAMETER_NAMES, LineMap, ProjectiveMap, cross_ratio
 from .units import Length, parse_length
 
@@ -21,20 +37,39 @@ __version__ = "0.1.0"
 
 __all__ = [
     "PARAMETER_NAMES",
+    "BoxWorstCase",
+    "ErrorField",
+    "Majorant",
+    "RectangleScan",
+    "Variations",
     "ChainTooShortError",
     "ConvergenceError",
     "CornerDetectionError",
+    "Correspondences",
+    "CramerRaoBound",
     "DegenerateGeometryError",
+    "FitResult",
     "FloorcalError",
     "InputError",
     "Length",
     "LineMap",
     "ProjectiveMap",
+    "UncertaintyField",
+    "box_worst_case",
     "closed_form",
+    "cramer_rao_bound",
     "cross_ratio",
+    "error_field",
     "exact_map",
+    "first_order_variations",
+    "fit_map",
+    "fit_points",
+    "floor_sensitivity",
     "four_point_map",
+    "majorant",
     "parse_length",
+    "rectangle_scan",
+    "sign_vectors",
     "triangular_complexes",
     "worked_example",
 ]

@@ -210,7 +210,11 @@ def plot_error_histogram(values, *, ax=None, unit: str = "cm", label: str = "flo
     values = np.asarray(values, dtype=float).ravel()
     values = values[np.isfinite(values)]
     levels = field_levels(values)
-    edges = np.unique(np.concatenate([[min(levels[0], values.min())], levels, [values.max()]]))
+    low, high = values.min(), values.max()
+    # Bins between the contour levels, clipped to the data (no empty slivers at the ends).
+    tolerance = 1e-9 * max(high - low, abs(high))
+    inner = levels[(levels > low + tolerance) & (levels < high - tolerance)]
+    edges = np.concatenate([[low], inner, [high]]) if high > low else np.array([low, low + 1.0])
     counts, edges = np.histogram(values, bins=edges)
     ax.bar(np.arange(len(counts)), counts / counts.sum(), width=0.9, color="tab:blue")
     ax.set_xticks(np.arange(len(counts)))
@@ -220,5 +224,293 @@ def plot_error_histogram(values, *, ax=None, unit: str = "cm", label: str = "flo
     ax.set_ylabel("relative frequency")
     if title:
         ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+# -- synthetic renders (floorcal.synthetic) ----------------------------------------------
+
+
+def plot_render(render, *, ax=None, title: str | None = None, marker_size: float = 14.0,
+                legend: bool = True):
+    """A synthetic render with its ground truth corners drawn over it.
+
+    Visible corners are green circles, occluded ones (under furniture or the rug) red,
+    the rest (beyond the wall, or grid lines too close to resolve) blue; the horizon is
+    dashed when it crosses the frame.
+
+    Parameters
+    ----------
+    render : floorcal.synthetic.Render
+    ax : matplotlib Axes, optional
+    """
+    if ax is None:
+        fig, (ax,) = _figure(1, width=6.4, height=5.0)
+    else:
+        fig = ax.figure
+    image = render.image
+    width, height = render.camera.size
+    ax.imshow(image, cmap="gray" if image.ndim == 2 else None, vmin=0, vmax=255,
+              interpolation="nearest", extent=(-0.5, width - 0.5, height - 0.5, -0.5))
+    hidden = ~render.visible & ~render.occluded
+    for mask, colour, label in ((render.visible, "lime", "visible"),
+                                (render.occluded, "red", "occluded"),
+                                (hidden, "deepskyblue", "beyond the wall or unresolved")):
+        if mask.any():
+            ax.scatter(*render.corners_pq[mask].T, s=marker_size, facecolors="none",
+                       edgecolors=colour, linewidths=0.8, label=f"{label} ({int(mask.sum())})")
+    if _horizon_top(render.floor_map, width) > 0:
+        draw_horizon(ax, render.floor_map, (0, width - 1))
+    ax.set_xlim(-0.5, width - 0.5)
+    ax.set_ylim(height - 0.5, -0.5)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if legend and ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="lower right", fontsize=7, framealpha=0.8)
+    ax.set_title(title if title is not None else
+                 f"{render.pattern}, {render.spacing:g} {render.unit}, {render.difficulty}", fontsize=9)
+    return fig
+
+
+# -- error analysis (bounds) --
+
+
+def _millimetre(unit: str) -> float:
+    """One millimetre in the floor unit `unit`."""
+    from .units import METRES_PER_UNIT
+
+    return 1e-3 / METRES_PER_UNIT[unit]
+
+
+def error_levels(values, unit: str = "cm", max_levels: int = 40) -> np.ndarray:
+    """Contour levels in the paper's style for a floor-error field.
+
+    1 mm steps (2, 5, 10 mm ... when that would give more than `max_levels` lines) where
+    the finite errors span less than a factor 30, as for full-frame calibration; else
+    1-2-5 steps per decade (:func:`field_levels`), for errors that reach metres and
+    kilometres.
+    """
+    values = np.asarray(values, dtype=float)
+    finite = values[np.isfinite(values) & (values > 0)]
+    if finite.size == 0:
+        return np.array([0.0, 1.0])
+    low, high = np.percentile(finite, 0.5), finite.max()
+    if high > 30 * low:
+        return field_levels(finite)
+    step = _millimetre(unit)
+    for factor in (2, 2.5, 2) * 6:
+        if (high - low) / step <= max_levels:
+            break
+        step *= factor
+    return np.arange(np.floor(low / step) * step, high + step, step)
+
+
+def plot_error_field(field, *, coordinates=("x", "y"), levels=None, box=None):
+    """The paper's MaxErX / MaxErY maps: filled contours with isolines, one per panel.
+
+    Parameters
+    ----------
+    field : floorcal.ErrorField
+    coordinates : sequence of {"x", "y"}
+    levels : array, optional
+        Contour levels for every panel (default: :func:`error_levels` of each).
+    box : floorcal.BoxWorstCase, optional
+        Marks the pixels where the box maximum was searched: a dot where it is a vertex,
+        a cross where it beats every vertex.
+
+    Pixels with no finite bound (some perturbed calibration sees no floor there) are
+    hatched; the largest error is starred with its sign vector.
+    """
+    import matplotlib.patches as mpatches
+
+    fig, axes = _figure(len(coordinates), width=5.6, height=4.6)
+    full = tuple(field.rect) == (0.0, 0.0, *map(float, field.frame))
+    for ax, c in zip(axes, coordinates):
+        values = field.max_dx if c == "x" else field.max_dy
+        finite = np.where(np.isfinite(values), values, np.nan)
+        panel_levels = error_levels(finite, field.unit) if levels is None else levels
+        vector = field.worst_vector(c)
+        worst = field.max_error(c)
+        where = field.argmax_pixel(c)
+        told = "unbounded" if not np.isfinite(worst) else f"{worst:.3g} {field.unit}"
+        title = f"MaxEr{c.upper()} ({field.method}, +-{field.delta:g} {field.unit}): max {told}"
+        if vector >= 0 and np.isfinite(worst):
+            title += f", vector {vector}"
+        plot_field(values, field.grid, field.frame, ax=ax, levels=panel_levels, unit=field.unit,
+                   title=title, label=f"|d{c}|", rect=None if full else field.rect, H=field.map)
+        unbounded = np.isinf(values)
+        if unbounded.any():
+            ax.contourf(field.grid[..., 0], field.grid[..., 1], unbounded.astype(float), levels=[0.5, 1.5],
+                        colors="none", hatches=["////"])
+            ax.contour(field.grid[..., 0], field.grid[..., 1], unbounded.astype(float), levels=[0.5],
+                       colors="tab:red", linewidths=1.0)
+            handles, labels = ax.get_legend_handles_labels()
+            handles.append(mpatches.Patch(facecolor="none", edgecolor="k", hatch="////"))
+            labels.append("no bound: a perturbed horizon")
+            ax.legend(handles, labels, loc="lower right", fontsize=7)
+        elif np.isfinite(worst):
+            ax.plot(*where, marker="*", color="w", markeredgecolor="k", markersize=12, clip_on=False)
+        if box is not None:
+            beats = ~box.at_vertex[:, 0 if c == "x" else 1]
+            ax.plot(box.pixels[~beats, 0], box.pixels[~beats, 1], ".", color="w", markeredgecolor="k",
+                    markersize=5, label="box max = vertex max")
+            if beats.any():
+                ax.plot(box.pixels[beats, 0], box.pixels[beats, 1], "x", color="tab:red", markersize=6,
+                        label="box max > vertex max")
+            ax.legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_error_histograms(field, *, coordinates=("x", "y")):
+    """Relative frequencies of the error sizes over the frame, one panel per coordinate."""
+    fig, axes = _figure(len(coordinates), width=4.6, height=3.6)
+    for ax, c in zip(axes, coordinates):
+        values = field.max_dx if c == "x" else field.max_dy
+        share = np.mean(np.isinf(values))
+        title = f"|d{c}| over the frame ({field.method})"
+        if share > 0:
+            title = f"|d{c}| ({field.method}); {100 * share:.1f}% unbounded, not shown"
+        plot_error_histogram(values, ax=ax, unit=field.unit, label=f"|d{c}|", title=title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_rectangle_scan(scan, *, coordinate: str = "x"):
+    """Worst and centre errors of calibration rectangles against their area and place.
+
+    Left: the largest error over the frame; right: the error at the frame's centre.
+    Colour: the rectangle's vertical place (top, middle, bottom); marker: its shape
+    (wide, square in frame proportions, tall). Unbounded fields sit on the top edge.
+    """
+    c = 0 if coordinate == "x" else 1
+    fig, (worst, centre) = _figure(2, width=5.2, height=4.0)
+    area = scan.layout[:, 0] * scan.layout[:, 1]
+    rows = scan.layout[:, 3]
+    places = sorted(set(rows))
+    colours = {j: col for j, col in zip(places, ("tab:blue", "tab:green", "tab:red", "tab:purple", "tab:brown"))}
+    names = {places[0]: "top", places[-1]: "bottom"} if len(places) > 1 else {places[0]: "middle"}
+    shape = np.sign(scan.layout[:, 0] - scan.layout[:, 1])
+    markers = {1.0: ">", 0.0: "s", -1.0: "^"}
+    finite = scan.max_error[:, c][np.isfinite(scan.max_error[:, c])]
+    ceiling = 10 * (finite.max() if finite.size else 1.0)
+    for j in places:
+        for s, marker in markers.items():
+            pick = (rows == j) & (shape == s)
+            if not pick.any():
+                continue
+            label = f"{names.get(j, 'middle')}, {dict(((1.0, 'wide'), (0.0, 'square'), (-1.0, 'tall')))[s]}"
+            values = np.where(np.isfinite(scan.max_error[pick, c]), scan.max_error[pick, c], ceiling)
+            worst.scatter(area[pick], values, color=colours[j], marker=marker, s=28, label=label)
+            centre.scatter(area[pick], scan.center_error[pick, c], color=colours[j], marker=marker, s=28)
+    worst.axhline(ceiling, color="0.5", lw=0.8, ls=":")
+    worst.text(area.min(), ceiling, " unbounded", va="bottom", fontsize=7, color="0.4")
+    for ax, what in ((worst, f"largest |d{coordinate}| over the frame"),
+                     (centre, f"|d{coordinate}| at the frame centre")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("rectangle area / frame area")
+        ax.set_ylabel(f"{what} [{scan.unit}]")
+        ax.grid(True, which="both", lw=0.3, color="0.85")
+    worst.set_title(f"calibration errors +-{scan.delta:g} {scan.unit} ({scan.method})", fontsize=10)
+    worst.legend(fontsize=6, loc="upper right", ncol=2)
+    fig.tight_layout()
+    return fig
+
+
+# -- least squares (fit) -----------------------------------------------------------------
+
+
+def plot_uncertainty_field(field, fit=None, *, ax=None, levels=None, unit: str = "cm",
+                           title: str | None = None, label: str = "95% floor error radius"):
+    """The 95% floor error radius over the frame (floorcal.fit.UncertaintyField), with the
+    calibration points: inliers as white dots, outliers as red crosses.
+
+    Parameters
+    ----------
+    field : UncertaintyField
+    fit : FitResult or CramerRaoBound, optional
+        Draws its points and horizon.
+    levels : array, optional
+        Contour levels shared with other panels.
+    """
+    H = getattr(fit, "map", None)
+    if title is None and fit is not None and hasattr(fit, "correspondences"):
+        title = f"{fit.correspondences.n} points, loss {fit.loss}, noise model: {fit.model}"
+    fig = plot_field(field.radius95, field.grid, field.frame, ax=ax, levels=levels, unit=unit,
+                     title=title, label=label, H=H)
+    ax = fig.axes[0] if ax is None else ax
+    if fit is not None:
+        if hasattr(fit, "correspondences"):
+            pixels, good = fit.correspondences.image_pq, fit.inliers
+        else:
+            pixels = fit.map.to_image(fit.floor_xy)
+            good = np.ones(len(pixels), dtype=bool)
+        ax.plot(*pixels[good].T, "o", ms=3, mfc="white", mec="k", mew=0.5, label="calibration points")
+        if (~good).any():
+            ax.plot(*pixels[~good].T, "x", ms=5, color="tab:red", label="outliers")
+        ax.set_xlim(0, field.frame[0])
+        ax.set_ylim(field.frame[1], 0)
+        ax.legend(loc="lower right", fontsize=7)
+    return fig
+
+
+def plot_study_panels(fields, grid, frame, titles, points=None, *, unit: str = "cm",
+                      label: str = "floor error", H: ProjectiveMap | None = None):
+    """Error fields side by side on one colour scale, each with its calibration pixels.
+
+    Parameters
+    ----------
+    fields : list of (nq, np) arrays, floor units
+    grid : (nq, np, 2) array, pixels
+    frame : (P, Q)
+    titles : list of str
+    points : list of (N, 2) arrays of pixels or None, optional
+        The calibration points of each panel (white dots).
+    """
+    fig, axes = _figure(len(fields), width=4.3, height=3.7)
+    levels = field_levels(*fields)
+    points = points if points is not None else [None] * len(fields)
+    for ax, values, title, pixels in zip(axes, fields, titles, points):
+        plot_field(values, grid, frame, ax=ax, levels=levels, unit=unit, title=title, label=label, H=H)
+        if pixels is not None:
+            ax.plot(*np.asarray(pixels).T, "o", ms=3, mfc="white", mec="k", mew=0.5, clip_on=False)
+            ax.set_xlim(0, frame[0])
+            ax.set_ylim(frame[1], 0)
+    fig.tight_layout()
+    return fig
+
+
+def plot_error_growth(rows, references, *, unit: str = "cm"):
+    """Floor error against the number of calibration points, one line per grid spacing.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Each with "n", "spacing", "max_error", "center_error" and "kind" ("whole grid" is
+        drawn as a star at the end of its spacing's line).
+    references : dict
+        Label -> (max_error, center_error) of reference calibrations (horizontal lines).
+    """
+    fig, axes = _figure(2, width=5.2, height=4.0)
+    colours = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+    for ax, key, what in zip(axes, ("max_error", "center_error"),
+                             ("largest, lower 80% of the frame", "at the frame centre")):
+        spacings = sorted({r["spacing"] for r in rows}, reverse=True)
+        for colour, spacing in zip(colours, spacings):
+            mine = sorted((r for r in rows if r["spacing"] == spacing), key=lambda r: r["n"])
+            ax.plot([r["n"] for r in mine], [r[key] for r in mine], "o-", color=colour, ms=4,
+                    label=f"{spacing:g} {unit} grid: centred patches, then the whole grid")
+            whole = [r for r in mine if r["kind"] == "whole grid"]
+            ax.plot([r["n"] for r in whole], [r[key] for r in whole], "*", color=colour, ms=12)
+        for (name, values), style in zip(references.items(), ("--", ":")):
+            ax.axhline(values[0 if key == "max_error" else 1], color="k", ls=style, lw=1, label=name)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("calibration points N")
+        ax.set_ylabel(f"floor error [{unit}]")
+        ax.set_title(what, fontsize=10)
+        ax.grid(True, which="both", lw=0.3, color="0.85")
+    axes[0].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     return fig

@@ -32,9 +32,9 @@ attenuated by exp(-2 pi^2 f^2 sigma^2). The edge's 50 % level lies exactly on th
 line, and the filtered pattern keeps the point symmetry of an X-corner, so saddle
 detectors centre on the truth. Where lattice lines come closer than the footprint (far
 rows near the horizon) the filtered pattern fades to its mean instead of aliasing.
-Phi is approximated to 2e-4 by an exactly odd-symmetric tanh formula (50 times faster
-than ``scipy.special.ndtr``). ``supersample=k`` also averages k x k sub-pixel samples,
-each filtered with the sub-pixel box; it serves as a brute-force reference.
+Phi is approximated to 2e-4 by an odd-symmetric tanh formula in float32 (many times
+faster than ``scipy.special.ndtr``). ``supersample=k`` also averages k x k sub-pixel
+samples, each filtered with the sub-pixel box; it serves as a brute-force reference.
 
 *Photometry.* Surfaces are Lambertian, lit by a smooth gradient (a window) and a lamp
 pool, with soft shadows under furniture; glossy floors also mirror the ceiling's light
@@ -42,7 +42,7 @@ panels, blurred by the surface's roughness and weighted by Schlick's Fresnel ter
 highlights grow at grazing angles and may saturate. The linear radiance then goes
 through vignetting (cos^4-like falloff), exposure, sensor noise (Gaussian approximation
 of shot noise plus read noise, in electrons), the sRGB curve, 8-bit quantization and,
-optionally, JPEG compression by OpenCV. The presets in :data:`DIFFICULTIES` set these:
+optionally, JPEG compression by OpenCV. The presets named in :data:`DIFFICULTIES` set these:
 "easy" is clean, "moderate" a decent phone photo, "hard" dim, noisy, blurred and
 strongly compressed; :func:`scene_suite` also gives "hard" scenes low, grazing views.
 
@@ -60,7 +60,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -199,18 +199,36 @@ DIFFICULTIES = ("easy", "moderate", "hard")
 # exposure 1 (None: no sensor noise), read_noise is in electrons.
 _PHOTOMETRY = {
     "easy": {
-        "optics_blur_px": 0.3, "defocus_px": 0.0, "vignetting": 0.0, "lighting": 0.05,
-        "highlights": 0.0, "exposure": 1.0, "full_well": None, "read_noise": 0.0,
+        "optics_blur_px": 0.3,
+        "defocus_px": 0.0,
+        "vignetting": 0.0,
+        "lighting": 0.05,
+        "highlights": 0.0,
+        "exposure": 1.0,
+        "full_well": None,
+        "read_noise": 0.0,
         "jpeg_quality": None,
     },
     "moderate": {
-        "optics_blur_px": 0.45, "defocus_px": 0.6, "vignetting": 0.3, "lighting": 0.3,
-        "highlights": 0.6, "exposure": 0.85, "full_well": 2500.0, "read_noise": 3.0,
+        "optics_blur_px": 0.45,
+        "defocus_px": 0.6,
+        "vignetting": 0.3,
+        "lighting": 0.3,
+        "highlights": 0.6,
+        "exposure": 0.85,
+        "full_well": 2500.0,
+        "read_noise": 3.0,
         "jpeg_quality": 90,
     },
     "hard": {
-        "optics_blur_px": 0.6, "defocus_px": 1.4, "vignetting": 0.6, "lighting": 0.5,
-        "highlights": 1.0, "exposure": 0.45, "full_well": 600.0, "read_noise": 5.0,
+        "optics_blur_px": 0.6,
+        "defocus_px": 1.4,
+        "vignetting": 0.6,
+        "lighting": 0.5,
+        "highlights": 1.0,
+        "exposure": 0.45,
+        "full_well": 600.0,
+        "read_noise": 5.0,
         "jpeg_quality": 75,
     },
 }
@@ -225,15 +243,38 @@ _SCENE_PRESETS = {
 _GENERAL_OPTIONS = {"color": True, "supersample": 1, "min_step_px": 3.0}
 _SCENE_OPTIONS = ("wall", "furniture", "rug", "lights")
 _MATERIAL_OPTIONS = {
-    "tiles": ("grout_width", "tile_colour", "grout_colour", "tile_variation", "gloss"),
-    "parquet": ("slats", "joint_width", "joint_darkness", "wood_colour", "block_contrast", "gloss"),
+    "tiles": (
+        "grout_width",
+        "tile_colour",
+        "grout_colour",
+        "tile_variation",
+        "missing_grout",
+        "gloss",
+    ),
+    "parquet": (
+        "slats",
+        "joint_width",
+        "joint_darkness",
+        "wood_colour",
+        "block_contrast",
+        "sheen",
+        "gloss",
+    ),
     "checkerboard": ("board", "gloss"),
     "planks": ("plank_length", "joint_width", "joint_darkness", "wood_colour", "gloss"),
 }
 
 # Independent random streams, one per part of the scene: fixing one part in **options
 # leaves the others as they were.
-_STREAMS = {"material": 1, "wall": 2, "furniture": 3, "rug": 4, "lights": 5, "noise": 6, "texture": 7}
+_STREAMS = {
+    "material": 1,
+    "wall": 2,
+    "furniture": 3,
+    "rug": 4,
+    "lights": 5,
+    "noise": 6,
+    "texture": 7,
+}
 
 # Lattice corners whose neighbouring grid lines come closer than this in the image are
 # not listed at all (near the horizon there are infinitely many).
@@ -257,9 +298,14 @@ def _rng(seed: int, stream: str) -> np.random.Generator:
 
 
 def _phi(z):
-    """The standard normal CDF to 2e-4, exactly odd-symmetric: _phi(-z) == 1 - _phi(z)."""
-    z = np.asarray(z, dtype=np.float64)
-    return 0.5 + 0.5 * np.tanh(0.7978845608028654 * (z + 0.044715 * z * z * z))
+    """The standard normal CDF to 2e-4, odd-symmetric: _phi(-z) == 1 - _phi(z).
+
+    A tanh formula in float32 (float64 tanh is slower than the rest of a render).
+    """
+    z = np.asarray(z, dtype=np.float32)
+    return 0.5 + 0.5 * np.tanh(
+        np.float32(0.7978845608028654) * (z + np.float32(0.044715) * z * z * z)
+    )
 
 
 def _fade(sig, frequency):
@@ -401,8 +447,10 @@ class _View:
         x, y = X * inv, Y * inv
         xp, xq = (Hi[0, 0] - x * Hi[2, 0]) * inv, (Hi[0, 1] - x * Hi[2, 1]) * inv
         yp, yq = (Hi[1, 0] - y * Hi[2, 0]) * inv, (Hi[1, 1] - y * Hi[2, 1]) * inv
-        # Thin-lens defocus: blur proportional to |1/depth - 1/focus depth|.
-        defocus = defocus_px * np.minimum(np.abs(1.0 - self.w / w_focus), 3.0)
+        # Thin-lens defocus: blur proportional to |1/depth - 1/focus depth|, defocus_px at
+        # infinite depth; nearer than half the focus depth it is held at defocus_px too
+        # (phones stop down or refocus rather than blur the near floor further).
+        defocus = defocus_px * np.minimum(np.abs(1.0 - self.w / w_focus), 1.0)
         self.var = var_px + defocus * defocus
         self.sigma = np.sqrt(self.var)
         big = np.where(self.front, 0.0, 1e30)  # behind the camera: a footprint so wide
@@ -508,44 +556,73 @@ def _waves(coords: _Coords, key: int, salt: int, count: int, wavelengths, amplit
         nx, ny = np.cos(angle), np.sin(angle)
         f = 1.0 / rng.uniform(*wavelengths)
         sig = coords.sig(nx, ny)
-        phase = rng.uniform(0.0, 2 * np.pi)
-        value += np.sin(2 * np.pi * f * (nx * coords.x + ny * coords.y) + phase) * np.exp(
+        phase = rng.uniform(0.0, 1.0)
+        value += _wave(f * (nx * coords.x + ny * coords.y) + phase) * np.exp(
             -2 * np.pi**2 * f * f * sig * sig
         )
     return amplitude * value / np.sqrt(count / 2.0)
 
 
-def _grain(across, along, sig_across, phase_key, upm: float):
-    """Wood grain across `across` (floor units), wobbling slowly along `along`; relative.
+def _wave(phase_cycles):
+    """sin(2 pi phase) evaluated in float32 after reducing the phase (float64) mod 1."""
+    return np.sin((2.0 * np.pi) * np.mod(phase_cycles, 1.0).astype(np.float32))
 
-    Growth rings 2.5 to 6 mm apart and a finer figure, with a random phase per board
-    (phase_key, an (N,) float in [0, 1)).
+
+def _grain(across, along, sig_across, phase_key, upm: float):
+    """Wood grain across `across` (floor units), wobbling along `along`; relative, mean 0.
+
+    Growth rings about 4 mm apart whose spacing wanders (a frequency-modulated sinusoid),
+    a broader figure 1.7 cm across, and a slow wobble of the rings along the board; each
+    board has its own phases (phase_key, (N,) floats in [0, 1)). Both components are
+    attenuated by the footprint at their mean frequency.
     """
-    value = np.zeros_like(across)
-    wobble = 0.004 * upm * np.sin(2 * np.pi * (along / (0.35 * upm) + phase_key * 7.0))
-    for wavelength_m, amplitude, shift in ((0.0045, 0.06, 0.0), (0.0018, 0.025, 0.37), (0.011, 0.04, 0.71)):
-        f = 1.0 / (wavelength_m * upm * (0.8 + 0.4 * ((phase_key * 13.0 + shift) % 1.0)))
-        value += (
-            amplitude
-            * np.sin(2 * np.pi * (f * (across + wobble) + phase_key * 31.0 + shift))
-            * np.exp(-2 * np.pi**2 * f * f * sig_across * sig_across)
-        )
-    return value
+    u = across / upm  # metres
+    sig = sig_across / upm
+    wobble = 0.003 * _wave(along / (0.4 * upm) + 7.0 * phase_key)
+    rings = (u + wobble) / 0.004 + 0.8 * _wave(u / 0.013 + 5.0 * phase_key) + 31.0 * phase_key
+    figure = (u + 0.5 * wobble) / 0.017 + 11.0 * phase_key
+    return 0.05 * _wave(rings) * np.exp(-2.0 * np.pi**2 * (sig / 0.004) ** 2) + 0.04 * _wave(
+        figure
+    ) * np.exp(-2.0 * np.pi**2 * (sig / 0.017) ** 2)
+
+
+def _grout_drawn(key: int, line, cell, axis: int, missing: float) -> np.ndarray:
+    """1.0 where the grout segment of lattice line `line` (x = line*s for axis 0, y = line*s
+    for axis 1) along cell `cell` is drawn, 0.0 where it is missing."""
+    if missing <= 0:
+        return np.ones(np.shape(line))
+    return (_hash01(key, line, cell, 17 + axis) >= missing).astype(float)
 
 
 def _tiles(c: _Coords, s: float, m: dict, key: int, upm: float):
+    """Square tiles of side s centred on the cells, grout lines on the lattice lines.
+
+    A fraction ``missing_grout`` of the grout segments (one tile side each) is not drawn,
+    as where tiles were refilled or the grout wore off; a segment fades in and out over
+    the footprint at its ends.
+    """
     t, u = c.x / s, c.y / s
     st, su = c.sig(1.0, 0.0) / s, c.sig(0.0, 1.0) / s
     half = m["grout_width"] / (2.0 * s)
-    grout = 1.0 - (1.0 - _bands(t, st, half)) * (1.0 - _bands(u, su, half))
     ki, wi = _split(t, st)
     kj, wj = _split(u, su)
+    band_x, band_y = _bands(t, st, half), _bands(u, su, half)
+    missing = m.get("missing_grout", 0.0)
+    if missing > 0:
+        line_x, line_y = np.round(t).astype(np.int64), np.round(u).astype(np.int64)
+        band_x *= (1 - wj) * _grout_drawn(key, line_x, kj - 1, 0, missing) + wj * _grout_drawn(
+            key, line_x, kj, 0, missing
+        )
+        band_y *= (1 - wi) * _grout_drawn(key, line_y, ki - 1, 1, missing) + wi * _grout_drawn(
+            key, line_y, ki, 1, missing
+        )
+    grout = 1.0 - (1.0 - band_x) * (1.0 - band_y)
     tone = np.zeros_like(t)
     for di, wti in ((-1, 1.0 - wi), (0, wi)):
         for dj, wtj in ((-1, 1.0 - wj), (0, wj)):
             tone += wti * wtj * (_hash01(key, ki + di, kj + dj) - 0.5)
     tone = 1.0 + 2.0 * m["tile_variation"] * tone * _fade(np.maximum(st, su), 0.5)
-    tone *= 1.0 + _waves(c, key, 11, 6, (0.01 * upm, 0.08 * upm), 0.025)
+    tone *= 1.0 + _waves(c, key, 11, 6, (0.01 * upm, 0.08 * upm), 0.02)
     tile, grout_rgb = _linear(m["tile_colour"]), _linear(m["grout_colour"])
     albedo = (tone * (1.0 - grout))[:, None] * tile + grout[:, None] * grout_rgb
     return albedo, m["gloss"] * (1.0 - 0.8 * grout)
@@ -553,7 +630,15 @@ def _tiles(c: _Coords, s: float, m: dict, key: int, upm: float):
 
 def _parquet(c: _Coords, s: float, m: dict, key: int, upm: float):
     """Chessboard parquet: square blocks of `slats` parallel slats, the grain turning
-    90 degrees from block to block; joints only faintly darker."""
+    90 degrees from block to block (along x where i + j is even); joints faintly dark.
+
+    Blocks differ in tone by +-block_contrast at random, and by +-sheen with the grain's
+    direction (wood reflects differently along and across its grain): from afar that
+    sheen is what shows the chessboard.
+
+    Each of the (up to) four blocks and two slats around a sample is evaluated only
+    where its filtered weight is not negligible.
+    """
     n = int(m["slats"])
     t, u = c.x / s, c.y / s
     st, su = c.sig(1.0, 0.0) / s, c.sig(0.0, 1.0) / s
@@ -569,34 +654,39 @@ def _parquet(c: _Coords, s: float, m: dict, key: int, upm: float):
     contrast = m["block_contrast"]
     for di, wti in ((-1, 1.0 - wi), (0, wi)):
         for dj, wtj in ((-1, 1.0 - wj), (0, wj)):
-            i, j = ki + di, kj + dj
+            idx = np.flatnonzero(wti * wtj > _ALPHA_EPS)
+            weight = (wti * wtj)[idx]
+            i, j = ki[idx] + di, kj[idx] + dj
             along_x = ((i + j) % 2) == 0  # grain along x: slats stacked in y
-            across = np.where(along_x, c.y, c.x)
-            along = np.where(along_x, c.x, c.y)
-            sig_across = np.where(along_x, su, st) * s
+            x, y = c.x[idx], c.y[idx]
+            across, along = np.where(along_x, y, x), np.where(along_x, x, y)
+            sig_across = np.where(along_x, su[idx], st[idx]) * s
             w = (across - np.where(along_x, j, i) * s) * (n / s)  # slat coordinate 0..n
             kb, wb = _split(w, sig_across * (n / s))
-            kb = np.clip(kb, 1, n - 1)
-            wb = np.where(np.round(w) == kb, wb, (w > kb).astype(float))
-            block = np.zeros_like(t)
+            inner = np.clip(kb, 1, n - 1)
+            wb = np.where(kb == inner, wb, (w > inner).astype(float))
+            block = np.zeros_like(w)
             for dk, wtk in ((-1, 1.0 - wb), (0, wb)):
-                k = kb + dk
-                phase = _hash01(key, i, j, k, 5)
-                tone = 1.0 + contrast * (2.0 * _hash01(key, i, j, 3) - 1.0) + 0.5 * contrast * (2 * phase - 1)
-                block += wtk * tone * (1.0 + _grain(across, along, sig_across, phase, upm))
-            sheen = 1.0 + np.where(along_x, 0.5, -0.5) * contrast
-            weight = wti * wtj
-            value += weight * block * sheen
-            joints += weight * np.where(along_x, slat_y, slat_x)
-    fade = _fade(np.maximum(st, su), 0.5)
-    value = 1.0 + (value - 1.0) * fade
+                sub = np.flatnonzero(wtk > _ALPHA_EPS)
+                phase = _hash01(key, i[sub], j[sub], inner[sub] + dk, 5)
+                tone = (
+                    1.0
+                    + contrast * (2.0 * _hash01(key, i[sub], j[sub], 3) - 1.0)
+                    + 0.5 * contrast * (2 * phase - 1)
+                )
+                grain = _grain(across[sub], along[sub], sig_across[sub], phase, upm)
+                block[sub] += wtk[sub] * tone * (1.0 + grain)
+            sheen = 1.0 + np.where(along_x, 1.0, -1.0) * m["sheen"]
+            value[idx] += weight * block * sheen
+            joints[idx] += weight * np.where(along_x, slat_y[idx], slat_x[idx])
+    value = 1.0 + (value - 1.0) * _fade(np.maximum(st, su), 0.5)
     joint = 1.0 - (1.0 - lattice_x) * (1.0 - lattice_y) * (1.0 - joints)
     value *= 1.0 - m["joint_darkness"] * joint
     return value[:, None] * _linear(m["wood_colour"]), np.full_like(t, m["gloss"])
 
 
 def _planks(c: _Coords, s: float, m: dict, key: int, upm: float):
-    """Boards `s` wide along x with staggered end joints at random offsets: no lattice."""
+    """Boards s wide along x, with end joints at a random offset in each row: no lattice."""
     length = m["plank_length"]
     u = c.y / s
     su = c.sig(0.0, 1.0) / s
@@ -606,29 +696,39 @@ def _planks(c: _Coords, s: float, m: dict, key: int, upm: float):
     kj, wj = _split(u, su)
     value = np.zeros_like(u)
     for dj, wtj in ((-1, 1.0 - wj), (0, wj)):
-        j = kj + dj
-        w = (c.x - _hash01(key, j, 1) * length) / length
-        kk, wk = _split(w, sx / length)
-        row = np.zeros_like(u)
+        idx = np.flatnonzero(wtj > _ALPHA_EPS)
+        j = kj[idx] + dj
+        x, y, sxi = c.x[idx], c.y[idx], sx[idx]
+        w = (x - _hash01(key, j, 1) * length) / length
+        kk, wk = _split(w, sxi / length)
+        row = np.zeros_like(w)
         for dk, wtk in ((-1, 1.0 - wk), (0, wk)):
-            phase = _hash01(key, j, kk + dk, 2)
+            sub = np.flatnonzero(wtk > _ALPHA_EPS)
+            phase = _hash01(key, j[sub], kk[sub] + dk, 2)
             tone = 1.0 + 0.16 * (phase - 0.5)
-            row += wtk * tone * (1.0 + _grain(c.y, c.x, su * s, phase, upm))
-        row *= 1.0 - m["joint_darkness"] * _bands(w, sx / length, half / length)
-        value += wtj * row
+            row[sub] += (
+                wtk[sub] * tone * (1.0 + _grain(y[sub], x[sub], su[idx][sub] * s, phase, upm))
+            )
+        row *= 1.0 - m["joint_darkness"] * _bands(w, sxi / length, half / length)
+        value[idx] += wtj[idx] * row
     value = 1.0 + (value - 1.0) * _fade(su, 0.5)
     value *= 1.0 - m["joint_darkness"] * long_joints
     return value[:, None] * _linear(m["wood_colour"]), np.full_like(u, m["gloss"])
 
 
 def _concrete(c: _Coords, m: dict, key: int, upm: float):
-    value = 1.0 + _waves(c, key, 21, 8, (0.004 * upm, 0.3 * upm), 0.07)
-    return value[:, None] * _linear(m["colour"]), np.full_like(c.x, 0.15)
+    """A plain floor (concrete, linoleum): fine band-limited mottling."""
+    value = (
+        1.0
+        + _waves(c, key, 21, 8, (0.002 * upm, 0.05 * upm), 0.05)
+        + _waves(c, key, 22, 3, (0.2 * upm, 0.6 * upm), 0.03)
+    )
+    return value[:, None] * _linear(m["colour"]), np.full_like(c.x, m["gloss"])
 
 
 def _checkerboard(c: _Coords, s: float, m: dict, key: int, upm: float):
     """A printed board of squares (black where i + j is odd) on a white sheet with a
-    margin, lying on another floor (planks or concrete, turned at any angle)."""
+    margin, lying on another floor (planks, tiles or concrete, turned at any angle)."""
     board = m["board"]
     (nx, ny), (i0, j0), margin = board["squares"], board["origin"], board["margin"] / s
     t, u = c.x / s, c.y / s
@@ -636,35 +736,53 @@ def _checkerboard(c: _Coords, s: float, m: dict, key: int, upm: float):
     # Black = (in_x in_y - a_x a_y) / 2 with a the windowed square waves: both terms are
     # separable, so each factor is filtered on its own.
     in_x, in_y = _box(t, i0, i0 + nx, st), _box(u, j0, j0 + ny, su)
-    black = 0.5 * (in_x * in_y - _alternating(t, st, i0, i0 + nx) * _alternating(u, su, j0, j0 + ny))
+    black = np.zeros_like(t)
+    on = np.flatnonzero(in_x * in_y > _ALPHA_EPS)  # the squares, most often a small part
+    black[on] = 0.5 * (
+        in_x[on] * in_y[on]
+        - _alternating(t[on], st[on], i0, i0 + nx) * _alternating(u[on], su[on], j0, j0 + ny)
+    )
     sheet = _box(t, i0 - margin, i0 + nx + margin, st) * _box(u, j0 - margin, j0 + ny + margin, su)
     floor = board["background"]
-    local = c.frame((0.0, 0.0), floor["angle_deg"])
-    if floor["kind"] == "planks":
-        bg, bg_gloss = _planks(local, floor["spacing"], floor, key ^ 0x5A5A, upm)
+    bg, bg_gloss = np.zeros((t.size, 3)), np.zeros_like(t)
+    idx = np.flatnonzero(sheet < 1.0 - _ALPHA_EPS)
+    local = c.take(idx).frame(floor.get("origin", (0.0, 0.0)), floor["angle_deg"])
+    if floor["kind"] == "concrete":
+        bg[idx], bg_gloss[idx] = _concrete(local, floor, key ^ 0x5A5A, upm)
     else:
-        bg, bg_gloss = _concrete(local, floor, key ^ 0x5A5A, upm)
+        bg[idx], bg_gloss[idx] = _MATERIALS[floor["kind"]](
+            local, floor["spacing"], floor, key ^ 0x5A5A, upm
+        )
     paper, ink = _linear(board["paper_colour"]), _linear(board["ink_colour"])
     albedo = (1.0 - sheet)[:, None] * bg + (sheet - black)[:, None] * paper + black[:, None] * ink
     return albedo, (1.0 - sheet) * bg_gloss + sheet * m["gloss"]
 
 
-_MATERIALS = {"tiles": _tiles, "parquet": _parquet, "checkerboard": _checkerboard, "planks": _planks}
+_MATERIALS = {
+    "tiles": _tiles,
+    "parquet": _parquet,
+    "checkerboard": _checkerboard,
+    "planks": _planks,
+}
+# The glossy reflections blur by the room's roughness times this, per floor.
+_ROUGHNESS = {"tiles": 1.0, "parquet": 3.0, "planks": 3.0, "checkerboard": 2.0}
 
 
 def _rug_albedo(c: _Coords, rug: dict, key: int, upm: float):
-    """Coverage and albedo of a rug: a woven field inside a border band."""
+    """Coverage (N,) and albedo (N, 3) of a rug: a woven field inside a border band."""
     local = c.frame(rug["centre"], rug["angle_deg"])
     a, b = rug["size"]
     su, sv = local.sig(1.0, 0.0), local.sig(0.0, 1.0)
     cover = _box(local.x, -a / 2, a / 2, su) * _box(local.y, -b / 2, b / 2, sv)
+    albedo = np.zeros((c.x.size, 3))
+    on = np.flatnonzero(cover > _ALPHA_EPS)
+    local, su, sv = local.take(on), su[on], sv[on]
     e = 0.09 * min(a, b)
     inner = _box(local.x, -a / 2 + e, a / 2 - e, su) * _box(local.y, -b / 2 + e, b / 2 - e, sv)
     weave = 1.0 + _waves(local, key, 31, 6, (0.003 * upm, 0.2 * upm), 0.12)
-    albedo = (
-        (cover - inner)[:, None] * _linear(rug["border_colour"])
-        + (inner * weave)[:, None] * _linear(rug["colour"])
-    )
+    albedo[on] = (cover[on] - inner)[:, None] * _linear(rug["border_colour"]) + (inner * weave)[
+        :, None
+    ] * _linear(rug["colour"])
     return cover, albedo
 
 
@@ -682,15 +800,22 @@ def _lattice_axis(camera: Camera) -> np.ndarray:
 def _floor_homography(camera: Camera, z: float = 0.0) -> np.ndarray:
     """H with depth * (p, q, 1) = H (x, y, 1) for points (x, y, z) of a horizontal plane."""
     R = camera.R_camera_floor
-    return camera.K @ np.column_stack([R[:, 0], R[:, 1], R @ (np.array([0.0, 0.0, z]) - camera.centre)])
+    return camera.K @ np.column_stack(
+        [R[:, 0], R[:, 1], R @ (np.array([0.0, 0.0, z]) - camera.centre)]
+    )
 
 
-def _view_samples(camera: Camera, max_depth: float, rows=(0.0, 1.0)) -> np.ndarray:
-    """Floor points seen at a grid of pixels (within a band of rows), nearer than max_depth."""
+def _view_samples(
+    camera: Camera, max_depth: float, rows=(0.0, 1.0), columns=(0.05, 0.95)
+) -> np.ndarray:
+    """Floor points seen at a grid of pixels (fractions `rows`, `columns` of the frame),
+    nearer than max_depth."""
     width, height = camera.size
-    p, q = np.meshgrid(np.linspace(0.05, 0.95, 15) * (width - 1), np.linspace(*rows, 12) * (height - 1))
+    p, q = np.meshgrid(
+        np.linspace(*columns, 15) * (width - 1), np.linspace(*rows, 12) * (height - 1)
+    )
     Hi = np.linalg.inv(_floor_homography(camera))
-    hom = np.stack([p.ravel(), q.ravel(), np.ones(p.size)]) .T @ Hi.T
+    hom = np.stack([p.ravel(), q.ravel(), np.ones(p.size)]).T @ Hi.T
     ok = hom[:, 2] > 1.0 / max_depth
     return hom[ok, :2] / hom[ok, 2:3]
 
@@ -707,24 +832,32 @@ def _wall_spec(camera: Camera, value, rng, upm: float):
                 "offset": float(value["offset"]),
                 "skirting": float(value.get("skirting", 0.08 * upm)),
                 "paint": [float(v) for v in value.get("paint", (0.86, 0.84, 0.76))],
-                "skirting_colour": [float(v) for v in value.get("skirting_colour", (0.93, 0.93, 0.9))],
+                "skirting_colour": [
+                    float(v) for v in value.get("skirting_colour", (0.93, 0.93, 0.9))
+                ],
             }
         except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"wall must be a distance or a dict with 'normal' and 'offset': {exc}") from exc
+            raise InputError(
+                f"wall must be a distance or a dict with 'normal' and 'offset': {exc}"
+            ) from exc
         normal = np.array(wall["normal"])
         if normal.shape != (2,) or not np.isfinite(normal).all() or np.hypot(*normal) == 0:
-            raise InputError(f"wall normal must be two finite numbers, not both zero, got {wall['normal']}")
+            raise InputError(
+                f"wall normal must be two finite numbers, not both zero, got {wall['normal']}"
+            )
         wall["normal"] = list(normal / np.hypot(*normal))
         if np.dot(wall["normal"], foot) >= wall["offset"]:
-            raise InputError("the wall stands behind the camera: the camera must be on the side normal . xy < offset")
+            raise InputError(
+                "the wall stands behind the camera: the camera must be on the side normal . xy < offset"
+            )
         return wall
     distance = as_positive(value, "wall distance")
     return {
         "normal": [float(v) for v in n],
         "offset": float(n @ foot + distance),
         "skirting": float(rng.uniform(0.05, 0.12) * upm),
-        "paint": [float(v) for v in rng.uniform([0.78, 0.76, 0.66], [0.95, 0.93, 0.88])],
-        "skirting_colour": [float(v) for v in rng.uniform([0.85, 0.85, 0.82], [0.97, 0.97, 0.95])],
+        "paint": _tinted(rng, 0.75, 0.95),
+        "skirting_colour": _tinted(rng, 0.3, 0.95),
     }
 
 
@@ -752,40 +885,51 @@ def _draw_furniture(camera: Camera, rng, upm: float, count_range, samples) -> li
         return pieces
     for _ in range(rng.integers(count_range[0], count_range[1] + 1)):
         centre = samples[rng.integers(len(samples))]
-        colour = [float(v) for v in rng.choice([[0.25, 0.16, 0.1], [0.12, 0.12, 0.13], [0.9, 0.9, 0.88], [0.55, 0.4, 0.26]])]
+        colour = [
+            float(v)
+            for v in rng.choice(
+                [[0.25, 0.16, 0.1], [0.12, 0.12, 0.13], [0.9, 0.9, 0.88], [0.55, 0.4, 0.26]]
+            )
+        ]
         if rng.random() < 0.7:
             size = rng.uniform(0.38, 0.48) * upm
-            pieces.append({
-                "kind": "chair",
-                "centre": [float(v) for v in centre],
-                "angle_deg": float(rng.uniform(0, 90)),
-                "width": float(size),
-                "depth": float(size * rng.uniform(0.9, 1.1)),
-                "height": float(rng.uniform(0.42, 0.48) * upm),
-                "leg_width": float(rng.uniform(0.025, 0.045) * upm),
-                "round": bool(rng.random() < 0.5),
-                "colour": colour,
-            })
+            pieces.append(
+                {
+                    "kind": "chair",
+                    "centre": [float(v) for v in centre],
+                    "angle_deg": float(rng.uniform(0, 90)),
+                    "width": float(size),
+                    "depth": float(size * rng.uniform(0.9, 1.1)),
+                    "height": float(rng.uniform(0.42, 0.48) * upm),
+                    "leg_width": float(rng.uniform(0.025, 0.045) * upm),
+                    "round": bool(rng.random() < 0.5),
+                    "colour": colour,
+                }
+            )
         else:
-            pieces.append({
-                "kind": "pole",
-                "centre": [float(v) for v in centre],
-                "radius": float(rng.uniform(0.012, 0.02) * upm),
-                "height": float(1.5 * upm),
-                "foot_radius": float(rng.uniform(0.12, 0.16) * upm),
-                "colour": colour,
-            })
+            pieces.append(
+                {
+                    "kind": "pole",
+                    "centre": [float(v) for v in centre],
+                    "radius": float(rng.uniform(0.012, 0.02) * upm),
+                    "height": float(1.5 * upm),
+                    "foot_radius": float(rng.uniform(0.12, 0.16) * upm),
+                    "colour": colour,
+                }
+            )
     return pieces
 
 
 def _draw_rug(camera: Camera, rng, upm: float, chance: float, samples):
     if rng.random() >= chance or len(samples) == 0:
         return None
-    colours = rng.choice([
-        [[0.55, 0.12, 0.1], [0.88, 0.8, 0.62]],
-        [[0.2, 0.28, 0.45], [0.75, 0.72, 0.66]],
-        [[0.45, 0.45, 0.42], [0.2, 0.2, 0.2]],
-    ])
+    colours = rng.choice(
+        [
+            [[0.55, 0.12, 0.1], [0.88, 0.8, 0.62]],
+            [[0.2, 0.28, 0.45], [0.75, 0.72, 0.66]],
+            [[0.45, 0.45, 0.42], [0.2, 0.2, 0.2]],
+        ]
+    )
     return {
         "centre": [float(v) for v in samples[rng.integers(len(samples))]],
         "size": [float(rng.uniform(0.6, 1.4) * upm), float(rng.uniform(0.4, 0.9) * upm)],
@@ -802,76 +946,120 @@ def _draw_lights(camera: Camera, rng, upm: float, samples) -> dict:
     pool = centre + rng.normal(0.0, 0.3, 2) * reach
     return {
         "ceiling": float(max(2.6 * upm, camera.height + 0.6 * upm)),
-        "panel_period": float(rng.uniform(1.8, 3.0) * upm),
-        "panel_size": float(rng.uniform(0.5, 0.7) * upm),
-        "panel_offset": [float(v) for v in rng.uniform(0, 3.0 * upm, 2)],
+        "panel_period": float(rng.uniform(2.5, 5.0) * upm),
+        "panel_size": float(rng.uniform(0.3, 0.6) * upm),
+        "panel_offset": [float(v) for v in rng.uniform(0, 5.0 * upm, 2)],
         "panel_radiance": float(rng.uniform(6.0, 12.0)),
-        "roughness": float(rng.uniform(0.01, 0.06)),
+        "roughness": float(rng.uniform(0.005, 0.03)),
         "view_centre": [float(v) for v in centre],
         "ramp": [float(np.cos(angle) / reach), float(np.sin(angle) / reach)],
         "pool": [float(pool[0]), float(pool[1]), float(rng.uniform(0.4, 1.0) * reach)],
     }
 
 
-def _draw_material(pattern: str, spacing: float, rng, upm: float, camera: Camera, samples) -> dict:
-    woods = [[0.74, 0.55, 0.36], [0.62, 0.42, 0.25], [0.8, 0.66, 0.48], [0.45, 0.3, 0.19]]
+# Largest fraction of grout segments missing, by difficulty (half the scenes have none).
+_MISSING_GROUT = {"easy": 0.0, "moderate": 0.08, "hard": 0.2}
+_TINTS = np.array([[1.0, 0.97, 0.9], [1.0, 1.0, 1.0], [0.95, 0.97, 1.0], [1.0, 0.96, 0.82]])
+_WOODS = np.array(
+    [[0.74, 0.55, 0.36], [0.62, 0.42, 0.25], [0.8, 0.66, 0.48], [0.45, 0.3, 0.19], [0.7, 0.6, 0.5]]
+)
+
+
+def _tinted(rng, lo: float, hi: float) -> list:
+    """An sRGB colour of grey level in [lo, hi] with one of a few natural tints."""
+    colour = rng.uniform(lo, hi) * _TINTS[rng.integers(len(_TINTS))]
+    return [float(v) for v in np.clip(colour, 0.0, 1.0)]
+
+
+def _wood(rng) -> list:
+    return [
+        float(v)
+        for v in np.clip(_WOODS[rng.integers(len(_WOODS))] * rng.uniform(0.9, 1.1), 0.0, 1.0)
+    ]
+
+
+def _tile_material(rng, spacing: float, upm: float, difficulty: str = "easy") -> dict:
+    """Light tiles with darker grout (sometimes nearly as light), or dark tiles with light grout."""
+    if rng.random() < 0.75:
+        tile = _tinted(rng, 0.72, 0.95)
+        grout = [float(v) for v in np.array(tile) * rng.uniform(0.45, 0.85)]
+    else:
+        tile = _tinted(rng, 0.2, 0.42)
+        grout = _tinted(rng, 0.62, 0.85)
+    return {
+        "grout_width": float(max(0.002 * upm, spacing * rng.uniform(0.012, 0.03))),
+        "tile_colour": tile,
+        "grout_colour": grout,
+        "tile_variation": float(rng.uniform(0.01, 0.05)),
+        "gloss": float(rng.uniform(0.5, 1.0)),
+        "missing_grout": float(
+            _MISSING_GROUT[difficulty] * rng.uniform(0.2, 1.0) * (rng.random() < 0.5)
+        ),
+    }
+
+
+def _plank_material(rng, spacing: float, upm: float) -> dict:
+    return {
+        "plank_length": float(spacing * rng.uniform(5.0, 9.0)),
+        "joint_width": float(rng.uniform(0.0008, 0.002) * upm),
+        "joint_darkness": float(rng.uniform(0.2, 0.5)),
+        "wood_colour": _wood(rng),
+        "gloss": float(rng.uniform(0.2, 0.6)),
+    }
+
+
+def _draw_material(
+    pattern: str, spacing: float, rng, upm: float, camera: Camera, difficulty: str
+) -> dict:
+    """The pattern's material options, drawn at random (realistic colours and sizes)."""
     if pattern == "tiles":
-        light = rng.random() < 0.75
-        tile = rng.uniform([0.78, 0.74, 0.66], [0.95, 0.93, 0.9]) if light else rng.uniform([0.2, 0.2, 0.2], [0.4, 0.36, 0.33])
-        grout = rng.uniform([0.35, 0.34, 0.32], [0.55, 0.52, 0.5]) if light else rng.uniform([0.7, 0.7, 0.68], [0.85, 0.84, 0.8])
-        return {
-            "grout_width": float(max(0.002 * upm, spacing * rng.uniform(0.012, 0.03))),
-            "tile_colour": [float(v) for v in tile],
-            "grout_colour": [float(v) for v in grout],
-            "tile_variation": float(rng.uniform(0.01, 0.05)),
-            "gloss": float(rng.uniform(0.5, 1.0)),
-        }
+        return _tile_material(rng, spacing, upm, difficulty)
+    if pattern == "planks":
+        return _plank_material(rng, spacing, upm)
     if pattern == "parquet":
         return {
             "slats": int(rng.integers(3, 6)),
             "joint_width": float(rng.uniform(0.0005, 0.0015) * upm),
             "joint_darkness": float(rng.uniform(0.0, 0.25)),
-            "wood_colour": [float(v) for v in woods[rng.integers(len(woods))]],
+            "wood_colour": _wood(rng),
             "block_contrast": float(rng.uniform(0.02, 0.06)),
+            "sheen": float(rng.uniform(0.03, 0.1) * rng.choice([-1.0, 1.0])),
             "gloss": float(rng.uniform(0.2, 0.6)),
         }
-    if pattern == "planks":
-        return {
-            "plank_length": float(spacing * rng.uniform(5.0, 9.0)),
-            "joint_width": float(rng.uniform(0.0008, 0.002) * upm),
-            "joint_darkness": float(rng.uniform(0.2, 0.5)),
-            "wood_colour": [float(v) for v in woods[rng.integers(len(woods))]],
-            "gloss": float(rng.uniform(0.2, 0.6)),
-        }
-    # checkerboard: a board around a floor point seen near the middle of the image
+    # checkerboard: a board around a floor point seen in the middle of the image
     nx, ny = int(rng.integers(7, 13)), int(rng.integers(5, 10))
-    middle = _view_samples(camera, 50.0 * camera.height, rows=(0.3, 0.85))
+    middle = _view_samples(camera, 50.0 * camera.height, rows=(0.45, 0.9), columns=(0.2, 0.8))
     if len(middle) == 0:
-        middle = samples if len(samples) else np.array([[camera.x, camera.y]])
+        middle = np.array([[camera.x, camera.y]])
     centre = middle[rng.integers(len(middle))]
-    if rng.random() < 0.5:
-        background = {
-            "kind": "planks",
-            "spacing": float(rng.uniform(0.1, 0.2) * upm),
-            "angle_deg": float(rng.uniform(0.0, 180.0)),
-            "plank_length": float(rng.uniform(0.9, 1.5) * upm),
-            "joint_width": float(0.0015 * upm),
-            "joint_darkness": float(rng.uniform(0.2, 0.5)),
-            "wood_colour": [float(v) for v in woods[rng.integers(len(woods))]],
-            "gloss": float(rng.uniform(0.2, 0.6)),
-        }
+    kind = ("planks", "tiles", "concrete")[rng.integers(3)]
+    if kind == "planks":
+        size = rng.uniform(0.1, 0.2) * upm
+        background = {**_plank_material(rng, size, upm), "spacing": float(size)}
+    elif kind == "tiles":  # large, low-contrast tiles, like vinyl or stone
+        size = rng.uniform(0.25, 0.5) * upm
+        background = {**_tile_material(rng, size, upm), "spacing": float(size)}
+        background["grout_colour"] = [
+            float(v) for v in np.array(background["tile_colour"]) * rng.uniform(0.7, 0.9)
+        ]
     else:
-        background = {
-            "kind": "concrete",
-            "angle_deg": 0.0,
-            "colour": [float(v) for v in rng.uniform([0.45, 0.44, 0.42], [0.7, 0.68, 0.66])],
+        background = {"colour": _tinted(rng, 0.4, 0.7), "gloss": float(rng.uniform(0.1, 0.5))}
+    background.update(
+        {
+            "kind": kind,
+            "angle_deg": float(rng.uniform(0.0, 180.0)),
+            "origin": [float(v) for v in rng.uniform(0.0, upm, 2)],
         }
+    )
     return {
         "board": {
             "squares": [nx, ny],
-            "origin": [int(np.round(centre[0] / spacing - nx / 2)), int(np.round(centre[1] / spacing - ny / 2))],
+            "origin": [
+                int(np.round(centre[0] / spacing - nx / 2)),
+                int(np.round(centre[1] / spacing - ny / 2)),
+            ],
             "margin": float(spacing * rng.uniform(0.5, 1.2)),
-            "paper_colour": [float(v) for v in rng.uniform([0.88, 0.88, 0.86], [0.97, 0.97, 0.96])],
+            "paper_colour": _tinted(rng, 0.9, 0.97),
             "ink_colour": [float(v) for v in rng.uniform([0.04, 0.04, 0.06], [0.12, 0.12, 0.16])],
             "background": background,
         },
@@ -924,7 +1112,10 @@ def _furniture_prisms(camera: Camera, pieces: list, lighting: float) -> list:
         if piece["kind"] == "pole":
             disc = centre + piece["foot_radius"] * _circle(24)
             rod = centre + piece["radius"] * _circle(16)
-            parts = [("leg", disc, 0.0, 0.02 * piece["height"] / 1.5, 0.8), ("leg", rod, 0.0, piece["height"], 1.0)]
+            parts = [
+                ("leg", disc, 0.0, 0.02 * piece["height"] / 1.5, 0.8),
+                ("leg", rod, 0.0, piece["height"], 1.0),
+            ]
             seat_first = False
         elif piece["kind"] == "chair":
             angle = np.radians(piece["angle_deg"])
@@ -945,7 +1136,9 @@ def _furniture_prisms(camera: Camera, pieces: list, lighting: float) -> list:
             raise InputError(f"unknown furniture kind {piece['kind']!r}; use 'chair' or 'pole'")
         legs, seats = [], []
         for role, footprint, z0, z1, shade in parts:
-            prism = _prism(camera, footprint, z0, z1, piece["colour"], shade * (1.0 - 0.3 * lighting))
+            prism = _prism(
+                camera, footprint, z0, z1, piece["colour"], shade * (1.0 - 0.3 * lighting)
+            )
             if prism is not None:
                 (legs if role == "leg" else seats).append(prism)
         if piece["kind"] == "chair":
@@ -965,7 +1158,9 @@ def _circle(n: int) -> np.ndarray:
 class _Scene:
     """Everything :func:`render` needs, precomputed from the camera and the options."""
 
-    def __init__(self, camera: Camera, pattern: str, spacing: float, unit: str, seed: int, opts: dict):
+    def __init__(
+        self, camera: Camera, pattern: str, spacing: float, unit: str, seed: int, opts: dict
+    ):
         self.camera, self.pattern, self.spacing, self.opts = camera, pattern, spacing, opts
         self.upm = 1.0 / METRES_PER_UNIT[unit]
         self.key = int(_rng(seed, "texture").integers(1 << 62))
@@ -992,7 +1187,7 @@ class _Scene:
     # -- shading -------------------------------------------------------------------
 
     def _defocus_var(self, depth: float) -> float:
-        blur = self.opts["defocus_px"] * min(abs(1.0 - 1.0 / (depth * self.w_focus)), 3.0)
+        blur = self.opts["defocus_px"] * min(abs(1.0 - 1.0 / (depth * self.w_focus)), 1.0)
         return blur * blur
 
     def _light(self, x, y) -> np.ndarray:
@@ -1021,7 +1216,9 @@ class _Scene:
         lights = self.lights
         period, half = lights["panel_period"], 0.5 * lights["panel_size"] / lights["panel_period"]
         ox, oy = lights["panel_offset"]
-        return _bands((x - ox) / period, sx / period, half) * _bands((y - oy) / period, sy / period, half)
+        return _bands((x - ox) / period, sx / period, half) * _bands(
+            (y - oy) / period, sy / period, half
+        )
 
     def _reflection(self, c: _Coords) -> np.ndarray:
         """Radiance of the ceiling panels mirrored by a glossy floor, per unit gloss.
@@ -1036,7 +1233,7 @@ class _Scene:
         distance = np.sqrt(dx * dx + dy * dy + h * h)
         fresnel = _F0 + (1.0 - _F0) * (1.0 - h / distance) ** 5
         k = ceiling / h
-        spread = (self.lights["roughness"] * k * distance) ** 2
+        spread = (self.lights["roughness"] * _ROUGHNESS[self.pattern] * k * distance) ** 2
         sx = np.sqrt((1 + k) ** 2 * c.cxx + spread)
         sy = np.sqrt((1 + k) ** 2 * c.cyy + spread)
         cover = self._panels(c.x + k * dx, c.y + k * dy, sx, sy)
@@ -1060,14 +1257,22 @@ class _Scene:
         albedo = (1.0 - skirting)[:, None] * _linear(wall["paint"]) + skirting[:, None] * _linear(
             wall["skirting_colour"]
         )
-        albedo *= (1.0 + _waves(c, self.key, 41, 4, (0.05 * self.upm, 0.6 * self.upm), 0.015))[:, None]
+        albedo *= (1.0 + _waves(c, self.key, 41, 4, (0.05 * self.upm, 0.6 * self.upm), 0.015))[
+            :, None
+        ]
         xy = self.wall_origin[:, None] + self.wall_along[:, None] * c.x
-        light = 0.8 * self._light(xy[0], xy[1]) * (1.0 - 0.15 * np.clip(z / self.lights["ceiling"], 0, 1))
+        light = (
+            0.8
+            * self._light(xy[0], xy[1])
+            * (1.0 - 0.15 * np.clip(z / self.lights["ceiling"], 0, 1))
+        )
         return _phi((self.lights["ceiling"] - z) / sz), albedo * light[:, None]
 
     def _ceiling(self, c: _Coords) -> np.ndarray:
         panels = self._panels(c.x, c.y, c.sig(1.0, 0.0), c.sig(0.0, 1.0))
-        return (0.45 + (self.lights["panel_radiance"] - 0.45) * panels)[:, None] * np.array([0.62, 0.62, 0.6])
+        return (0.45 + (self.lights["panel_radiance"] - 0.45) * panels)[:, None] * np.array(
+            [0.62, 0.62, 0.6]
+        )
 
     def _shade(self, p, q, var_px: float) -> np.ndarray:
         """Linear radiance (N, 3) seen at pixel samples (N,) through a PSF of var_px."""
@@ -1080,14 +1285,15 @@ class _Scene:
         radiance = np.full((p.size, 3), 0.3)
         a_wall = np.zeros_like(p)
         if self.wall is not None:
-            wall = _View(self.Hi_wall, p, q, var_px, opts["defocus_px"], self.w_focus)
-            index = np.flatnonzero(wall.front & (a_floor < 1.0 - _ALPHA_EPS))
-            a_wall[index], wall_radiance = self._wall(wall.coords.take(index))
-            under = (1.0 - a_floor[index]) > _ALPHA_EPS
-            index, wall_radiance = index[under], wall_radiance[under]
+            index = np.flatnonzero(a_floor < 1.0 - _ALPHA_EPS)
+            wall = _View(self.Hi_wall, p[index], q[index], var_px, opts["defocus_px"], self.w_focus)
+            index = index[wall.front]
+            a_wall[index], wall_radiance = self._wall(wall.coords.take(wall.front))
         index_c = np.flatnonzero((1.0 - a_floor) * (1.0 - a_wall) > _ALPHA_EPS)
         if index_c.size:
-            ceiling = _View(self.Hi_ceiling, p[index_c], q[index_c], var_px, opts["defocus_px"], self.w_focus)
+            ceiling = _View(
+                self.Hi_ceiling, p[index_c], q[index_c], var_px, opts["defocus_px"], self.w_focus
+            )
             front = ceiling.front
             radiance[index_c[front]] = self._ceiling(ceiling.coords.take(front))
         if self.wall is not None and index.size:
@@ -1096,7 +1302,9 @@ class _Scene:
         index_f = np.flatnonzero(a_floor > _ALPHA_EPS)
         if index_f.size:
             alpha = a_floor[index_f, None]
-            radiance[index_f] = (1.0 - alpha) * radiance[index_f] + alpha * self._floor(floor.coords.take(index_f))
+            radiance[index_f] = (1.0 - alpha) * radiance[index_f] + alpha * self._floor(
+                floor.coords.take(index_f)
+            )
         for prism in self.prisms:
             sigma = np.sqrt(var_px + self._defocus_var(prism.depth))
             lo, hi = prism.hull.min(axis=0) - 5 * sigma, prism.hull.max(axis=0) + 5 * sigma
@@ -1106,7 +1314,9 @@ class _Scene:
             alpha = np.ones(index.size)
             for a, b, c in prism.edges:
                 alpha *= _phi((a * p[index] + b * q[index] + c) / sigma)
-            radiance[index] = (1.0 - alpha[:, None]) * radiance[index] + alpha[:, None] * prism.colour
+            radiance[index] = (1.0 - alpha[:, None]) * radiance[index] + alpha[
+                :, None
+            ] * prism.colour
         return radiance
 
     def radiance(self) -> np.ndarray:
@@ -1149,8 +1359,12 @@ class _Scene:
             return empty
         # A lattice cell's image has area f^2 h s^2 / depth^3 px^2, and the two families of
         # grid lines can be step_px apart only where that area is >= step_px^2.
-        max_depth = (camera.focal_px**2 * camera.height * s * s / _MIN_LISTED_STEP_PX**2) ** (1.0 / 3.0)
-        frame = np.array([[0.0, 0.0], [width - 1.0, 0.0], [width - 1.0, height - 1.0], [0.0, height - 1.0]])
+        max_depth = (camera.focal_px**2 * camera.height * s * s / _MIN_LISTED_STEP_PX**2) ** (
+            1.0 / 3.0
+        )
+        frame = np.array(
+            [[0.0, 0.0], [width - 1.0, 0.0], [width - 1.0, height - 1.0], [0.0, height - 1.0]]
+        )
         region = _clip_polygon(frame, self.Hi[2] - np.array([0.0, 0.0, 1.0 / max_depth]))
         if len(region) < 3:
             return empty
@@ -1169,7 +1383,9 @@ class _Scene:
             raise InputError(
                 f"the frame sees about {count} lattice corners; use a larger spacing or a smaller image"
             )
-        ii, jj = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij")
+        ii, jj = np.meshgrid(
+            np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij"
+        )
         ij = np.column_stack([ii.ravel(), jj.ravel()])
         xy = ij * s
         hom = np.column_stack([xy, np.ones(len(xy))]) @ self.H.T
@@ -1192,7 +1408,9 @@ class _Scene:
         keep = step >= _MIN_LISTED_STEP_PX
         ij, xy, pq, step = ij[keep], xy[keep], pq[keep], step[keep]
         hom_pq = np.column_stack([pq, np.ones(len(pq))])
-        clearance = np.minimum.reduce([pq[:, 0], width - 1 - pq[:, 0], pq[:, 1], height - 1 - pq[:, 1]])
+        clearance = np.minimum.reduce(
+            [pq[:, 0], width - 1 - pq[:, 0], pq[:, 1], height - 1 - pq[:, 1]]
+        )
         clearance = np.minimum(clearance, hom_pq @ self.horizon)
         beyond = np.zeros(len(ij), dtype=bool)
         if self.wall is not None:
@@ -1211,13 +1429,26 @@ class _Scene:
             local = (xy - rug["centre"]) @ rot
             a, b = rug["size"]
             occluded |= (np.abs(local[:, 0]) < a / 2) & (np.abs(local[:, 1]) < b / 2)
-            outline = rug["centre"] + (np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * [a / 2, b / 2]) @ rot.T
+            outline = (
+                rug["centre"]
+                + (np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * [a / 2, b / 2]) @ rot.T
+            )
             near = 1e-3 * camera.height
             outline = _clip_polygon(outline, self.H[2] - np.array([0.0, 0.0, near]))
             if len(outline) >= 3:
                 hom_rug = np.column_stack([outline, np.ones(len(outline))]) @ self.H.T
-                clearance = np.minimum(clearance, _signed_distance(pq, hom_rug[:, :2] / hom_rug[:, 2:3]))
+                clearance = np.minimum(
+                    clearance, _signed_distance(pq, hom_rug[:, :2] / hom_rug[:, 2:3])
+                )
         visible = ~beyond & ~occluded & (step >= self.opts["min_step_px"])
+        missing = self.opts.get("missing_grout", 0.0) if self.pattern == "tiles" else 0.0
+        if missing > 0:  # a corner needs two of its four grout segments to be seen
+            i, j = ij.T
+            drawn = sum(
+                _grout_drawn(self.key, line, cell, axis, missing)
+                for line, cell, axis in ((i, j - 1, 0), (i, j, 0), (j, i - 1, 1), (j, i, 1))
+            )
+            visible &= drawn >= 2
         return {
             "ij": ij.astype(np.int64),
             "pq": pq,
@@ -1229,25 +1460,43 @@ class _Scene:
 
 
 def _photograph(radiance: np.ndarray, opts: dict, rng: np.random.Generator):
-    """Sensor and camera pipeline: linear radiance -> saved 8-bit image (and its JPEG)."""
+    """Sensor and camera pipeline: linear radiance -> saved 8-bit image (and its JPEG).
+
+    Exposure scales the radiance; the sensor collects ``full_well`` electrons from a
+    white surface at exposure 1, with shot noise (Gaussian, variance = signal) and read
+    noise (``read_noise`` electrons); the sRGB curve and 8-bit rounding follow (from a
+    table over 2^16 linear levels: its own rounding moves no value by 0.03 DN).
+    """
     signal = radiance * np.float32(opts["exposure"])
     if not opts["color"]:
         signal = signal @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
-    if opts["full_well"] is not None:
-        electrons = np.maximum(signal, 0.0) * np.float32(opts["full_well"])
-        noise = np.sqrt(electrons + np.float32(opts["read_noise"]) ** 2)
-        electrons += noise * rng.standard_normal(electrons.shape, dtype=np.float32)
-        signal = electrons / np.float32(opts["full_well"])
-    image = np.round(_srgb(signal) * 255.0).astype(np.uint8)
+    if opts["full_well"] is not None:  # in place: fresh 12 MP arrays cost more than the arithmetic
+        full_well = np.float32(opts["full_well"])
+        np.maximum(signal, np.float32(0.0), out=signal)
+        signal *= full_well  # electrons
+        noise = rng.standard_normal(signal.shape, dtype=np.float32)
+        spread = signal + np.float32(opts["read_noise"]) ** 2
+        np.sqrt(spread, out=spread)
+        noise *= spread
+        signal += noise
+        signal /= full_well
+    signal *= np.float32(_LUT_SIZE - 1)
+    signal += np.float32(0.5)
+    np.clip(signal, 0.0, _LUT_SIZE - 1, out=signal)
+    image = _SRGB_LUT[signal.astype(np.uint16)]
     if opts["jpeg_quality"] is None:
         return image, None
     import cv2
 
-    bgr = image if image.ndim == 2 else image[..., ::-1]
+    bgr = image if image.ndim == 2 else np.ascontiguousarray(image[..., ::-1])
     ok, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(opts["jpeg_quality"])])
     if not ok:  # pragma: no cover - OpenCV fails only on broken builds
         raise InputError("OpenCV could not encode the image as JPEG")
     return _decode(encoded.tobytes(), color=image.ndim == 3), encoded.tobytes()
+
+
+_LUT_SIZE = 1 << 16
+_SRGB_LUT = np.round(_srgb(np.arange(_LUT_SIZE) / (_LUT_SIZE - 1.0)) * 255.0).astype(np.uint8)
 
 
 def _decode(data: bytes, color: bool) -> np.ndarray:
@@ -1278,44 +1527,90 @@ def _check_options(opts: dict, pattern: str) -> None:
     if not isinstance(opts["color"], (bool, np.bool_)):
         raise InputError(f"color must be True or False, got {opts['color']!r}")
     supersample = opts["supersample"]
-    if isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer)) or not 1 <= supersample <= 16:
+    if (
+        isinstance(supersample, bool)
+        or not isinstance(supersample, (int, np.integer))
+        or not 1 <= supersample <= 16
+    ):
         raise InputError(f"supersample must be an integer from 1 to 16, got {supersample!r}")
-    for name in ("min_step_px", "optics_blur_px", "defocus_px", "vignetting", "lighting", "highlights", "read_noise"):
+    for name in (
+        "min_step_px",
+        "optics_blur_px",
+        "defocus_px",
+        "vignetting",
+        "lighting",
+        "highlights",
+        "read_noise",
+    ):
         value = opts[name]
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not np.isfinite(value) or value < 0:
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float, np.number))
+            or not np.isfinite(value)
+            or value < 0
+        ):
             raise InputError(f"{name} must be a finite number >= 0, got {value!r}")
     opts["exposure"] = as_positive(opts["exposure"], "exposure")
     if opts["full_well"] is not None:
         opts["full_well"] = as_positive(opts["full_well"], "full_well")
     quality = opts["jpeg_quality"]
-    if quality is not None and (isinstance(quality, bool) or not isinstance(quality, (int, np.integer)) or not 1 <= quality <= 100):
-        raise InputError(f"jpeg_quality must be None (no JPEG) or an integer from 1 to 100, got {quality!r}")
+    if quality is not None and (
+        isinstance(quality, bool)
+        or not isinstance(quality, (int, np.integer))
+        or not 1 <= quality <= 100
+    ):
+        raise InputError(
+            f"jpeg_quality must be None (no JPEG) or an integer from 1 to 100, got {quality!r}"
+        )
     for name in ("tile_colour", "grout_colour", "wood_colour"):
         if name in opts:
             opts[name] = _check_colour(opts[name], name)
+    if "missing_grout" in opts:
+        value = opts["missing_grout"]
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float, np.number))
+            or not 0 <= value < 1
+        ):
+            raise InputError(f"missing_grout must be a fraction in [0, 1), got {value!r}")
     for name in ("grout_width", "joint_width", "plank_length"):
         if name in opts:
             opts[name] = as_positive(opts[name], name)
-    if pattern == "parquet" and (not isinstance(opts["slats"], (int, np.integer)) or opts["slats"] < 2):
+    if pattern == "parquet" and (
+        not isinstance(opts["slats"], (int, np.integer)) or opts["slats"] < 2
+    ):
         raise InputError(f"slats must be an integer >= 2, got {opts['slats']!r}")
     if pattern == "checkerboard":
         try:
             nx, ny = (int(v) for v in opts["board"]["squares"])
             i0, j0 = (int(v) for v in opts["board"]["origin"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"board must give 'squares' (nx, ny) and 'origin' (i0, j0): {exc}") from exc
+            raise InputError(
+                f"board must give 'squares' (nx, ny) and 'origin' (i0, j0): {exc}"
+            ) from exc
         if nx < 2 or ny < 2:
             raise InputError(f"the board needs at least 2 x 2 squares, got {nx} x {ny}")
     if opts["rug"] is not None:
-        if not isinstance(opts["rug"], dict) or not {"centre", "size", "angle_deg"} <= set(opts["rug"]):
-            raise InputError("rug must be None, True, False or a dict with 'centre', 'size' and 'angle_deg'")
+        if not isinstance(opts["rug"], dict) or not {"centre", "size", "angle_deg"} <= set(
+            opts["rug"]
+        ):
+            raise InputError(
+                "rug must be None, True, False or a dict with 'centre', 'size' and 'angle_deg'"
+            )
     if not isinstance(opts["furniture"], list):
         raise InputError("furniture must be a number of pieces or a list of piece dicts")
 
 
-def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty: str, seed: int, given: dict) -> dict:
+def _resolve(
+    camera: Camera, pattern: str, spacing: float, unit: str, difficulty: str, seed: int, given: dict
+) -> dict:
     """Every option of a render, from `given` or else drawn from the seed."""
-    known = set(_GENERAL_OPTIONS) | set(_PHOTOMETRY[difficulty]) | set(_SCENE_OPTIONS) | set(_MATERIAL_OPTIONS[pattern])
+    known = (
+        set(_GENERAL_OPTIONS)
+        | set(_PHOTOMETRY[difficulty])
+        | set(_SCENE_OPTIONS)
+        | set(_MATERIAL_OPTIONS[pattern])
+    )
     unknown = sorted(set(given) - known)
     if unknown:
         raise InputError(
@@ -1331,12 +1626,28 @@ def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty
             opts[name] = given[name]
 
     samples = _view_samples(camera, 30.0 * camera.height, rows=(0.05, 1.0))
-    material = _draw_material(pattern, spacing, _rng(seed, "material"), upm, camera, samples)
+    material = _draw_material(pattern, spacing, _rng(seed, "material"), upm, camera, difficulty)
     for name in _MATERIAL_OPTIONS[pattern]:
         opts[name] = given.get(name, material[name])
+    if pattern == "checkerboard" and isinstance(
+        given.get("board"), dict
+    ):  # a partial board: the rest drawn
+        opts["board"] = {**material["board"], **given["board"]}
 
     rng = _rng(seed, "wall")
-    opts["wall"] = _wall_spec(camera, given["wall"], rng, upm) if "wall" in given else _draw_wall(camera, rng, upm, wall_chance)
+    if "wall" in given:
+        opts["wall"] = _wall_spec(camera, given["wall"], rng, upm)
+    else:
+        opts["wall"] = _draw_wall(camera, rng, upm, wall_chance)
+        if (
+            opts["wall"] is not None and pattern == "checkerboard"
+        ):  # a drawn wall stands behind the board
+            board = opts["board"]
+            (nx, ny), (i0, j0), margin = board["squares"], board["origin"], board["margin"]
+            sheet = np.array([[i0, j0], [i0 + nx, j0], [i0, j0 + ny], [i0 + nx, j0 + ny]]) * spacing
+            sheet = sheet + np.array([[-1, -1], [1, -1], [-1, 1], [1, 1]]) * margin
+            reach = float((sheet @ np.array(opts["wall"]["normal"])).max() + 0.3 * upm)
+            opts["wall"]["offset"] = max(opts["wall"]["offset"], reach)
     if opts["wall"] is not None and len(samples):
         wall_n, wall_c = np.array(opts["wall"]["normal"]), opts["wall"]["offset"]
         samples = samples[samples @ wall_n < wall_c - 0.3 * upm]
@@ -1346,7 +1657,9 @@ def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty
     if furniture is None or isinstance(furniture, (bool, int, np.integer)):
         count = furniture_range if furniture is None else (int(furniture), int(furniture))
         if count[0] < 0:
-            raise InputError(f"furniture must be a number of pieces >= 0 or a list of pieces, got {furniture!r}")
+            raise InputError(
+                f"furniture must be a number of pieces >= 0 or a list of pieces, got {furniture!r}"
+            )
         furniture = _draw_furniture(camera, rng, upm, count, samples)
     opts["furniture"] = furniture
 
@@ -1354,12 +1667,18 @@ def _resolve(camera: Camera, pattern: str, spacing: float, unit: str, difficulty
     rug = given.get("rug", None)
     if rug is None or isinstance(rug, bool):
         chance = rug_chance if rug is None else float(rug)
-        rug = _draw_rug(camera, rng, upm, 0.0 if pattern == "checkerboard" and rug is None else chance, samples)
+        rug = _draw_rug(
+            camera, rng, upm, 0.0 if pattern == "checkerboard" and rug is None else chance, samples
+        )
     elif rug is False:
         rug = None
     opts["rug"] = rug
 
-    opts["lights"] = given["lights"] if "lights" in given else _draw_lights(camera, _rng(seed, "lights"), upm, samples)
+    opts["lights"] = (
+        given["lights"]
+        if "lights" in given
+        else _draw_lights(camera, _rng(seed, "lights"), upm, samples)
+    )
     _check_options(opts, pattern)
     return opts
 
@@ -1376,14 +1695,29 @@ def _check_scene(camera, pattern, spacing, unit, difficulty, seed) -> tuple:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"seed must be an integer >= 0, got {seed!r}")
     width, height = camera.size
-    if not (isinstance(width, (int, np.integer)) and isinstance(height, (int, np.integer)) and width >= 8 and height >= 8):
-        raise InputError(f"camera size must be two integers >= 8 (width, height), got {camera.size!r}")
+    if not (
+        isinstance(width, (int, np.integer))
+        and isinstance(height, (int, np.integer))
+        and width >= 8
+        and height >= 8
+    ):
+        raise InputError(
+            f"camera size must be two integers >= 8 (width, height), got {camera.size!r}"
+        )
     for name in ("height", "focal_px"):
         as_positive(getattr(camera, name), f"camera {name}")
     return spacing, unit, int(seed)
 
 
 # -- the result --------------------------------------------------------------------------
+
+
+def _json_value(value):
+    """NumPy scalars and arrays in user-given options, for json.dumps."""
+    if isinstance(value, (np.ndarray, np.generic)):
+        return value.tolist()
+    raise TypeError(f"options hold a {type(value).__name__}, which JSON cannot store")
+
 
 _FORMAT = "floorcal-render-1"
 
@@ -1418,8 +1752,9 @@ class Render:
     corners_ij : (N, 2) int ndarray
         Lattice index; corner (i, j) is the floor point (i*spacing, j*spacing).
     visible : (N,) bool ndarray
-        On the floor before the wall, not occluded, and with its neighbouring grid lines
-        at least ``options["min_step_px"]`` away in the image (a detector can resolve it).
+        On the floor before the wall, not occluded, with its neighbouring grid lines at
+        least ``options["min_step_px"]`` away in the image (a detector can resolve it),
+        and, for tiles, at least two of its four grout segments drawn.
     occluded : (N,) bool ndarray
         Covered by furniture (inside its silhouette) or under the rug.
     step_px : (N,) float ndarray, pixels
@@ -1450,7 +1785,15 @@ class Render:
     encoded: bytes | None = None
 
     def __post_init__(self):
-        for name in ("image", "corners_pq", "corners_ij", "visible", "occluded", "step_px", "clearance_px"):
+        for name in (
+            "image",
+            "corners_pq",
+            "corners_ij",
+            "visible",
+            "occluded",
+            "step_px",
+            "clearance_px",
+        ):
             array = np.array(getattr(self, name))
             array.flags.writeable = False
             object.__setattr__(self, name, array)
@@ -1507,20 +1850,24 @@ class Render:
         if suffix not in (".png", ".jpg", ".jpeg"):
             raise InputError(f"save as .png, .jpg or .jpeg, not {path.name!r}")
         if suffix != ".png" and self.encoded is None:
-            raise InputError("this render is not JPEG-compressed: save it as .png, or render with jpeg_quality=...")
+            raise InputError(
+                "this render is not JPEG-compressed: save it as .png, or render with jpeg_quality=..."
+            )
         for target in (path, sidecar):
             if target.exists() and not overwrite:
                 raise InputError(f"{target} exists; pass overwrite=True to replace it")
         if suffix == ".png":
             import cv2
 
-            ok, data = cv2.imencode(".png", self.image if self.image.ndim == 2 else self.image[..., ::-1])
+            ok, data = cv2.imencode(
+                ".png", self.image if self.image.ndim == 2 else self.image[..., ::-1]
+            )
             if not ok:  # pragma: no cover
                 raise InputError("OpenCV could not encode the image as PNG")
             path.write_bytes(data.tobytes())
         else:
             path.write_bytes(self.encoded)
-        sidecar.write_text(json.dumps(self.truth(), indent=1) + "\n")
+        sidecar.write_text(json.dumps(self.truth(), indent=1, default=_json_value) + "\n")
         return sidecar
 
     @classmethod
@@ -1535,11 +1882,18 @@ class Render:
         except json.JSONDecodeError as exc:
             raise InputError(f"{sidecar} is not valid JSON: {exc}") from exc
         if record.get("format") != _FORMAT:
-            raise InputError(f"{sidecar} is not a floorcal render ground truth (format {_FORMAT!r})")
+            raise InputError(
+                f"{sidecar} is not a floorcal render ground truth (format {_FORMAT!r})"
+            )
         data = path.read_bytes()
         image = _decode(data, color=len(record["image_shape"]) == 3)
-        if hashlib.sha256(np.ascontiguousarray(image).tobytes()).hexdigest() != record["image_sha256"]:
-            raise InputError(f"{path.name} does not match its ground truth {sidecar.name} (pixels differ)")
+        if (
+            hashlib.sha256(np.ascontiguousarray(image).tobytes()).hexdigest()
+            != record["image_sha256"]
+        ):
+            raise InputError(
+                f"{path.name} does not match its ground truth {sidecar.name} (pixels differ)"
+            )
         camera = Camera(**{**record["camera"], "size": tuple(record["camera"]["size"])})
         corners = record["corners"]
         return cls(
@@ -1552,14 +1906,31 @@ class Render:
             difficulty=record["difficulty"],
             seed=record["seed"],
             options=record["options"],
-            corners_pq=np.array(corners["pq"], dtype=float).reshape(-1, 2),
-            corners_ij=np.array(corners["ij"], dtype=np.int64).reshape(-1, 2),
-            visible=np.array(corners["visible"], dtype=bool),
-            occluded=np.array(corners["occluded"], dtype=bool),
-            step_px=np.array(corners["step_px"], dtype=float),
-            clearance_px=np.array(corners["clearance_px"], dtype=float),
             encoded=data if path.suffix.lower() in (".jpg", ".jpeg") else None,
+            **_corner_fields(
+                {
+                    "pq": np.array(corners["pq"], dtype=float).reshape(-1, 2),
+                    "ij": np.array(corners["ij"], dtype=np.int64).reshape(-1, 2),
+                    **{key: np.array(corners[key], dtype=bool) for key in ("visible", "occluded")},
+                    **{
+                        key: np.array(corners[key], dtype=float)
+                        for key in ("step_px", "clearance_px")
+                    },
+                }
+            ),
         )
+
+
+def _corner_fields(truth: dict) -> dict:
+    """Render's corner attributes from a truth dict (keys as _Scene.truth returns them)."""
+    return {
+        "corners_pq": truth["pq"],
+        "corners_ij": truth["ij"],
+        "visible": truth["visible"],
+        "occluded": truth["occluded"],
+        "step_px": truth["step_px"],
+        "clearance_px": truth["clearance_px"],
+    }
 
 
 # -- the public functions ----------------------------------------------------------------
@@ -1620,14 +1991,19 @@ def render(
         - ``rug``: True/False, or ``{"centre", "size", "angle_deg", "colour",
           "border_colour"}``.
         - ``lights``: the room's lighting (see a resolved ``Render.options``).
-        - Pattern materials: tiles ``grout_width``, ``tile_colour``, ``grout_colour``
-          (sRGB in [0, 1]), ``tile_variation``, ``gloss``; parquet ``slats``,
-          ``joint_width``, ``joint_darkness``, ``wood_colour``, ``block_contrast``,
-          ``gloss``; checkerboard ``board`` (``{"squares": (nx, ny), "origin": (i0,
-          j0), "margin", "paper_colour", "ink_colour", "background"}``: squares
-          i0 <= i < i0 + nx, black where i + j is odd), ``gloss``; planks
-          ``plank_length``, ``joint_width``, ``joint_darkness``, ``wood_colour``,
-          ``gloss``.
+        - Pattern materials (a partial ``board`` dict keeps the drawn values of the rest):
+
+          - tiles: ``grout_width``, ``tile_colour``, ``grout_colour`` (sRGB in [0, 1]),
+            ``tile_variation``, ``missing_grout`` (the fraction of grout segments, one
+            tile side each, not drawn), ``gloss``;
+          - parquet: ``slats``, ``joint_width``, ``joint_darkness``, ``wood_colour``,
+            ``block_contrast``, ``sheen`` (the relative tone difference of the two grain
+            directions), ``gloss``;
+          - checkerboard: ``board`` (``{"squares": (nx, ny), "origin": (i0, j0),
+            "margin", "paper_colour", "ink_colour", "background"}``: squares
+            i0 <= i < i0 + nx, j0 <= j < j0 + ny, black where i + j is odd), ``gloss``;
+          - planks: ``plank_length``, ``joint_width``, ``joint_darkness``,
+            ``wood_colour``, ``gloss``.
 
     Returns
     -------
@@ -1663,18 +2039,21 @@ def render(
         difficulty=difficulty,
         seed=seed,
         options=opts,
-        corners_pq=truth["pq"],
-        corners_ij=truth["ij"],
-        visible=truth["visible"],
-        occluded=truth["occluded"],
-        step_px=truth["step_px"],
-        clearance_px=truth["clearance_px"],
         encoded=encoded,
+        **_corner_fields(truth),
     )
 
 
-def ground_truth(camera: Camera, pattern: str = "tiles", spacing: float = 30.0, *, unit: str = "cm",
-                 difficulty: str = "moderate", seed: int = 0, **options) -> dict:
+def ground_truth(
+    camera: Camera,
+    pattern: str = "tiles",
+    spacing: float = 30.0,
+    *,
+    unit: str = "cm",
+    difficulty: str = "moderate",
+    seed: int = 0,
+    **options,
+) -> dict:
     """The corners :func:`render` would list, without drawing the image (fast).
 
     Returns a dict with "ij", "pq", "visible", "occluded", "step_px", "clearance_px"
@@ -1685,13 +2064,13 @@ def ground_truth(camera: Camera, pattern: str = "tiles", spacing: float = 30.0, 
     return {**_Scene(camera, pattern, spacing, unit, seed, opts).truth(), "options": opts}
 
 
-# Spacings (cm) and camera poses of the scene suite. Poses: height (cm), pitch below the
+# Spacings (cm; checkerboard squares follow the camera height) and camera poses of the
+# scene suite. Poses: height (cm), pitch below the
 # horizontal (deg), horizontal field of view (deg), largest roll (deg); "hard" looks low
 # and far, with the horizon often in view.
 _SUITE_SPACINGS = {
     "tiles": (20.0, 30.0, 40.0, 60.0),
     "parquet": (15.0, 20.0, 25.0, 30.0),
-    "checkerboard": (2.5, 3.0, 4.0, 5.0),
     "planks": (10.0, 15.0, 20.0),
 }
 _SUITE_POSES = {
@@ -1742,10 +2121,18 @@ def scene_suite(n: int = 60, seed: int = 0, size=(640, 480)) -> list:
         pattern, difficulty = PATTERNS[k % 4], DIFFICULTIES[(k // 4) % 3]
         heights, pitches, fovs, roll = _SUITE_POSES[difficulty]
         while True:
-            spacing = float(rng.choice(_SUITE_SPACINGS[pattern]))
+            camera_height = float(rng.uniform(*heights))
+            if (
+                pattern == "checkerboard"
+            ):  # a board sized for the camera's height: 2 to 8 cm squares
+                spacing = float(
+                    np.clip(np.round(2.0 * camera_height / rng.uniform(20.0, 35.0)) / 2.0, 2.0, 8.0)
+                )
+            else:
+                spacing = float(rng.choice(_SUITE_SPACINGS[pattern]))
             fov = np.radians(rng.uniform(*fovs))
             pose = {
-                "height": float(rng.uniform(*heights)),
+                "height": camera_height,
                 "pitch_deg": float(rng.uniform(*pitches)),
                 "yaw_deg": float(rng.uniform(0.0, 360.0)),
                 "roll_deg": float(rng.uniform(-roll, roll)),
@@ -1760,7 +2147,13 @@ def scene_suite(n: int = 60, seed: int = 0, size=(640, 480)) -> list:
             if truth["visible"].sum() >= _SUITE_MIN_VISIBLE:
                 break
         camera = Camera(focal_px=width / 2.0 / np.tan(fov / 2.0), size=(width, height), **pose)
-        kwargs = {"camera": camera, "pattern": pattern, "spacing": spacing, "unit": "cm",
-                  "difficulty": difficulty, "seed": scene_seed}
+        kwargs = {
+            "camera": camera,
+            "pattern": pattern,
+            "spacing": spacing,
+            "unit": "cm",
+            "difficulty": difficulty,
+            "seed": scene_seed,
+        }
         suite.append((f"{k:02d}-{pattern}-{difficulty}", kwargs))
     return suite
