@@ -18,6 +18,7 @@ from .bounds import (
     rectangle_scan,
     sign_vectors,
 )
+from .corners import GridCorners, detect_grid
 from .correspondences import Correspondences
 from .datasets import worked_example
 from .errors import (
@@ -50,6 +51,7 @@ __all__ = [
     "DegenerateGeometryError",
     "FitResult",
     "FloorcalError",
+    "GridCorners",
     "InputError",
     "Length",
     "LineMap",
@@ -59,6 +61,7 @@ __all__ = [
     "closed_form",
     "cramer_rao_bound",
     "cross_ratio",
+    "detect_grid",
     "error_field",
     "exact_map",
     "first_order_variations",

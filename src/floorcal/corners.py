@@ -1696,6 +1696,30 @@ _COVARIANCE_SCALE = 1.0
 _COVARIANCE_FLOOR_PX2 = 0.01**2
 
 
+def _grain_alternation(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> float:
+    """Mean orientation (lattice frame) at the cell centres, signed by the cells' parity:
+    near +-1 when the grain turns from cell to cell (parquet), near 0 otherwise."""
+    feat = _Feature(pyr, "orientation", H)
+    centres = ij[: 400].astype(float) + 0.5
+    _, J = _map(np.broadcast_to(H, (len(centres), 3, 3)), centres[:, None, :])
+    level = int(np.median(_level_for(J[:, 0], 8.0, feat)))
+    pts = _apply(H, centres) * 2.0**-level
+    o = _sample(feat.image(level), pts)[:, 0]
+    parity = np.where(np.round(centres - 0.5).sum(axis=1) % 2 == 0, 1.0, -1.0)
+    return float(np.mean(o * parity))
+
+
+# A grid whose cells' grain direction alternates by more than this (mean lattice-frame
+# orientation, signed by parity) is parquet; tile and board squares have no grain.
+_PARQUET_ALTERNATION = 0.15
+
+
+def _kind(pyr, feat, templates, H, ij) -> str:
+    if feat.kind == "orientation" or abs(_grain_alternation(pyr, H, ij)) > _PARQUET_ALTERNATION:
+        return "parquet"
+    return "checkerboard" if templates.alternating() else "tiles"
+
+
 def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     """Find the floor grid's corners and their lattice indices in one photo.
 
@@ -1765,10 +1789,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     grid_ij, H_grid = _floor_frame(ij, pq, H, shape)
     order = np.lexsort((grid_ij[:, 1], grid_ij[:, 0]))
     cov = cov * _COVARIANCE_SCALE + _COVARIANCE_FLOOR_PX2 * np.eye(2)
-    if feat.kind == "orientation":
-        kind = "parquet"
-    else:
-        kind = "checkerboard" if best.templates.alternating() else "tiles"
+    kind = _kind(pyr, feat, best.templates, H, ij)
     diagnostics.update({"corners": int(len(ij)), "feature": feat.kind, "rounds": int(best.rounds),
                         "time_total_s": time.perf_counter() - start})
     return GridCorners(

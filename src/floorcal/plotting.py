@@ -514,3 +514,47 @@ def plot_error_growth(rows, references, *, unit: str = "cm"):
     axes[0].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     return fig
+
+
+# -- detection --------------------------------------------------------------------------
+
+
+def plot_grid_corners(image, corners, *, ax=None, truth_pq=None, label_every: int = 1,
+                      title: str | None = None):
+    """The image with the detected corners, their grid indices and the grid frame's axes.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3) array
+        The image the corners were found in (RGB for colour).
+    corners : GridCorners
+    truth_pq : (M, 2) array, pixels, optional
+        True corner positions, drawn as open circles.
+    label_every : int
+        Write the index (i, j) of every corner with i and j multiples of this.
+    """
+    fig = None
+    if ax is None:
+        fig, axes = _figure(1, width=7.0, height=5.4)
+        ax = axes[0]
+    ax.imshow(image, cmap="gray" if np.ndim(image) == 2 else None, interpolation="nearest")
+    if truth_pq is not None and len(truth_pq):
+        t = np.asarray(truth_pq)
+        ax.plot(t[:, 0], t[:, 1], "o", mfc="none", mec="tab:red", ms=7, mew=0.8, label="truth")
+    pq, ij = corners.image_pq, corners.grid_ij
+    ax.plot(pq[:, 0], pq[:, 1], "+", color="lime", ms=6, mew=1.2, label=f"floorcal ({len(pq)} corners)")
+    for (p, q), (i, j) in zip(pq, ij):
+        if i % label_every == 0 and j % label_every == 0:
+            ax.text(p + 3, q - 3, f"{i},{j}", color="yellow", fontsize=5)
+    origin = corners.grid_map.to_image([0.0, 0.0])
+    for axis, colour, name in (([1.0, 0.0], "tab:red", "x"), ([0.0, 1.0], "tab:cyan", "y")):
+        tip = corners.grid_map.to_image(axis)
+        ax.annotate("", xy=tip, xytext=origin, arrowprops=dict(arrowstyle="->", color=colour, lw=2))
+        ax.text(*tip, f" {name}", color=colour, fontsize=9, fontweight="bold")
+    height, width = corners.image_shape[:2]
+    ax.set_xlim(-0.5, width - 0.5)
+    ax.set_ylim(height - 0.5, -0.5)
+    ax.set_title(title or f"{corners.kind}: {len(pq)} corners", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_axis_off()
+    return fig if fig is not None else ax.figure

@@ -1,0 +1,314 @@
+"""Grid-corner detection: floorcal.detect_grid beside OpenCV's checkerboard detectors.
+
+On the seeded renders of floorcal.synthetic.scene_suite (patterns x difficulty x poses),
+in the same process: floorcal.detect_grid, cv2.findChessboardCornersSB, and
+cv2.findChessboardCorners followed by cv2.cornerSubPix. For every image and method:
+
+- found: the fraction of the visible corners (Render.visible: on the floor, not
+  occluded, grid lines at least 3 px apart) that a detection matches with the right
+  index;
+- wrong: detections whose index, under the single best alignment of the detector's
+  lattice to the truth's (one of the 8 axis permutations / sign flips, plus a
+  translation, fitted once per image), is not a true corner within MATCH_PX of it;
+- rms: the RMS pixel error of the correct detections;
+- time per image (median of --repeats runs for floorcal; one run for OpenCV).
+
+OpenCV's detectors need the inner-corner count of a board. For printed boards the true
+count is given (a user knows their board). A floor has no board size: the sizes tried
+are the largest rectangle of lattice corners fully visible in the truth, then 7x5, 5x4,
+4x3 and 3x3 (the sizes a user would try); the first that is found counts.
+
+Planks (no lattice) must be refused: floorcal raises CornerDetectionError; OpenCV's
+"found" flag is reported.
+
+A few 12 MP renders (4000 x 3000) of the same scenes time detection at full size.
+
+Run from the repository root: python benchmarks/bench_detect.py [--scenes 60] [--big 4]
+Writes benchmarks/results/bench_detect.json. The machine is shared: timings are noisy,
+medians are reported.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+RESULTS = Path(__file__).with_name("results") / "bench_detect.json"
+# A detected corner matches a true one within this distance (px): far beyond the
+# localization error of a right match, far below the spacing of resolvable corners.
+MATCH_PX = 3.0
+# The 8 symmetries of the square lattice: axis permutations and sign flips.
+SYMMETRIES = [np.array(m) for m in (
+    [[1, 0], [0, 1]], [[0, 1], [1, 0]], [[-1, 0], [0, 1]], [[0, -1], [1, 0]],
+    [[1, 0], [0, -1]], [[0, 1], [-1, 0]], [[-1, 0], [0, -1]], [[0, -1], [-1, 0]],
+)]
+
+
+def align(det_ij, det_pq, true_ij, true_pq):
+    """The best alignment truth_ij = S @ det_ij + t, and the detections it makes right.
+
+    Detections are first paired with the true corner nearest in the image (within
+    MATCH_PX); each pair votes for a (S, t); the (S, t) with most votes is the one
+    alignment for the whole image. A detection is correct when the true corner at
+    S @ ij + t exists and lies within MATCH_PX of it.
+
+    Returns (S, t, correct (N,) bool, truth index (N,) int, -1 where none).
+    """
+    from scipy.spatial import cKDTree
+
+    det_ij, det_pq = np.asarray(det_ij, int), np.asarray(det_pq, float)
+    n = len(det_ij)
+    if n == 0 or len(true_ij) == 0:
+        return np.eye(2, dtype=int), np.zeros(2, int), np.zeros(n, bool), np.full(n, -1)
+    dist, near = cKDTree(true_pq).query(det_pq)
+    paired = dist < MATCH_PX
+    best = (-1, np.eye(2, dtype=int), np.zeros(2, int))
+    for S in SYMMETRIES:
+        if not paired.any():
+            break
+        t = true_ij[near[paired]] - det_ij[paired] @ S.T
+        values, counts = np.unique(t, axis=0, return_counts=True)
+        k = int(np.argmax(counts))
+        if counts[k] > best[0]:
+            best = (int(counts[k]), S, values[k])
+    _, S, t = best
+    lookup = {tuple(v): k for k, v in enumerate(np.asarray(true_ij, int))}
+    index = np.array([lookup.get(tuple(v), -1) for v in det_ij @ S.T + t])
+    correct = index >= 0
+    correct[correct] = np.linalg.norm(det_pq[correct] - true_pq[index[correct]], axis=1) < MATCH_PX
+    index[~correct] = -1
+    return S, t, correct, index
+
+
+def score(det_ij, det_pq, render):
+    """found, wrong, rms (px) and the alignment's symmetry of one detection."""
+    visible = np.flatnonzero(render.visible)
+    S, t, correct, index = align(det_ij, det_pq, render.corners_ij, render.corners_pq)
+    hit = set(index[correct].tolist())
+    found = float(np.mean([k in hit for k in visible])) if len(visible) else float("nan")
+    err = np.linalg.norm(np.asarray(det_pq)[correct] - render.corners_pq[index[correct]], axis=1)
+    return {
+        "found": found,
+        "detected": int(len(det_ij)),
+        "wrong": int((~correct).sum()),
+        "rms_px": float(np.sqrt(np.mean(err**2))) if len(err) else None,
+        "errors_px": err,
+        "symmetry": S.tolist(),
+    }
+
+
+def largest_visible_rectangle(render):
+    """Inner-corner count (cols, rows) of the largest rectangle of visible corners."""
+    ij = render.corners_ij[render.visible]
+    if len(ij) == 0:
+        return None
+    lo = ij.min(axis=0)
+    grid = np.zeros(tuple(ij.max(axis=0) - lo + 1), bool)
+    grid[tuple((ij - lo).T)] = True
+    best, size = 0, None
+    rows, cols = grid.shape
+    heights = np.zeros(cols, int)
+    for r in range(rows):  # largest rectangle in a histogram, row by row
+        heights = np.where(grid[r], heights + 1, 0)
+        for c0 in range(cols):
+            h = heights[c0]
+            for c1 in range(c0, cols):
+                h = min(h, heights[c1])
+                if h == 0:
+                    break
+                area = h * (c1 - c0 + 1)
+                if area > best:
+                    best, size = area, (int(c1 - c0 + 1), int(h))
+    return size
+
+
+def opencv_sizes(render):
+    if render.pattern == "checkerboard":
+        nx, ny = render.options["board"]["squares"]
+        return [(nx - 1, ny - 1)]
+    sizes = []
+    rect = largest_visible_rectangle(render) if render.has_lattice else None
+    if rect and min(rect) >= 3:
+        sizes.append(rect)
+    sizes += [(7, 5), (5, 4), (4, 3), (3, 3)]
+    out = []
+    for s in sizes:
+        if s not in out:
+            out.append(s)
+    return out
+
+
+def run_opencv(gray, sizes, method):
+    """(ij, pq, seconds) of the first size found, or empty arrays."""
+    import cv2
+
+    t = time.perf_counter()
+    for cols, rows in sizes:
+        if method == "sb":
+            ok, pts = cv2.findChessboardCornersSB(gray, (cols, rows), flags=cv2.CALIB_CB_EXHAUSTIVE)
+        else:
+            ok, pts = cv2.findChessboardCorners(gray, (cols, rows),
+                                                flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+            if ok:
+                pts = cv2.cornerSubPix(gray, pts, (5, 5), (-1, -1),
+                                       (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001))
+        if ok:
+            pq = pts.reshape(-1, 2).astype(float)
+            jj, ii = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+            ij = np.column_stack([ii.ravel(), jj.ravel()])  # OpenCV orders row by row
+            return ij, pq, time.perf_counter() - t
+    return np.zeros((0, 2), int), np.zeros((0, 2)), time.perf_counter() - t
+
+
+def run_floorcal(image, repeats=1):
+    from floorcal import CornerDetectionError, detect_grid
+
+    times, result, error = [], None, None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        try:
+            result = detect_grid(image)
+        except CornerDetectionError as exc:
+            error = str(exc)
+        times.append(time.perf_counter() - t)
+    return result, error, float(np.median(times))
+
+
+def summarize(rows, key):
+    out = {}
+    for row in rows:
+        out.setdefault(row[key], []).append(row)
+    return out
+
+
+def main(argv=None) -> int:
+    import cv2
+
+    from floorcal.synthetic import render, scene_suite
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scenes", type=int, default=60)
+    parser.add_argument("--big", type=int, default=4, help="12 MP renders to time")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default=str(RESULTS))
+    args = parser.parse_args(argv)
+
+    rows = []
+    print(f"{'scene':28s} {'visible':>7s} | {'floorcal':>30s} | {'cv2 SB':>22s} | {'cv2 + subpix':>22s}")
+    for name, kwargs in scene_suite(args.scenes, seed=0):
+        r = render(**kwargs)
+        gray = cv2.cvtColor(r.image, cv2.COLOR_RGB2GRAY) if r.image.ndim == 3 else r.image
+        row = {"scene": name, "pattern": r.pattern, "difficulty": r.difficulty,
+               "visible": int(r.visible.sum()), "size": list(r.camera.size)}
+        result, error, seconds = run_floorcal(r.image, args.repeats)
+        if result is None:
+            fc = {"found": 0.0 if r.has_lattice else None, "detected": 0, "wrong": 0, "rms_px": None,
+                  "refused": True, "message": error}
+        else:
+            fc = score(result.grid_ij, result.image_pq, r) if r.has_lattice else {
+                "found": None, "detected": len(result), "wrong": len(result), "rms_px": None}
+            fc["refused"] = False
+            fc["kind"] = result.kind
+            fc["residual_rms_px"] = result.residual_rms_px
+            if r.has_lattice and len(result):
+                S, t, correct, index = align(result.grid_ij, result.image_pq, r.corners_ij, r.corners_pq)
+                e = result.image_pq[correct] - r.corners_pq[index[correct]]
+                ci = np.linalg.inv(result.covariance[correct])
+                fc["mahalanobis2_median"] = float(np.median(np.einsum("na,nab,nb->n", e, ci, e))) if len(e) else None
+        fc["time_s"] = seconds
+        row["floorcal"] = fc
+        sizes = opencv_sizes(r)
+        for method, label in (("sb", "cv2_sb"), ("classic", "cv2_subpix")):
+            ij, pq, sec = run_opencv(gray, sizes, method)
+            res = score(ij, pq, r) if r.has_lattice else {"found": None, "detected": len(ij), "wrong": len(ij), "rms_px": None}
+            res["time_s"] = sec
+            res["refused"] = len(ij) == 0
+            row[label] = res
+        rows.append(row)
+
+        def cell(m):
+            x = row[m]
+            if x.get("found") is None:
+                return f"{'refused' if x['refused'] else 'FOUND A GRID'}"
+            rms = "-" if x["rms_px"] is None else f"{x['rms_px']:.3f}"
+            return f"{100 * x['found']:5.1f}% w{x['wrong']:<3d} {rms:>6s}px {x['time_s']:.2f}s"
+
+        print(f"{name:28s} {row['visible']:7d} | {cell('floorcal'):>30s} | {cell('cv2_sb'):>22s} | "
+              f"{cell('cv2_subpix'):>22s}", flush=True)
+
+    summary = {}
+    for pattern, group in summarize(rows, "pattern").items():
+        summary[pattern] = {}
+        for method in ("floorcal", "cv2_sb", "cv2_subpix"):
+            per = {}
+            for difficulty, g in [("all", group)] + sorted(summarize(group, "difficulty").items()):
+                found = [x[method]["found"] for x in g if x[method]["found"] is not None]
+                errs = np.concatenate([x[method]["errors_px"] for x in g if "errors_px" in x[method]] or [np.zeros(0)])
+                per[difficulty] = {
+                    "images": len(g),
+                    "found_mean": float(np.mean(found)) if found else None,
+                    "found_total": (float(sum(x[method]["found"] * x["visible"] for x in g if x[method]["found"] is not None)
+                                          / max(sum(x["visible"] for x in g), 1)) if found else None),
+                    "wrong_total": int(sum(x[method]["wrong"] for x in g)),
+                    "refused": int(sum(bool(x[method].get("refused")) for x in g)),
+                    "rms_px": float(np.sqrt(np.mean(errs**2))) if len(errs) else None,
+                    "median_time_s": float(np.median([x[method]["time_s"] for x in g])),
+                }
+            summary[pattern][method] = per
+
+    print("\nper pattern (found: share of all visible corners found with the right index; "
+          "wrong: detections with a wrong index or > 3 px off)")
+    for pattern, methods in summary.items():
+        for method, per in methods.items():
+            a = per["all"]
+            parts = []
+            for d, v in per.items():
+                if d == "all":
+                    continue
+                rms = "-" if v["rms_px"] is None else f"{v['rms_px']:.3f}"
+                parts.append(f"{d}: {100 * (v['found_total'] or 0):5.1f}% w{v['wrong_total']} rms {rms}")
+            line = " ".join(parts)
+            print(f"{pattern:12s} {method:10s} all {100 * (a['found_total'] or 0):5.1f}% wrong {a['wrong_total']:3d} "
+                  f"refused {a['refused']:2d}/{a['images']} median {a['median_time_s']:.3f}s | {line}")
+
+    big = []
+    if args.big:
+        suite = scene_suite(max(args.big, 4) if args.big else 4, seed=0, size=(4000, 3000))
+        for name, kwargs in suite[: args.big]:
+            r = render(**kwargs)
+            result, error, seconds = run_floorcal(r.image, args.repeats)
+            entry = {"scene": name, "size": [4000, 3000], "time_s": seconds,
+                     "corners": 0 if result is None else len(result), "refused": result is None}
+            if result is not None and r.has_lattice:
+                s = score(result.grid_ij, result.image_pq, r)
+                entry.update({"found": s["found"], "wrong": s["wrong"], "rms_px": s["rms_px"]})
+            big.append(entry)
+            print(f"12 MP {name:28s} {entry['corners']:5d} corners, median {seconds:.2f} s"
+                  + ("" if "found" not in entry else f", found {100 * entry['found']:.1f}%, wrong {entry['wrong']}"))
+    small_times = [row["floorcal"]["time_s"] for row in rows]
+    out = {
+        "description": __doc__.split("\n\n")[0],
+        "match_px": MATCH_PX,
+        "summary": summary,
+        "median_time_640x480_s": float(np.median(small_times)) if small_times else None,
+        "time_12mp": big,
+        "scenes": [{k: ({kk: vv for kk, vv in v.items() if kk != "errors_px"} if isinstance(v, dict) else v)
+                    for k, v in row.items()} for row in rows],
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=1, default=lambda o: None if isinstance(o, float) and not np.isfinite(o) else o) + "\n")
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

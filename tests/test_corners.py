@@ -1,0 +1,181 @@
+"""Tests of floorcal.corners: detect_grid on renders with exact ground truth.
+
+The renders come from floorcal.synthetic; a detection is compared with the truth up to
+one symmetry of the lattice (axis permutation and sign flips) and a translation, fitted
+once per image by benchmarks/bench_detect.py's `align`.
+"""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from floorcal import CornerDetectionError, GridCorners, InputError, detect_grid
+from floorcal.synthetic import Camera, render
+
+_BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_detect.py"
+_spec = importlib.util.spec_from_file_location("bench_detect", _BENCH)
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+
+# Localization bounds, px. Clean renders are exact to the renderer's prefiltering; the
+# symmetry fit then lands within a few hundredths of a pixel (interpolation, aliasing).
+RMS_CHECKERBOARD_PX = 0.05
+RMS_TILES_PX = 0.1
+# Parquet corners are located from the grain's change of direction, whose texture is
+# random: half a pixel to a pixel on these renders (docs/detection.md).
+RMS_PARQUET_PX = 1.5
+
+
+def _camera(pitch=50.0, yaw=5.0, height=120.0):
+    return Camera(height=height, pitch_deg=pitch, focal_px=480.0, size=(640, 480), yaw_deg=yaw,
+                  roll_deg=2.0, x=7.0, y=11.0)
+
+
+@pytest.fixture(scope="module")
+def checkerboard():
+    return render(_camera(55.0, 5.0), "checkerboard", 4.0, difficulty="easy", seed=3)
+
+
+@pytest.fixture(scope="module")
+def tiles():
+    return render(_camera(45.0, 25.0, 140.0), "tiles", 30.0, difficulty="easy", seed=5)
+
+
+@pytest.fixture(scope="module")
+def parquet():
+    return render(_camera(50.0, 10.0, 110.0), "parquet", 25.0, difficulty="easy", seed=2)
+
+
+@pytest.fixture(scope="module")
+def found(checkerboard, tiles, parquet):
+    return {name: detect_grid(r.image) for name, r in
+            (("checkerboard", checkerboard), ("tiles", tiles), ("parquet", parquet))}
+
+
+@pytest.mark.parametrize("name, min_found, rms_px", [
+    ("checkerboard", 0.98, RMS_CHECKERBOARD_PX),
+    ("tiles", 0.8, RMS_TILES_PX),  # misses the corners at the foot of the wall (docs/detection.md)
+    ("parquet", 0.7, RMS_PARQUET_PX),
+])
+def test_corners_found_with_right_indices(request, found, name, min_found, rms_px):
+    r = request.getfixturevalue(name)
+    corners = found[name]
+    assert corners.kind == name
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0
+    assert s["found"] >= min_found
+    assert s["rms_px"] <= rms_px
+
+
+def test_frame_convention(checkerboard, found):
+    corners = found["checkerboard"]
+    height, width = checkerboard.image.shape[:2]
+    bottom = np.array([(width - 1) / 2.0, height - 1.0])
+    origin = np.flatnonzero((corners.grid_ij == 0).all(axis=1))
+    assert len(origin) == 1
+    distances = np.linalg.norm(corners.image_pq - bottom, axis=1)
+    assert distances[origin[0]] == pytest.approx(distances.min())
+    # x forward: the camera looks along the floor's x (yaw 5 degrees), so the grid's x
+    # is the truth's +x and y its +y: the best alignment is the identity.
+    S, _, correct, _ = bench.align(corners.grid_ij, corners.image_pq, checkerboard.corners_ij,
+                                   checkerboard.corners_pq)
+    assert correct.all()
+    np.testing.assert_array_equal(S, np.eye(2))
+    # The map from the grid frame flips orientation, as every floor camera's does.
+    J = np.column_stack([corners.grid_map.to_image([1.0, 0.0]), corners.grid_map.to_image([0.0, 1.0])])
+    J = J - corners.grid_map.to_image([0.0, 0.0])[:, None]
+    assert np.linalg.det(J) < 0
+
+
+def test_grid_map_predicts_the_corners(found):
+    corners = found["checkerboard"]
+    predicted = corners.grid_map.to_image(corners.grid_ij.astype(float))
+    rms = np.sqrt(np.mean(np.sum((predicted - corners.image_pq) ** 2, axis=1)))
+    assert rms == pytest.approx(corners.residual_rms_px, rel=0.05, abs=1e-3)
+    assert corners.residual_rms_px < 0.05  # a distortion-free render: a homography fits
+
+
+def test_covariances_are_positive_definite(found):
+    for corners in found.values():
+        eig = np.linalg.eigvalsh(corners.covariance)
+        assert (eig > 0).all()
+        assert np.all(corners.sigma_px < 2.0)
+
+
+def test_result_is_frozen_and_serializable(found):
+    corners = found["tiles"]
+    assert isinstance(corners, GridCorners)
+    with pytest.raises(ValueError):
+        corners.image_pq[0, 0] = 0.0
+    record = json.loads(json.dumps(corners.as_dict()))
+    assert record["corners"] == len(corners)
+    assert record["frame"].startswith("grid frame: x forward")
+    assert corners.image_shape == (480, 640, 3)
+
+
+def test_path_input(tmp_path, checkerboard, found):
+    import cv2
+
+    path = tmp_path / "board.png"
+    cv2.imwrite(str(path), cv2.cvtColor(checkerboard.image, cv2.COLOR_RGB2BGR))
+    corners = detect_grid(path)
+    assert corners.source == str(path)
+    np.testing.assert_allclose(corners.image_pq, found["checkerboard"].image_pq, atol=0.05)
+
+
+def test_gray_and_float_input(checkerboard, found):
+    gray = checkerboard.image.mean(axis=2)
+    corners = detect_grid(gray / 255.0)
+    assert len(corners) == len(found["checkerboard"])
+    np.testing.assert_allclose(corners.image_pq, found["checkerboard"].image_pq, atol=0.02)
+
+
+# -- refusals ---------------------------------------------------------------------------
+
+
+def test_planks_are_refused():
+    r = render(_camera(45.0, 5.0), "planks", 15.0, difficulty="easy", seed=1)
+    with pytest.raises(CornerDetectionError) as info:
+        detect_grid(r.image)
+    assert "no floor grid" in str(info.value)
+    assert info.value.expected >= 12
+
+
+@pytest.mark.parametrize("make", [
+    lambda rng: rng.integers(0, 256, (480, 640), dtype=np.uint8),  # noise
+    lambda rng: np.tile(np.linspace(0, 255, 640), (480, 1)).astype(np.uint8),  # a gradient
+    lambda rng: np.full((480, 640), 128, np.uint8),  # blank
+])
+def test_images_without_a_grid_are_refused(make):
+    with pytest.raises(CornerDetectionError):
+        detect_grid(make(np.random.default_rng(0)))
+
+
+# -- bad input --------------------------------------------------------------------------
+
+
+def test_not_an_image_file(tmp_path):
+    path = tmp_path / "notes.png"
+    path.write_text("not an image")
+    with pytest.raises(InputError, match="cannot read"):
+        detect_grid(path)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(InputError, match="no such image file"):
+        detect_grid(tmp_path / "missing.jpg")
+
+
+@pytest.mark.parametrize("array, message", [
+    (np.zeros((0, 0), np.uint8), "too small"),
+    (np.zeros((1, 1), np.uint8), "too small"),
+    (np.zeros((10, 10, 2), np.uint8), "shape"),
+    (np.zeros((64, 64), bool), "dtype"),
+    (np.full((64, 64), np.nan), "NaN"),
+])
+def test_bad_arrays(array, message):
+    with pytest.raises(InputError, match=message):
+        detect_grid(array)
