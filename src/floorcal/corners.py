@@ -1009,8 +1009,8 @@ def _directions_batch(feat: _Feature, pq: np.ndarray, level: int, radius: float)
     double = np.arctan2(2 * gp * gq, gp**2 - gq**2)  # twice the gradient angle
     bins = 72
     k = ((double % (2 * np.pi)) / (2 * np.pi) * bins).astype(int) % bins
-    hist = np.zeros((n, bins))
-    np.add.at(hist, (np.repeat(np.arange(n), k.shape[1]), k.ravel()), weight.ravel())
+    flat = (np.arange(n)[:, None] * bins + k).ravel()
+    hist = np.bincount(flat, weight.ravel(), n * bins).reshape(n, bins)
     hist = hist + 0.5 * np.roll(hist, 1, axis=1) + 0.5 * np.roll(hist, -1, axis=1)
     first = np.argmax(hist, axis=1)
     masked = hist.copy()
@@ -1312,25 +1312,27 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
             print("   nine", ok2.astype(int), ref2.asymmetry.round(2), "cross", ref2.crossing.round(2),
                   "snr", ref2.snr.round(0), "shift", np.linalg.norm(ref2.x - x1, axis=1).round(2),
                   "offs", ref2.offsets.round(2), "valid", ref2.valid.round(2))
-        if not ok2.all():
+        # All nine, or eight when the ninth is out of the frame.
+        if ok2.sum() < 8 or (not ok2.all() and ref2.valid[~ok2].max() >= settings.min_valid):
             continue
-        H = _fit_homography(_SEED_IJ, ref2.pq)
-        cell = _cell_px(_jacobian(H, _SEED_IJ)).min()
-        if np.linalg.norm(_apply(H, _SEED_IJ) - ref2.pq, axis=1).max() > 0.08 * cell:
+        ij9, pq9 = _SEED_IJ[ok2], ref2.pq[ok2]
+        H = _fit_homography(ij9, pq9)
+        cell = _cell_px(_jacobian(H, ij9)).min()
+        if np.linalg.norm(_apply(H, ij9) - pq9, axis=1).max() > 0.08 * cell:
             continue
-        e = _line_energy(feat, H, _SEED_IJ).sum(axis=0)
+        e = _line_energy(feat, H, ij9).sum(axis=0)
         contrast = e[:, 0] / np.maximum(e[:, 1], 1e-30)
         if _DEBUG:
             print("   lines", contrast.round(2))
         if contrast.min() < settings.min_line_contrast:
             continue
-        patches, mask = _patches(feat, H, _SEED_IJ)
+        patches, mask = _patches(feat, H, ij9)
         templates = _Templates()
-        parity = (_SEED_IJ.sum(axis=1) % 2).astype(int)
+        parity = (ij9.sum(axis=1) % 2).astype(int)
         templates.add(patches, parity)
         if _correlate(patches, mask, templates.get(parity)).min() < settings.min_correlation:
             continue
-        return _Seed(_SEED_IJ.astype(int), ref2.pq, H, templates)
+        return _Seed(ij9.astype(int), pq9, H, templates)
     return None
 
 
@@ -1499,7 +1501,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     pyr = _Pyramid(gray, _noise_sigma(gray))
     first = max(0, int(np.ceil(np.log2(max(gray.shape) / 1024.0))))
     t = time.perf_counter()
-    cand = _candidates(pyr, first, first + 4, per_level=300)
+    cand = _candidates(pyr, first, first + 4, per_level=200)
     diagnostics["candidates"] = int(len(cand.pq))
     diagnostics["time_candidates_s"] = time.perf_counter() - t
     trees = {}
@@ -1509,17 +1511,15 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     best: _Lattice | None = None
     tried = grown = 0
     t = time.perf_counter()
-    features = [_Feature(pyr, kind) for kind in ("gray", "orientation")]
+    # The grain is measured at the candidates' finest level: finer levels of a 12 MP photo
+    # would cost more than they show.
+    features = [_Feature(pyr, "gray"), _Feature(pyr, "orientation", base=first)]
     # The strongest candidates of each level first, coarse levels first, the two
     # features taking turns.
     queues = []
+    ranked = np.lexsort((-cand.level, cand.rank))
     for feat in features:
-        for l in np.unique(cand.level):
-            _cached_directions(feat, cand, int(np.flatnonzero(cand.level == l)[0]))
-        valid = np.array([not np.isnan(cand._dirs[(id(feat), int(cand.level[k]))][k]).any()
-                          for k in range(len(cand.pq))])
-        ranked = np.lexsort((-cand.level, cand.rank))
-        queues.append([(feat, int(k)) for k in ranked if valid[k]])
+        queues.append([(feat, int(k)) for k in ranked])
     attempts = [item for pair in zip(*queues) for item in pair]
     for feat, c in attempts:
         if tried >= settings.max_seed_attempts:
@@ -1528,6 +1528,8 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             u = np.round(_to_lattice(best.H, cand.pq[c][None])).astype(int)
             if (np.abs(u - best.ij).sum(axis=1) <= 1).any():
                 continue
+        if np.isnan(_cached_directions(feat, cand, c)).any():
+            continue  # no two line directions around it: not a corner
         tried += 1
         seed = _seed_rays(feat, cand, trees, c, settings)
         if seed is None:
@@ -1697,25 +1699,28 @@ _COVARIANCE_FLOOR_PX2 = 0.01**2
 
 
 def _grain_alternation(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> float:
-    """Mean orientation (lattice frame) at the cell centres, signed by the cells' parity:
-    near +-1 when the grain turns from cell to cell (parquet), near 0 otherwise."""
-    feat = _Feature(pyr, "orientation", H)
-    centres = ij[: 400].astype(float) + 0.5
+    """How much the grain direction turns from cell to cell: minus the correlation of
+    the orientation field (double angle) at the centres of neighbouring cells. Near 1
+    when each cell's grain is turned by a right angle from its neighbour's (parquet),
+    near 0 for tiles and board squares (no grain, or the same texture everywhere)."""
+    centres = ij[:400].astype(float) + 0.5
     _, J = _map(np.broadcast_to(H, (len(centres), 3, 3)), centres[:, None, :])
-    level = int(np.median(_level_for(J[:, 0], 8.0, feat)))
-    pts = _apply(H, centres) * 2.0**-level
-    o = _sample(feat.image(level), pts)[:, 0]
-    parity = np.where(np.round(centres - 0.5).sum(axis=1) % 2 == 0, 1.0, -1.0)
-    return float(np.mean(o * parity))
+    level = int(np.median(_level_for(J[:, 0], 16.0, pyr)))
+    F = pyr.level(level)
+    o = np.dstack(_orientation_field(F, pyr.level_noise(level)))
+    scale = 2.0**-level
+    a = _sample(o, _apply(H, centres) * scale)[:, 0]
+    b = _sample(o, _apply(H, centres + [1.0, 0.0]) * scale)[:, 0]
+    return float(-(a * b).sum() / max(0.5 * ((a * a).sum() + (b * b).sum()), 1e-12))
 
 
-# A grid whose cells' grain direction alternates by more than this (mean lattice-frame
-# orientation, signed by parity) is parquet; tile and board squares have no grain.
-_PARQUET_ALTERNATION = 0.15
+# A grid whose neighbouring cells' orientations anticorrelate by more than this is
+# parquet; tile and board squares have no grain.
+_PARQUET_ALTERNATION = 0.3
 
 
 def _kind(pyr, feat, templates, H, ij) -> str:
-    if feat.kind == "orientation" or abs(_grain_alternation(pyr, H, ij)) > _PARQUET_ALTERNATION:
+    if feat.kind == "orientation" or _grain_alternation(pyr, H, ij) > _PARQUET_ALTERNATION:
         return "parquet"
     return "checkerboard" if templates.alternating() else "tiles"
 
