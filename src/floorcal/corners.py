@@ -2,28 +2,30 @@
 
 The floor is a plane and its pattern a square lattice, so the whole grid is one
 projective map of the lattice; floorcal finds it in four steps (docs/detection.md says
-why these and what else was tried):
+why these, what else was tried, and what was measured):
 
-1. **Candidates.** The local orientation of the image (the structure tensor's double
-   angle, weighted by its coherence) turns every grid kind into the same picture: a
-   checkerboard's edges, a tile floor's grout lines and a parquet's grain all change
-   direction at a lattice corner, where the orientation field has a saddle. The
-   saddles' strength, ``-det`` of the field's Hessian summed over its two channels, is
-   computed on a small image pyramid.
-2. **Seed.** Around a strong candidate, two neighbour vectors that predict the other
-   candidates of a 3 x 3 patch of lattice give a first local lattice, which is
-   verified in the image.
+1. **Candidates.** Saddles of the gray image (a checkerboard's X-corners) and of its
+   orientation field (the double angle of the gradients: grout lines, edges and a
+   parquet's grain all change direction at a lattice corner), as local maxima of
+   ``-det`` of the Hessian on a small image pyramid.
+2. **Seed.** Around a candidate, the two line directions (from the gradients around
+   it); along each line, in both directions, the nearest candidate corner of the same
+   two lines is refined as a corner; a homography through the five points predicts the
+   diagonal corners; the 3 x 3 patch is kept if its corners pass the local tests below,
+   look alike, and have the pattern on their lattice lines rather than half a cell away.
 3. **Growth.** A homography fitted to the lattice found so far, corrected by the
    residuals of the nearest corners, predicts the next ring of lattice nodes; each is
-   refined in the image and accepted only if it looks like the corners already found.
-   Growth stops at the frame's edges, behind occluders and where the cells become too
-   small to resolve.
-4. **Refinement.** Every corner is the centre of point symmetry of the image near it:
-   the two lattice lines through it are straight, so the image is symmetric under a
-   half turn about the corner, whatever the pattern, blur or perspective. The position
-   minimizes the differences of the image at pairs of points placed symmetrically about
-   it (Gauss-Newton, at the pyramid level that suits the local cell size), and the
-   residuals of that fit give each corner its 2 x 2 covariance.
+   refined from there and accepted only if it is a centre of symmetry, of two crossing
+   lines, with contrast above the noise, near its prediction, and like the corners
+   already found. Growth stops at the frame's edges, behind occluders and where the
+   grid lines come closer than 3 px.
+4. **Refinement.** A lattice corner is a centre of symmetry of the floor pattern: the
+   pattern at x + d equals the pattern at x - d. Pairs of points placed so about the
+   corner and mapped by the lattice's homography give residuals (less two brightness
+   offsets between opposite cells and a linear lighting gradient) whose Gauss-Newton
+   zero is the corner, coarse to fine on the image pyramid, with robust weights; their
+   spread gives each corner its 2 x 2 covariance. Tiles and checkerboards are refined on
+   the gray image, high-passed; parquet on its grain orientation in the lattice frame.
 
 Pixels follow OpenCV: integer coordinates are pixel centres, p to the right, q down.
 """
@@ -1408,6 +1410,28 @@ class _Grid:
         return s[q[:, 0], q[:, 1]] / np.maximum(c, 1.0)[:, None]
 
 
+def _x_corners(pyr: _Pyramid, H: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Whether each node is an X-corner in the plain gray image: the cells diagonal to
+    each other alike, the neighbouring ones opposite (a board's border corner, a black
+    square against the white margin, is not)."""
+    n = len(x)
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    quadrants = np.array([[0.25, 0.25], [-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25]])
+    _, J = _map(H, x[:, None, :])
+    out = np.zeros(n, bool)
+    levels = _level_for(J[:, 0], 8.0, pyr)
+    for l in np.unique(levels):
+        idx = np.flatnonzero(levels == l)
+        pts, _ = _map(H[idx], x[idx, None, :] + quadrants[None])
+        v = _sample(pyr.level(int(l)), pts * 2.0**-l)[..., 0]  # (m, 4)
+        v = v - v.mean(axis=1, keepdims=True)
+        diagonal = (v[:, 0] * v[:, 1] > 0) & (v[:, 2] * v[:, 3] > 0) & (v[:, 0] * v[:, 2] < 0)
+        step = 0.5 * np.abs(v[:, 0] + v[:, 1] - v[:, 2] - v[:, 3])
+        alike = (np.abs(v[:, 0] - v[:, 1]) < 0.5 * step) & (np.abs(v[:, 2] - v[:, 3]) < 0.5 * step)
+        out[idx] = diagonal & alike
+    return out
+
+
 def _subsample(n: int, limit: int = 200) -> np.ndarray:
     return np.arange(n) if n <= limit else np.linspace(0, n - 1, limit).round().astype(int)
 
@@ -1429,7 +1453,8 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
     height, width = shape[:2]
     # X-corners (a checkerboard: the two parities are negatives of each other) all look
     # alike; line crossings and grain changes vary with texture and distance.
-    margin = settings.correlation_margin if templates.alternating() else settings.correlation_margin_loose
+    x_corners = templates.alternating() and feat.kind == "gray"
+    margin = settings.correlation_margin if x_corners else settings.correlation_margin_loose
     first = _refine(feat, seed.H, seed.ij.astype(float), iterations=0)
     contrasts, asymmetries = list(first.contrast), list(first.asymmetry)
     # How far refinement moved the predictions lately (px): sets the coarsest level.
@@ -1461,7 +1486,8 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         x0 = _to_lattice(H, pred)
         # Prediction uncertainty: twice the recent moves, and at least 3 % of a cell.
         uncertainty = np.maximum(2.0 * float(np.sqrt(np.mean(np.square(moves)))), 0.03 * _cell_px(J[inside]))
-        ref = _refine_fine(feat, H, x0, final_level=settings.growth_level, uncertainty_px=uncertainty)
+        ref = _refine_fine(feat, H, x0, uncertainty_px=uncertainty,
+                           final_level=max(settings.growth_level, feat.base if feat.kind == "orientation" else 0))
         # Look like the corners found so far: as symmetric (within a factor), as
         # contrasted (within a factor), as alike the template (within a margin).
         local = replace(settings, max_asymmetry=float(np.clip(
@@ -1474,6 +1500,8 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         corr = _correlate(patches, mask, templates.get(parity))
         med = float(np.median(correlations))
         ok &= corr >= max(settings.min_correlation, med - margin)
+        if x_corners and ok.any():
+            ok[ok] = _x_corners(feat.pyr, H, ref.x[ok])
         grid.set(front[ok], _ACCEPTED, ref.pq[ok])
         grid.set(front[~ok], _REJECTED)
         templates.add(patches[ok], parity[ok])
@@ -1691,10 +1719,14 @@ class GridCorners:
 
 
 # Covariances from the symmetry fit are scaled by this and get this floor (px^2) added:
-# neighbouring samples of the pyramid and of JPEG blocks share noise, and interpolation
-# and aliasing leave errors of about a hundredth of a pixel that no residual shows
-# (calibrated on the benchmark's renders: benchmarks/bench_detect.py).
-_COVARIANCE_SCALE = 1.0
+# interpolation and aliasing leave errors of about a hundredth of a pixel that no
+# residual shows, and the samples of the orientation field are far from independent
+# (it is smoothed over a few px, the samples are half a px apart): its scale makes the
+# median squared Mahalanobis distance of parquet corners near that of a 2-D Gaussian on
+# the benchmark's renders (benchmarks/bench_detect.py; 1.39 expected, 30 to 200 before).
+# JPEG at quality 75 correlates the noise too: "hard" corners remain 2 to 4 times more
+# scattered than their covariance says (docs/detection.md).
+_COVARIANCE_SCALE = {"gray": 1.0, "orientation": 100.0}
 _COVARIANCE_FLOOR_PX2 = 0.01**2
 
 
@@ -1777,8 +1809,12 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     t = time.perf_counter()
     feat = best.feature.with_lattice(best.H)
     x0 = _to_lattice(best.H, best.pq)
-    ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0)
+    # The orientation field exists from its base level up (finer levels of a large
+    # photo would cost seconds for a grain the base level already resolves).
+    ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=feat.base if feat.kind == "orientation" else 0)
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
+    if feat.kind == "gray" and best.templates.alternating():
+        keep &= _x_corners(pyr, best.H, x0)
     ij, pq, cov = best.ij[keep], ref.pq[keep], ref.cov[keep]
     diagnostics["time_refine_s"] = time.perf_counter() - t
     lines = min(len(np.unique(ij[:, 0])), len(np.unique(ij[:, 1]))) if len(ij) else 0
@@ -1793,7 +1829,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     residual = float(np.sqrt(np.mean(np.sum((_apply(H, ij) - pq) ** 2, axis=1))))
     grid_ij, H_grid = _floor_frame(ij, pq, H, shape)
     order = np.lexsort((grid_ij[:, 1], grid_ij[:, 0]))
-    cov = cov * _COVARIANCE_SCALE + _COVARIANCE_FLOOR_PX2 * np.eye(2)
+    cov = cov * _COVARIANCE_SCALE[feat.kind] + _COVARIANCE_FLOOR_PX2 * np.eye(2)
     kind = _kind(pyr, feat, best.templates, H, ij)
     diagnostics.update({"corners": int(len(ij)), "feature": feat.kind, "rounds": int(best.rounds),
                         "time_total_s": time.perf_counter() - start})
