@@ -326,16 +326,15 @@ def _saddle_response(channels, sigma: float) -> np.ndarray:
     return total * np.float32(sigma**4)
 
 
-# Candidate kinds: saddles of the gray image (checkerboards) and saddles of its
+# Candidate kinds: 0, saddles of the gray image (checkerboards); 1, saddles of its
 # orientation field (any grid whose lines change direction at the corners).
-_CANDIDATE_TYPES = ("gray saddle", "orientation saddle")
 
 
 @dataclass
 class _Candidates:
     pq: np.ndarray  # (N, 2) level-0 px
     level: np.ndarray  # (N,) pyramid level they were found at
-    kind: np.ndarray  # (N,) index into _CANDIDATE_TYPES
+    kind: np.ndarray  # (N,) 0: gray saddle, 1: orientation saddle
     rank: np.ndarray  # (N,) rank by strength within its level and kind (0 strongest)
 
 
@@ -584,7 +583,6 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     pq0, J0 = _map(H, x[:, None, :])
     pq0, J0 = pq0[:, 0], J0[:, 0]
     levels = _level_for(J0, target, feat) if level is None else np.full(n, level)
-    long_ = np.maximum(np.linalg.norm(J0[:, :, 0], axis=1), np.linalg.norm(J0[:, :, 1], axis=1))
     # The window spans +-_WINDOW_CELLS cells along each lattice direction, but at most
     # max_radius_px and at most twice the extent along the shorter step: the samples
     # then stay about as dense along both directions.
@@ -882,13 +880,6 @@ def _line_energy(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
     return out
 
 
-def _line_contrast(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """(N, 2): per node and family, the edge energy on the lattice line over that half
-    a cell away (see _line_energy)."""
-    e = _line_energy(feat, H, x)
-    return e[..., 0] / np.maximum(e[..., 1], 1e-30)
-
-
 # -- tests of a corner ---------------------------------------------------------------
 
 
@@ -981,7 +972,6 @@ def _local_tests(ref: _Refined, x_start: np.ndarray, settings: _Settings) -> np.
 
 _NEIGHBOURS_3x3 = np.array([(m, n) for m in (-1, 0, 1) for n in (-1, 0, 1) if (m, n) != (0, 0)])
 _SEED_IJ = np.vstack([[0, 0], _NEIGHBOURS_3x3]).astype(float)
-_DEBUG = False
 
 
 @dataclass
@@ -1041,111 +1031,6 @@ def _directions(feat: _Feature, pq: np.ndarray, level: int, radius: float) -> np
     return None if np.isnan(dirs).any() else dirs[0]
 
 
-def _crossings(feat: _Feature, pq: np.ndarray, d: np.ndarray, n: np.ndarray, level: int,
-               t_min: float, t_max: float) -> np.ndarray:
-    """Distances (level-0 px) along +d from `pq` to the lines of the other family: peaks
-    of the feature's derivative along `n` (the other family's normal), sampled on three
-    parallels to d, in order of distance, the significant ones only."""
-    S = feat.sampler(level)
-    C = feat.channels
-    scale = 2.0**-level
-    t = np.arange(t_min * scale, t_max * scale, 0.5)
-    if len(t) < 4:
-        return np.zeros(0)
-    side = np.cross(np.r_[d, 0.0], [0.0, 0.0, 1.0])[:2]
-    offsets = np.array([-2.0, 0.0, 2.0])
-    pts = (pq * scale + t[None, :, None] * d + offsets[:, None, None] * side)
-    g = _sample(S, pts.reshape(1, -1, 2))[0]
-    along = (g[:, C:2 * C] * n[0] + g[:, 2 * C:] * n[1]) ** 2
-    profile = along.sum(axis=1).reshape(len(offsets), len(t)).sum(axis=0)
-    # Smooth over 3 level px: the two edges of a grout line make one peak.
-    kernel = np.exp(-0.5 * (np.arange(-6, 7) * 0.5 / 1.5) ** 2)
-    profile = np.convolve(profile, kernel / kernel.sum(), mode="same")
-    # Skip the lines through the corner itself: start after the first minimum.
-    valleys = np.flatnonzero((profile[1:-1] <= profile[:-2]) & (profile[1:-1] < profile[2:])) + 1
-    if len(valleys) == 0:
-        return np.zeros(0)
-    start = valleys[0]
-    peaks = np.flatnonzero((profile[1:-1] >= profile[:-2]) & (profile[1:-1] > profile[2:])) + 1
-    peaks = peaks[peaks > start]
-    if len(peaks) == 0:
-        return np.zeros(0)
-    strong = peaks[profile[peaks] >= 0.3 * profile[peaks].max()]
-    return t[strong] / scale
-
-
-def _across(feat: _Feature, pq: np.ndarray, d: np.ndarray, level: int, half: float) -> float:
-    """Offset (level-0 px, along the normal of d) of the line of direction d nearest to
-    `pq`: the strongest peak of the feature's derivative across it within +-half."""
-    S = feat.sampler(level)
-    C = feat.channels
-    scale = 2.0**-level
-    n = np.array([-d[1], d[0]])
-    s = np.arange(-half * scale, half * scale + 0.25, 0.5)
-    along = np.array([-1.0, 0.0, 1.0])
-    pts = pq * scale + s[None, :, None] * n + along[:, None, None] * d
-    g = _sample(S, pts.reshape(1, -1, 2))[0]
-    energy = ((g[:, C:2 * C] * n[0] + g[:, 2 * C:] * n[1]) ** 2).sum(axis=1)
-    profile = energy.reshape(len(along), len(s)).sum(axis=0)
-    kernel = np.exp(-0.5 * (np.arange(-6, 7) * 0.5 / 1.5) ** 2)
-    profile = np.convolve(profile, kernel / kernel.sum(), mode="same")
-    return float(s[int(np.argmax(profile))] / scale)
-
-
-@dataclass
-class _Corners:
-    """Candidates that passed the local tests in a small window of their own."""
-
-    pq: np.ndarray  # (N, 2) level-0 px
-    dirs: np.ndarray  # (N, 2, 2) the two line directions (rows), unit vectors
-    level: np.ndarray  # (N,)
-    asymmetry: np.ndarray  # (N,)
-
-
-def _verified(feat: _Feature, cand: _Candidates, settings: _Settings) -> _Corners:
-    """Refine every candidate in a window of 6 level px along its two line directions
-    and keep those that pass the local tests: a set of corners, each with its lines.
-
-    The window needs no cell size: the lattice is point-symmetric about each corner
-    however far the window reaches, as long as perspective changes little across it.
-    """
-    n = len(cand.pq)
-    dirs = np.full((n, 2, 2), np.nan)
-    shares = np.zeros((n, 2))
-    for c in range(n):
-        d = _directions(feat, cand.pq[c], int(cand.level[c]), 8.0 * 2.0 ** cand.level[c])
-        if d is not None:
-            dirs[c] = d
-            shares[c] = _directions.share
-    _verified.shares = shares
-    good = np.flatnonzero(np.isfinite(dirs).all(axis=(1, 2)))
-    if len(good) == 0:
-        return _Corners(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, int), np.zeros(0))
-    reach = 6.0 * 2.0 ** cand.level[good]
-    H = np.zeros((len(good), 3, 3))
-    H[:, :2, 0] = dirs[good, 0] * reach[:, None]
-    H[:, :2, 1] = dirs[good, 1] * reach[:, None]
-    H[:, :2, 2] = cand.pq[good]
-    H[:, 2, 2] = 1.0
-    out_pq, out_asym, keep = np.zeros((len(good), 2)), np.zeros(len(good)), np.zeros(len(good), bool)
-    for l in np.unique(cand.level[good]):
-        idx = np.flatnonzero(cand.level[good] == l)
-        x0 = np.zeros((len(idx), 2))
-        ref = _refine(feat, H[idx], x0, iterations=3, level=int(l), samples=16)
-        keep[idx] = _local_tests(ref, x0, replace(settings, max_shift_cells=0.5))
-        out_pq[idx], out_asym[idx] = ref.pq, ref.asymmetry
-    # Candidates of several levels meet at the same corner: keep the most symmetric.
-    sel = np.flatnonzero(keep)
-    sel = sel[np.argsort(out_asym[sel])]
-    chosen: list[int] = []
-    for k in sel:
-        if all(np.hypot(*(out_pq[k] - out_pq[m])) > 1.5 * 2.0 ** min(cand.level[good][k], cand.level[good][m])
-               for m in chosen):
-            chosen.append(k)
-    chosen = np.array(chosen, int)
-    return _Corners(out_pq[chosen], dirs[good][chosen], cand.level[good][chosen], out_asym[chosen])
-
-
 def _same_lines(a: np.ndarray, b: np.ndarray, tol_deg: float) -> bool:
     """Whether two pairs of line directions (2, 2) agree, in some order, up to sign."""
     if not (np.isfinite(a).all() and np.isfinite(b).all()):
@@ -1153,63 +1038,6 @@ def _same_lines(a: np.ndarray, b: np.ndarray, tol_deg: float) -> bool:
     cos = np.abs(a @ b.T)
     tol = np.cos(np.radians(tol_deg))
     return bool((cos[0, 0] > tol and cos[1, 1] > tol) or (cos[0, 1] > tol and cos[1, 0] > tol))
-
-
-def _seed_at(feat: _Feature, corners: _Corners, tree, k: int, settings: _Settings) -> _Seed | None:
-    """A verified 3 x 3 patch of lattice around corner k, or None.
-
-    Along each of its two lines, in both directions, the nearest verified corner with
-    the same two lines is a neighbour; a homography through the five points predicts the
-    diagonal corners, and the nine are refined and tested.
-    """
-    pq, dirs = corners.pq[k], corners.dirs[k]
-    others = tree.query_ball_point(pq, r=64.0 * 2.0 ** corners.level[k])
-    others = np.array([o for o in others if o != k], int)
-    if len(others) < 4:
-        return None
-    w = corners.pq[others] - pq
-    dist = np.linalg.norm(w, axis=1)
-    hops = []
-    for axis in (0, 1):
-        d = dirs[axis]
-        along = w @ d
-        lateral = np.abs(w @ np.array([-d[1], d[0]]))
-        for sign in (1.0, -1.0):
-            ok = (sign * along > 0) & (lateral < np.maximum(2.0, 0.06 * dist))
-            ok &= np.array([_same_lines(dirs, corners.dirs[o], 12.0) for o in others])
-            if not ok.any():
-                return None
-            hops.append(corners.pq[others[np.flatnonzero(ok)[np.argmin(dist[ok])]]])
-    src = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], float)
-    H = _fit_homography(src, np.vstack([pq, hops]))
-    x0 = _SEED_IJ.copy()
-    ref = _refine(feat, H, x0, iterations=3, target=24.0)
-    if not np.isfinite(ref.pq).all():
-        return None
-    H = _fit_homography(_SEED_IJ, ref.pq)
-    x0 = _SEED_IJ.copy()
-    ref = _refine(feat, H, x0, iterations=3, target=24.0)
-    ok = _local_tests(ref, x0, settings)
-    if _DEBUG:
-        print("seed", pq, ok.astype(int), ref.asymmetry.round(2), ref.crossing.round(2))
-    if not ok.all():
-        return None
-    H = _fit_homography(_SEED_IJ, ref.pq)
-    cell = _cell_px(_jacobian(H, _SEED_IJ)).min()
-    if np.linalg.norm(_apply(H, _SEED_IJ) - ref.pq, axis=1).max() > 0.08 * cell:
-        return None
-    patches, mask = _patches(feat, H, _SEED_IJ)
-    templates = _Templates()
-    parity = (_SEED_IJ.sum(axis=1) % 2).astype(int)
-    templates.add(patches, parity)
-    if _correlate(patches, mask, templates.get(parity)).min() < settings.min_correlation:
-        return None
-    return _Seed(_SEED_IJ.astype(int), ref.pq, H, templates)
-
-
-def _apply_affine(H: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """(N, K, 2) images of lattice points x (K, 2) under affine maps H (N, 3, 3)."""
-    return np.einsum("nab,kb->nka", H[:, :2, :2], x) + H[:, None, :2, 2]
 
 
 def _cached_directions(feat: _Feature, cand: _Candidates, k: int) -> np.ndarray:
@@ -1244,7 +1072,7 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     dirs = _cached_directions(feat, cand, c)
     if np.isnan(dirs).any():
         return None
-    tree, sel = trees[cand.level[c]]
+    _, sel = trees[cand.level[c]]
     w = cand.pq[sel] - cand.pq[c]
     dist = np.linalg.norm(w, axis=1)
     rays = []
@@ -1298,8 +1126,6 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     x5 = np.tile(five_ij, (P, 1))
     ref = _refine(feat, np.repeat(Hs, 5, axis=0), x5, iterations=4, target=12.0)
     ok5 = _local_tests(ref, x5, settings).reshape(P, 5).all(axis=1) & plausible
-    if _DEBUG:
-        print("rays", cand.pq[c], level, P, ok5.sum())
     for h in np.flatnonzero(ok5)[np.argsort(area[ok5])]:
         H = _fit_homography(five_ij, ref.pq.reshape(P, 5, 2)[h])
         x1 = _SEED_IJ.copy()
@@ -1310,10 +1136,6 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
         H = _fit_homography(_SEED_IJ, ref2.pq)
         ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell)
         ok2 = _local_tests(ref2, x1, settings)
-        if _DEBUG:
-            print("   nine", ok2.astype(int), ref2.asymmetry.round(2), "cross", ref2.crossing.round(2),
-                  "snr", ref2.snr.round(0), "shift", np.linalg.norm(ref2.x - x1, axis=1).round(2),
-                  "offs", ref2.offsets.round(2), "valid", ref2.valid.round(2))
         # All nine, or eight when the ninth is out of the frame.
         if ok2.sum() < 8 or (not ok2.all() and ref2.valid[~ok2].max() >= settings.min_valid):
             continue
@@ -1324,8 +1146,6 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
             continue
         e = _line_energy(feat, H, ij9).sum(axis=0)
         contrast = e[:, 0] / np.maximum(e[:, 1], 1e-30)
-        if _DEBUG:
-            print("   lines", contrast.round(2))
         if contrast.min() < settings.min_line_contrast:
             continue
         patches, mask = _patches(feat, H, ij9)
@@ -1565,7 +1385,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         growing = feat.with_lattice(seed.H)
         if growing is not feat:
             # Re-measure the seed in the lattice frame it defines.
-            patches, mask = _patches(growing, seed.H, seed.ij.astype(float))
+            patches, _ = _patches(growing, seed.H, seed.ij.astype(float))
             seed.templates = _Templates()
             seed.templates.add(patches, seed.ij.sum(axis=1) % 2)
         grid, rounds = _grow(growing, gray.shape, seed, settings)
