@@ -1154,6 +1154,11 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
         templates.add(patches, parity)
         if _correlate(patches, mask, templates.get(parity)).min() < settings.min_correlation:
             continue
+        if templates.alternating() and feat.kind == "gray":
+            # A printed board: a seed across its border has corners that are not X-corners.
+            passing, step = _x_corners(feat.pyr, H, ij9, with_step=True)
+            if float(np.max(step)) >= _BOARD_STEP and not passing.all():
+                continue
         return _Seed(ij9.astype(int), pq9, H, templates)
     return None
 
@@ -1230,15 +1235,17 @@ class _Grid:
         return s[q[:, 0], q[:, 1]] / np.maximum(c, 1.0)[:, None]
 
 
-def _x_corners(pyr: _Pyramid, H: np.ndarray, x: np.ndarray) -> np.ndarray:
+def _x_corners(pyr: _Pyramid, H: np.ndarray, x: np.ndarray, *, with_step: bool = False):
     """Whether each node is an X-corner in the plain gray image: the cells diagonal to
     each other alike, the neighbouring ones opposite (a board's border corner, a black
-    square against the white margin, is not)."""
+    square against the white margin, is not). With `with_step`, also the difference
+    between the two pairs of cells (gray units)."""
     n = len(x)
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
     quadrants = np.array([[0.25, 0.25], [-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25]])
     _, J = _map(H, x[:, None, :])
     out = np.zeros(n, bool)
+    steps = np.zeros(n)
     levels = _level_for(J[:, 0], 8.0, pyr)
     for l in np.unique(levels):
         idx = np.flatnonzero(levels == l)
@@ -1249,7 +1256,13 @@ def _x_corners(pyr: _Pyramid, H: np.ndarray, x: np.ndarray) -> np.ndarray:
         step = 0.5 * np.abs(v[:, 0] + v[:, 1] - v[:, 2] - v[:, 3])
         alike = (np.abs(v[:, 0] - v[:, 1]) < 0.5 * step) & (np.abs(v[:, 2] - v[:, 3]) < 0.5 * step)
         out[idx] = diagonal & alike
-    return out
+        steps[idx] = step
+    return (out, steps) if with_step else out
+
+
+# A printed board's black and white squares differ by this much gray at least (a
+# parquet's alternating sheen, which also makes X-corners, by a few hundredths).
+_BOARD_STEP = 0.1
 
 
 def _subsample(n: int, limit: int = 200) -> np.ndarray:
@@ -1273,7 +1286,12 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
     height, width = shape[:2]
     # X-corners (a checkerboard: the two parities are negatives of each other) all look
     # alike; line crossings and grain changes vary with texture and distance.
-    x_corners = templates.alternating() and feat.kind == "gray"
+    # Printed boards: X-corners in the plain gray image too (parquet whose sheen
+    # alternates looks alike in the high-passed image, but its cells vary in tone).
+    x_corners = False
+    if templates.alternating() and feat.kind == "gray":
+        passing, step = _x_corners(feat.pyr, seed.H, seed.ij.astype(float), with_step=True)
+        x_corners = passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP
     margin = settings.correlation_margin if x_corners else settings.correlation_margin_loose
     first = _refine(feat, seed.H, seed.ij.astype(float), iterations=0)
     contrasts, asymmetries = list(first.contrast), list(first.asymmetry)
@@ -1330,6 +1348,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         asymmetries.extend(ref.asymmetry[ok][:100])
         if ok.any():
             moves = list(np.linalg.norm(ref.pq[ok] - pred[ok], axis=1)[:200]) + moves[:200]
+    grid.x_corners = x_corners
     return grid, rounds
 
 
@@ -1341,6 +1360,7 @@ class _Lattice:
     H: np.ndarray
     rounds: int
     templates: _Templates
+    x_corners: bool = False
 
 
 def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> tuple[_Pyramid, _Lattice | None]:
@@ -1392,7 +1412,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         grown += 1
         ij, pq = grid.accepted()
         if best is None or len(ij) > len(best.ij):
-            best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates)
+            best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates, grid.x_corners)
         if len(best.ij) >= MIN_CORNERS or grown >= 3:
             break
     diagnostics["seeds_tried"] = tried
@@ -1631,9 +1651,10 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     x0 = _to_lattice(best.H, best.pq)
     # The orientation field exists from its base level up (finer levels of a large
     # photo would cost seconds for a grain the base level already resolves).
-    ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=feat.base if feat.kind == "orientation" else 0)
+    ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0,
+                       final_level=max(feat.base - 1, 0) if feat.kind == "orientation" else 0)
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
-    if feat.kind == "gray" and best.templates.alternating():
+    if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
     ij, pq, cov = best.ij[keep], ref.pq[keep], ref.cov[keep]
     diagnostics["time_refine_s"] = time.perf_counter() - t
@@ -1652,6 +1673,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     cov = cov * _COVARIANCE_SCALE[feat.kind] + _COVARIANCE_FLOOR_PX2 * np.eye(2)
     kind = _kind(pyr, feat, best.templates, H, ij)
     diagnostics.update({"corners": int(len(ij)), "feature": feat.kind, "rounds": int(best.rounds),
+                        "x_corners": bool(best.x_corners),
                         "time_total_s": time.perf_counter() - start})
     return GridCorners(
         image_shape=shape, source=source, image_pq=pq[order], grid_ij=grid_ij[order],
