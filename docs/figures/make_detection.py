@@ -33,7 +33,7 @@ def main() -> None:
         fig = plot_grid_corners(r.image, corners, truth_pq=r.corners_pq[r.visible], label_every=2,
                                 title=f"{pattern} (moderate): {len(corners)} corners, "
                                       f"{r.visible.sum()} visible in the truth")
-        fig.savefig(OUT / f"{pattern}.png", dpi=80, bbox_inches="tight")
+        fig.savefig(OUT / f"{pattern}.png", dpi=60, bbox_inches="tight")
         print(f"wrote {OUT / f'{pattern}.png'}")
 
 
