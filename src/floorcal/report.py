@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .projective import PARAMETER_NAMES, ProjectiveMap
@@ -63,3 +65,37 @@ def format_map(H: ProjectiveMap, unit: str, *, frame=None, std=None) -> str:
         lines.append("  [" + "  ".join(f"{v:>13.6g}" for v in row) + " ]")
     lines.append("horizon: " + horizon_text(H, frame))
     return "\n".join(lines)
+
+
+def _finite_or_none(value):
+    """JSON has no NaN or infinity: None stands for them."""
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def fit_summary(fit, unit: str) -> dict:
+    """JSON-ready summary of a least-squares fit (floorcal.fit.FitResult): the map's
+    summary, the 8x8 covariance and standard deviations (None where undetermined), the
+    residuals, inliers, noise model and convergence."""
+    convergence = fit.convergence
+    return {
+        **map_summary(fit.map, unit),
+        "covariance": _finite_or_none(fit.covariance.tolist()),
+        "std": {name: _finite_or_none(s) for name, s in zip(PARAMETER_NAMES, fit.std)},
+        "rms_residual_px": _finite_or_none(fit.rms_residual_px),
+        "n_points": int(fit.correspondences.n),
+        "n_inliers": fit.n_inliers,
+        "inliers": fit.inliers.tolist(),
+        "model": fit.model,
+        "loss": fit.loss,
+        "noise_scale": _finite_or_none(fit.noise_scale),
+        "scale_estimated": fit.scale_estimated,
+        "convergence": {
+            "iterations": convergence.iterations,
+            "cost": convergence.cost,
+            "gradient_norm": convergence.gradient_norm,
+            "predicted_decrease": convergence.predicted_decrease,
+        },
+    }

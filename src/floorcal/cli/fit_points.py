@@ -66,12 +66,6 @@ MODELS = {
 }
 
 
-def _finite_or_none(values):
-    import math
-
-    return [[None if not math.isfinite(v) else v for v in row] for row in values]
-
-
 def run(args) -> int:
     import math
 
@@ -80,8 +74,7 @@ def run(args) -> int:
     from ..correspondences import Correspondences, read_csv
     from ..errors import InputError
     from ..fit import fit_map
-    from ..projective import PARAMETER_NAMES
-    from ..report import format_map, map_summary
+    from ..report import fit_summary, format_map
     from ..units import check_unit
 
     unit = check_unit(args.unit)
@@ -113,24 +106,7 @@ def run(args) -> int:
 
     std = fit.std
     if args.json:
-        document = {
-            **map_summary(fit.map, unit),
-            "covariance": _finite_or_none(fit.covariance.tolist()),
-            "std": {name: (float(s) if math.isfinite(s) else None) for name, s in zip(PARAMETER_NAMES, std)},
-            "rms_residual_px": fit.rms_residual_px,
-            "n_points": corr.n,
-            "n_inliers": fit.n_inliers,
-            "inliers": fit.inliers.tolist(),
-            "model": fit.model,
-            "loss": fit.loss,
-            "noise_scale": fit.noise_scale if math.isfinite(fit.noise_scale) else None,
-            "scale_estimated": fit.scale_estimated,
-            "convergence": {"iterations": fit.convergence.iterations,
-                            "cost": fit.convergence.cost,
-                            "gradient_norm": fit.convergence.gradient_norm,
-                            "predicted_decrease": fit.convergence.predicted_decrease},
-            "frame": list(frame),
-        }
+        document = {**fit_summary(fit, unit), "frame": list(frame)}
         if out is not None:
             document["figure"] = str(out / FIGURE)
         print_json(document)
