@@ -67,3 +67,33 @@ def prepare_out_dir(path: str | None, names: list[str], force: bool) -> Path | N
         )
     out.mkdir(parents=True, exist_ok=True)
     return out
+
+
+class DelayedProgress:
+    """Stage messages on stderr, shown only for stages still running after `delay` s.
+
+    Quick runs (and quick failures) print nothing but their result or their one-line
+    error; a long stage says what it is doing. Use as ``progress(message)`` at the start
+    of each stage, and ``close()`` at the end.
+    """
+
+    def __init__(self, prog: str, delay: float = 1.0):
+        self.prog, self.delay = prog, delay
+        self._timer = None
+
+    def __call__(self, message: str) -> None:
+        import threading
+
+        self.close()
+        self._timer = threading.Timer(self.delay, self._show, (message,))
+        self._timer.daemon = True
+        self._timer.start()
+
+    def _show(self, message: str) -> None:
+        sys.stderr.write(f"{self.prog}: {message} ...\n")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None

@@ -1,0 +1,296 @@
+"""The main job: one photo of a floor grid and its spacing in, the calibrated map out.
+
+:func:`calibrate_image` detects the grid's corners (:mod:`floorcal.corners`), gives each
+the floor point its lattice index and the spacing say, fits the map robustly with every
+corner weighted by its own covariance (:mod:`floorcal.fit`), and cross-validates the fit
+against the paper's exact four-corner calibration from the same photo.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .corners import GridCorners, detect_grid
+from .errors import DegenerateGeometryError, InputError
+from .exact import four_point_map
+from .fit import FitResult, fit_points
+from .projective import ProjectiveMap
+from .units import Length, parse_length
+
+#: At most this many corners are left out in turn for the cross-validation (evenly
+#: spread over the lattice when there are more): enough for a stable RMS, cheap enough
+#: to run on every photo.
+MAX_LEFT_OUT = 60
+
+
+@dataclass(frozen=True, eq=False)
+class CrossValidation:
+    """Floor errors at corners left out of the calibration, one at a time.
+
+    For each left-out corner, both calibrations are redone without it and its floor
+    point is predicted from its pixel; the error is the distance from the lattice's
+    floor point, in floor units.
+
+    Attributes
+    ----------
+    left_out : (K,) int ndarray
+        Indices (into the calibration's corners) of the corners left out.
+    fit_error : (K,) ndarray, floor units
+        The least-squares fit over all the other inlier corners.
+    exact_error : (K,) ndarray, floor units
+        The paper's exact solution from four well-spread corners among the others (those
+        spanning the largest quadrilateral in the image).
+    """
+
+    left_out: np.ndarray
+    fit_error: np.ndarray
+    exact_error: np.ndarray
+
+    def __post_init__(self):
+        for name in ("left_out", "fit_error", "exact_error"):
+            getattr(self, name).flags.writeable = False
+
+    @staticmethod
+    def _stats(errors: np.ndarray) -> dict:
+        return {
+            "rms": float(np.sqrt(np.mean(errors**2))),
+            "median": float(np.median(errors)),
+            "max": float(np.max(errors)),
+        }
+
+    def summary(self) -> dict:
+        """RMS, median and max of both errors, and the count (JSON-ready)."""
+        return {
+            "n_left_out": int(len(self.left_out)),
+            "least_squares": self._stats(self.fit_error),
+            "exact_four_corners": self._stats(self.exact_error),
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    """A camera calibrated from one photo of a floor grid.
+
+    Attributes
+    ----------
+    corners : GridCorners
+        The detected corners (pixels, lattice indices, covariances) and the image's shape
+        and path.
+    grid : Length
+        The grid's spacing; floor coordinates are in its unit.
+    fit : FitResult
+        The robust least-squares map over the corners, with its covariance.
+    exact_corners : (4,) int ndarray
+        The four well-spread corners of the exact solution.
+    exact_map : ProjectiveMap
+        The paper's exact solution through those four corners.
+    cross_validation : CrossValidation
+
+    The floor frame is the grid frame of :mod:`floorcal.corners`: x forward (the grid
+    direction closest to the viewing direction), y to the left, origin at the detected
+    corner nearest the bottom centre of the image, in the unit of `grid`.
+    """
+
+    corners: GridCorners
+    grid: Length
+    fit: FitResult
+    exact_corners: np.ndarray
+    exact_map: ProjectiveMap
+    cross_validation: CrossValidation
+
+    @property
+    def map(self) -> ProjectiveMap:
+        """The calibrated floor -> image map."""
+        return self.fit.map
+
+    @property
+    def unit(self) -> str:
+        return self.grid.unit
+
+    @property
+    def floor_xy(self) -> np.ndarray:
+        """(N, 2) floor points of the corners, floor units."""
+        return self.corners.floor_xy(self.grid.value)
+
+    @property
+    def frame(self) -> tuple[float, float]:
+        """The image's extent in pixel centres, (width - 1, height - 1), px."""
+        height, width = self.corners.image_shape[:2]
+        return float(width - 1), float(height - 1)
+
+    def uncertainty_field(self, step: float | None = None):
+        """The fit's uncertainty at every pixel (:meth:`FitResult.uncertainty_field`),
+        every `step` px (default: about 200 steps across the longer side)."""
+        step = max(self.frame) / 200.0 if step is None else step
+        return self.fit.uncertainty_field(self.frame, step)
+
+    def birdseye(self, image: np.ndarray, *, size_px: int = 800, margin: float = 1.0):
+        """The floor under the detected grid seen from straight above.
+
+        Parameters
+        ----------
+        image : (H, W[, C]) ndarray
+            The photo the corners were detected in.
+        size_px : int
+            Length of the top view's longer side, pixels.
+        margin : float
+            Extra floor around the corners' extent, in grid spacings.
+
+        Returns
+        -------
+        top : ndarray
+            The rectified image: up is x (forward), left is y (left), north-up map style.
+        per_pixel : float
+            Floor units per top-view pixel.
+        extent : (x_min, x_max, y_min, y_max)
+            The floor rectangle shown, floor units.
+        """
+        import cv2
+
+        if image.shape[:2] != tuple(self.corners.image_shape[:2]):
+            raise InputError(
+                f"image has shape {image.shape[:2]}, the calibration was made on "
+                f"{tuple(self.corners.image_shape[:2])}"
+            )
+        xy = self.floor_xy[self.fit.inliers]
+        pad = margin * self.grid.value
+        x_min, y_min = xy.min(axis=0) - pad
+        x_max, y_max = xy.max(axis=0) + pad
+        per_pixel = max(x_max - x_min, y_max - y_min) / size_px
+        width = int(math.ceil((y_max - y_min) / per_pixel))
+        height = int(math.ceil((x_max - x_min) / per_pixel))
+        # Top-view pixel (u, v): u grows to the right (towards -y), v down (towards -x).
+        H_top_floor = np.array([[0.0, -1.0 / per_pixel, y_max / per_pixel],
+                                [-1.0 / per_pixel, 0.0, x_max / per_pixel],
+                                [0.0, 0.0, 1.0]])
+        H_top_image = H_top_floor @ np.linalg.inv(self.map.as_matrix())
+        top = cv2.warpPerspective(image, H_top_image, (width, height), flags=cv2.INTER_LINEAR)
+        return top, per_pixel, (x_min, x_max, y_min, y_max)
+
+    def summary(self) -> dict:
+        """The JSON-ready result: map, covariance, corners, cross-validation, units."""
+        from .report import fit_summary
+
+        corners = self.corners
+        sigma = corners.sigma_px
+        return {
+            **fit_summary(self.fit, self.unit),
+            "grid_spacing": self.grid.value,
+            "unit": self.unit,
+            "floor_frame": corners.frame,
+            "source": corners.source,
+            "image_size": [int(corners.image_shape[1]), int(corners.image_shape[0])],
+            "pattern": corners.kind,
+            "n_corners": len(corners),
+            "corners": [
+                {"p": float(p), "q": float(q), "i": int(i), "j": int(j), "sigma_px": float(s),
+                 "covariance_px2": [[float(c[0, 0]), float(c[0, 1])], [float(c[1, 0]), float(c[1, 1])]],
+                 "inlier": bool(inlier)}
+                for (p, q), (i, j), s, c, inlier in zip(corners.image_pq, corners.grid_ij, sigma,
+                                                        corners.covariance, self.fit.inliers)
+            ],
+            "exact_four_corners": {
+                "corners": self.exact_corners.tolist(),
+                "coefficients": self.exact_map.as_dict(),
+            },
+            "cross_validation": self.cross_validation.summary(),
+        }
+
+
+def well_spread_four(image_pq: np.ndarray) -> np.ndarray:
+    """Indices of four points spanning the largest quadrilateral: the paper's calibration
+    corners, taken from a detected grid.
+
+    The quadrilateral's vertices lie on the convex hull; with more than 12 hull vertices,
+    12 evenly spaced ones are tried (every quadruple of them).
+    """
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(image_pq).vertices  # counter-clockwise
+    if len(hull) < 4:
+        raise DegenerateGeometryError("the corners do not span a quadrilateral", tuple(hull))
+    if len(hull) > 12:
+        hull = hull[np.linspace(0, len(hull), 12, endpoint=False).astype(int)]
+    quads = np.array(list(itertools.combinations(hull, 4)))
+    x, y = image_pq[quads, 0], image_pq[quads, 1]  # vertices in hull order
+    area = 0.5 * np.abs(np.sum(x * np.roll(y, -1, axis=1) - y * np.roll(x, -1, axis=1), axis=1))
+    return quads[np.argmax(area)]
+
+
+def _left_out(floor_xy: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """Up to MAX_LEFT_OUT of `candidates`, evenly spread over the lattice."""
+    if len(candidates) <= MAX_LEFT_OUT:
+        return candidates
+    order = np.lexsort((floor_xy[candidates, 1], floor_xy[candidates, 0]))
+    picks = np.linspace(0, len(candidates) - 1, MAX_LEFT_OUT).round().astype(int)
+    return candidates[order[picks]]
+
+
+def cross_validate(floor_xy, image_pq, covariance, inliers) -> CrossValidation:
+    """Leave each (of up to MAX_LEFT_OUT) inlier corner out in turn: see CrossValidation."""
+    used = np.flatnonzero(inliers)
+    chosen = _left_out(floor_xy, used)
+    fit_error, exact_error = [], []
+    for k in chosen:
+        rest = used[used != k]
+        fit = fit_points(floor_xy[rest], image_pq[rest], sigma_px=covariance[rest],
+                         estimate_scale=True)
+        four = rest[well_spread_four(image_pq[rest])]
+        exact = four_point_map(floor_xy[four], image_pq[four])
+        fit_error.append(np.linalg.norm(fit.map.to_floor(image_pq[k]) - floor_xy[k]))
+        exact_error.append(np.linalg.norm(exact.to_floor(image_pq[k]) - floor_xy[k]))
+    return CrossValidation(np.asarray(chosen), np.asarray(fit_error), np.asarray(exact_error))
+
+
+def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None) -> Calibration:
+    """Calibrate the camera from one photo of a floor grid.
+
+    Parameters
+    ----------
+    image : array_like or path
+        The photo: (H, W) gray or (H, W, 3|4) colour, or an image file.
+    grid : str or Length
+        The grid's spacing, e.g. "30cm", "0.3m", "300mm", "12in"; floor coordinates come
+        out in its unit.
+    loss : {"cauchy", "huber", "linear"}
+        Loss of the fit; the robust default sets corners that do not fit aside.
+    rng : numpy.random.Generator or int, optional
+        Seed of the robust initialization.
+    progress : callable, optional
+        Called with a short message as each stage starts (the CLI prints them).
+
+    Returns
+    -------
+    Calibration
+
+    Raises
+    ------
+    InputError
+        Not an image, or a malformed `grid`.
+    CornerDetectionError
+        No floor grid in the image.
+
+    Notes
+    -----
+    The corners are weighted by their covariances from the detector, scaled by a factor
+    estimated from the residuals: the covariance of the map then reflects how well the
+    corners really fit (lens distortion, a warped floor), not only the detector's view.
+    """
+    grid = grid if isinstance(grid, Length) else parse_length(grid)
+    say = progress or (lambda message: None)
+    say("detecting the grid's corners")
+    corners = detect_grid(image)
+    floor_xy = corners.floor_xy(grid.value)
+    say(f"fitting the map to {len(corners)} corners")
+    fit = fit_points(floor_xy, corners.image_pq, sigma_px=corners.covariance, loss=loss,
+                     estimate_scale=True, rng=rng)
+    inliers = np.flatnonzero(fit.inliers)
+    four = inliers[well_spread_four(corners.image_pq[inliers])]
+    exact = four_point_map(floor_xy[four], corners.image_pq[four])
+    say("cross-validating (corners left out in turn)")
+    validation = cross_validate(floor_xy, corners.image_pq, corners.covariance, fit.inliers)
+    return Calibration(corners, grid, fit, four, exact, validation)

@@ -1,0 +1,131 @@
+"""``floorcal fit``: the main job, a camera calibrated from one photo of a floor grid."""
+
+from __future__ import annotations
+
+from ._common import DelayedProgress, VertexHelpFormatter, prepare_out_dir, print_json
+
+FILES = ("result.json", "overlay.png", "uncertainty.png", "birdseye.png")
+
+EPILOG = """\
+floor frame of the results: x forward (the grid direction closest to the camera's viewing
+direction), y to the left, origin at the detected grid corner nearest the bottom centre
+of the image, in the unit of --grid. Pixels: p right, q down, integer values at pixel
+centres (as in OpenCV).
+
+--out DIR writes:
+  result.json      everything --json prints
+  overlay.png      the detected corners with their indices, the fitted grid, the horizon
+  uncertainty.png  the 95% floor error of the calibration at every pixel
+  birdseye.png     the floor rectified to a top view, with a scale bar
+
+example:
+  floorcal fit data/examples/tiles.jpg --grid 30cm --out calib/
+"""
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "fit",
+        help="calibrate the camera from one photo of a floor grid (the main job)",
+        description="Detect the floor grid's corners in the photo, fit the floor-to-image "
+        "map robustly over all of them (each weighted by its uncertainty), and report the "
+        "eight coefficients with their standard deviations, the horizon, and the "
+        "cross-validated floor error of the fit against the paper's exact four-corner "
+        "calibration.",
+        epilog=EPILOG,
+        formatter_class=VertexHelpFormatter,
+    )
+    parser.add_argument("image", help="the photo (PNG, JPEG, TIFF, ...)")
+    parser.add_argument("--grid", required=True, metavar="LENGTH",
+                        help="the grid's spacing with its unit: 30cm, 0.3m, 300mm, 12in; the "
+                        "floor coordinates are reported in that unit")
+    parser.add_argument("--loss", default="cauchy", choices=("cauchy", "huber", "linear"),
+                        help="loss of the fit (default: cauchy, robust to bad corners)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the robust start's sampling (default: 0)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--out", metavar="DIR", help="write the result and figures there")
+    parser.add_argument("--force", action="store_true", help="overwrite files in --out")
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from ..calibrate import calibrate_image, read_image
+    from ..units import parse_length
+
+    grid = parse_length(args.grid)
+    out = prepare_out_dir(args.out, list(FILES), args.force, create=False)
+    image = read_image(args.image)
+    progress = DelayedProgress("floorcal fit")
+    try:
+        calibration = calibrate_image(image, grid, loss=args.loss, rng=args.seed,
+                                      progress=progress, source=args.image)
+        document = calibration.summary()
+        if out is not None:
+            progress("writing the figures")
+            _write_outputs(out, image, calibration, document)
+    finally:
+        progress.close()
+    if args.json:
+        print_json(document)
+    else:
+        print(_text(calibration, out))
+    return 0
+
+
+def _write_outputs(out, image, calibration, document) -> None:
+    import json
+
+    from ..plotting import plot_birdseye, plot_calibration_overlay, plot_uncertainty_field
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "result.json").write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
+    plot_calibration_overlay(image, calibration).savefig(out / "overlay.png", dpi=100)
+    field = calibration.uncertainty_field()
+    plot_uncertainty_field(field, calibration.fit, unit=calibration.unit).savefig(
+        out / "uncertainty.png", dpi=90)
+    top, per_pixel, extent = calibration.birdseye(image)
+    plot_birdseye(top, per_pixel, extent, unit=calibration.unit).savefig(out / "birdseye.png", dpi=100)
+
+
+def _text(calibration, out) -> str:
+    import math
+
+    import numpy as np
+
+    from ..report import format_map
+
+    corners, fit, unit = calibration.corners, calibration.fit, calibration.unit
+    height, width = corners.image_shape[:2]
+    origin = corners.image_pq[np.flatnonzero((corners.grid_ij == 0).all(axis=1))[0]]
+    lines = [
+        f"floorcal fit: {corners.source or 'image'}, {width} x {height} px; grid "
+        f"{calibration.grid} (floor coordinates in {unit})",
+        f"floor frame: x forward (the grid direction closest to the viewing direction), y to "
+        f"the left, origin at the grid corner nearest the bottom centre of the image "
+        f"(pixel {origin[0]:.1f}, {origin[1]:.1f})",
+        f"corners: {len(corners)} found ({corners.kind}), {fit.n_inliers} used"
+        + (f", {len(corners) - fit.n_inliers} set aside as outliers" if fit.n_inliers < len(corners) else "")
+        + f"; RMS residual {fit.rms_residual_px:.3g} px",
+    ]
+    std = fit.std
+    lines.append(format_map(fit.map, unit, frame=calibration.frame,
+                            std=None if np.isnan(std).any() else std))
+    cv = calibration.cross_validation.summary()
+    lsq, exact = cv["least_squares"], cv["exact_four_corners"]
+    lines += [
+        f"cross-validated floor error ({cv['n_left_out']} corners left out in turn):",
+        f"  least squares over the other corners:     RMS {lsq['rms']:.3g} {unit}, max {lsq['max']:.3g} {unit}",
+        f"  exact map from 4 well-spread corners:     RMS {exact['rms']:.3g} {unit}, max {exact['max']:.3g} {unit}",
+    ]
+    centre = (calibration.frame[0] / 2, calibration.frame[1] / 2)
+    C = fit.floor_covariance(centre)
+    if np.isfinite(C).all():
+        from ..fit import error_ellipse
+
+        radius, _, _ = error_ellipse(C, 0.95)
+        lines.append(f"95% floor error at the image centre: {float(radius):.3g} {unit} "
+                     f"(std x {math.sqrt(C[0, 0]):.3g}, std y {math.sqrt(C[1, 1]):.3g} {unit})")
+    if out is not None:
+        lines.append(f"wrote {', '.join(str(out / name) for name in FILES)}")
+    return "\n".join(lines)
