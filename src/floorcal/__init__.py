@@ -18,6 +18,8 @@ from .bounds import (
     rectangle_scan,
     sign_vectors,
 )
+from .calibrate import Calibration, CrossValidation, calibrate_image
+from .corners import GridCorners, detect_grid
 from .correspondences import Correspondences
 from .datasets import worked_example
 from .errors import (
@@ -38,6 +40,9 @@ __version__ = "0.1.0"
 __all__ = [
     "PARAMETER_NAMES",
     "BoxWorstCase",
+    "Calibration",
+    "CrossValidation",
+    "GridCorners",
     "ErrorField",
     "Majorant",
     "RectangleScan",
@@ -56,6 +61,8 @@ __all__ = [
     "ProjectiveMap",
     "UncertaintyField",
     "box_worst_case",
+    "calibrate_image",
+    "detect_grid",
     "closed_form",
     "cramer_rao_bound",
     "cross_ratio",

@@ -8,6 +8,7 @@ against the paper's exact four-corner calibration from the same photo.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
@@ -246,7 +247,8 @@ def cross_validate(floor_xy, image_pq, covariance, inliers) -> CrossValidation:
     return CrossValidation(np.asarray(chosen), np.asarray(fit_error), np.asarray(exact_error))
 
 
-def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None) -> Calibration:
+def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
+                    source: str | None = None) -> Calibration:
     """Calibrate the camera from one photo of a floor grid.
 
     Parameters
@@ -262,6 +264,8 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None) 
         Seed of the robust initialization.
     progress : callable, optional
         Called with a short message as each stage starts (the CLI prints them).
+    source : str, optional
+        The file `image` was read from, when it is given as an array, for the record.
 
     Returns
     -------
@@ -284,6 +288,8 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None) 
     say = progress or (lambda message: None)
     say("detecting the grid's corners")
     corners = detect_grid(image)
+    if source is not None:
+        corners = dataclasses.replace(corners, source=str(source))
     floor_xy = corners.floor_xy(grid.value)
     say(f"fitting the map to {len(corners)} corners")
     fit = fit_points(floor_xy, corners.image_pq, sigma_px=corners.covariance, loss=loss,

@@ -514,3 +514,90 @@ def plot_error_growth(rows, references, *, unit: str = "cm"):
     axes[0].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     return fig
+
+
+# -- calibration from a photo (floorcal fit) ---------------------------------------------
+
+
+def _show_image(ax, image) -> None:
+    """A photo as OpenCV loads it (BGR or gray), pixel centres at integer coordinates."""
+    image = np.asarray(image)
+    if image.ndim == 3:
+        image = image[:, :, 2::-1] if image.shape[2] >= 3 else image[:, :, 0]
+    height, width = image.shape[:2]
+    ax.imshow(image, cmap="gray" if image.ndim == 2 else None,
+              extent=(-0.5, width - 0.5, height - 0.5, -0.5), interpolation="nearest")
+
+
+def plot_calibration_overlay(image, calibration, *, label_every: int | None = None):
+    """The photo with the detected corners and their indices, the fitted grid, the horizon.
+
+    Inliers are green dots, corners set aside by the robust fit red crosses; thin lines
+    are the grid lines of the fitted map, drawn over the detected lattice's extent (plus
+    one spacing).
+    """
+    fig, (ax,) = _figure(1, width=9.0, height=7.0)
+    _show_image(ax, image)
+    corners, fit = calibration.corners, calibration.fit
+    H, spacing = fit.map, calibration.grid.value
+    ij = corners.grid_ij
+    (i_lo, j_lo), (i_hi, j_hi) = ij.min(axis=0) - 1, ij.max(axis=0) + 1
+    t = np.linspace(0.0, 1.0, 60)
+    for i in range(i_lo, i_hi + 1):
+        line = np.column_stack([np.full_like(t, i), j_lo + t * (j_hi - j_lo)]) * spacing
+        ax.plot(*H.to_image(line).T, color="tab:cyan", lw=0.6, alpha=0.8)
+    for j in range(j_lo, j_hi + 1):
+        line = np.column_stack([i_lo + t * (i_hi - i_lo), np.full_like(t, j)]) * spacing
+        ax.plot(*H.to_image(line).T, color="tab:cyan", lw=0.6, alpha=0.8)
+    pq, inliers = corners.image_pq, fit.inliers
+    ax.plot(*pq[inliers].T, "o", ms=3, color="lime", label=f"corners used ({inliers.sum()})")
+    if (~inliers).any():
+        ax.plot(*pq[~inliers].T, "x", ms=6, color="red", label=f"set aside ({(~inliers).sum()})")
+    step = label_every or max(1, int(np.ceil(len(pq) / 120)))
+    for k in range(0, len(pq), step):
+        ax.annotate(f"{ij[k, 0]},{ij[k, 1]}", pq[k], textcoords="offset points", xytext=(3, 3),
+                    fontsize=6, color="yellow")
+    origin = pq[(ij == 0).all(axis=1)]
+    if len(origin):
+        ax.plot(*origin[0], "s", ms=7, mfc="none", mec="magenta", label="origin (0, 0)")
+    height, width = corners.image_shape[:2]
+    draw_horizon(ax, H, (-0.5, width - 0.5))
+    ax.set_xlim(-0.5, width - 0.5)
+    ax.set_ylim(height - 0.5, -0.5)
+    ax.set_xlabel("p [px]")
+    ax.set_ylabel("q [px]")
+    ax.legend(loc="lower right", fontsize=7)
+    ax.set_title(f"{len(pq)} corners ({corners.kind}), grid {calibration.grid}; "
+                 f"labels: lattice index (i, j)", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def _scale_bar_length(span: float) -> float:
+    """A round length (1, 2 or 5 times a power of ten) near a fifth of `span`."""
+    raw = span / 5.0
+    base = 10 ** np.floor(np.log10(raw))
+    return float(min((m * base for m in (1, 2, 5, 10)), key=lambda v: abs(v - raw)))
+
+
+def plot_birdseye(top, per_pixel: float, extent, *, unit: str = "cm"):
+    """The rectified top view (Calibration.birdseye) with floor axes and a scale bar."""
+    x_min, x_max, y_min, y_max = extent
+    fig, (ax,) = _figure(1, width=7.0, height=7.0)
+    top = np.asarray(top)
+    shown = top[:, :, 2::-1] if top.ndim == 3 else top
+    # Top-view column u is floor y (decreasing to the right), row v floor x (decreasing down).
+    ax.imshow(shown, cmap="gray" if top.ndim == 2 else None,
+              extent=(y_max, y_max - top.shape[1] * per_pixel, x_max - top.shape[0] * per_pixel, x_max))
+    length = _scale_bar_length(y_max - y_min)
+    y0, x0 = y_max - 0.05 * (y_max - y_min), x_max - top.shape[0] * per_pixel + 0.05 * (x_max - x_min)
+    ax.plot([y0, y0 - length], [x0, x0], color="white", lw=4, solid_capstyle="butt")
+    ax.plot([y0, y0 - length], [x0, x0], color="black", lw=1.5, solid_capstyle="butt")
+    ax.text(y0 - length / 2, x0 + 0.02 * (x_max - x_min), f"{length:g} {unit}", ha="center",
+            va="bottom", fontsize=9, color="black",
+            bbox=dict(facecolor="white", alpha=0.7, edgecolor="none", pad=1))
+    ax.set_xlabel(f"y [{unit}] (left is positive)")
+    ax.set_ylabel(f"x [{unit}] (forward)")
+    ax.set_title(f"top view, {per_pixel:.3g} {unit} per pixel", fontsize=10)
+    fig.tight_layout()
+    return fig

@@ -50,7 +50,11 @@ def parse_length(text: str) -> Length:
             f"e.g. 30cm, 0.3m, 300mm or 12in (units: {', '.join(METRES_PER_UNIT)})"
         )
     value, unit = float(match.group(1)), match.group(2).lower()
-    check_unit(unit)
+    if unit not in METRES_PER_UNIT:
+        raise InputError(
+            f"cannot read the length {text!r}: unknown unit {unit!r}; use one of "
+            f"{', '.join(METRES_PER_UNIT)} (e.g. 30cm, 0.3m, 300mm, 12in)"
+        )
     if value <= 0:
         raise InputError(f"the length {text!r} must be positive")
     return Length(value, unit)

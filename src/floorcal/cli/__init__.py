@@ -10,10 +10,10 @@ from __future__ import annotations
 import sys
 
 from ..errors import FloorcalError
-from . import bounds, exact, fit_points
+from . import bounds, exact, fit, fit_points
 from ._common import OneLineParser, VertexHelpFormatter
 
-SUBCOMMANDS = [exact, fit_points, bounds]
+SUBCOMMANDS = [fit, exact, fit_points, bounds]
 
 DESCRIPTION = """\
 Calibrate a floor-facing camera: the projective map between floor (x forward, y to the

@@ -53,8 +53,12 @@ def print_json(document: dict) -> None:
     sys.stdout.write("\n")
 
 
-def prepare_out_dir(path: str | None, names: list[str], force: bool) -> Path | None:
-    """Create the output folder; refuse to overwrite any of `names` unless `force`."""
+def prepare_out_dir(path: str | None, names: list[str], force: bool, *, create: bool = True) -> Path | None:
+    """Check the output folder: refuse to overwrite any of `names` unless `force`.
+
+    The folder is made now if `create`, else left for the caller to make once it has
+    something to write (so that a failed run leaves nothing behind).
+    """
     if path is None:
         return None
     out = Path(path)
@@ -65,7 +69,8 @@ def prepare_out_dir(path: str | None, names: list[str], force: bool) -> Path | N
         raise InputError(
             f"--out {path!r} already holds {', '.join(clash)}; pass --force to overwrite"
         )
-    out.mkdir(parents=True, exist_ok=True)
+    if create:
+        out.mkdir(parents=True, exist_ok=True)
     return out
 
 

@@ -50,7 +50,8 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..calibrate import calibrate_image, read_image
+    from ..calibrate import calibrate_image
+    from ..images import read_image
     from ..units import parse_length
 
     grid = parse_length(args.grid)
