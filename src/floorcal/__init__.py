@@ -18,6 +18,7 @@ from .bounds import (
     rectangle_scan,
     sign_vectors,
 )
+from .calibrate import Calibration, CrossValidation, calibrate_image
 from .corners import GridCorners, detect_grid
 from .correspondences import Correspondences
 from .datasets import worked_example
@@ -41,28 +42,31 @@ __version__ = "0.1.0"
 __all__ = [
     "PARAMETER_NAMES",
     "BoxWorstCase",
-    "ErrorField",
-    "Majorant",
-    "RectangleScan",
-    "Variations",
+    "Calibration",
     "ChainTooShortError",
     "ChainTooShortWarning",
     "ConvergenceError",
     "CornerDetectionError",
     "Correspondences",
     "CramerRaoBound",
+    "CrossValidation",
     "DegenerateGeometryError",
+    "ErrorField",
     "FitResult",
     "FloorcalError",
     "GridCorners",
     "InputError",
     "Length",
     "LineMap",
+    "Majorant",
     "Posterior",
     "PosteriorField",
     "ProjectiveMap",
+    "RectangleScan",
     "UncertaintyField",
+    "Variations",
     "box_worst_case",
+    "calibrate_image",
     "closed_form",
     "cramer_rao_bound",
     "cross_ratio",

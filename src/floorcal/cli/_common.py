@@ -53,8 +53,12 @@ def print_json(document: dict) -> None:
     sys.stdout.write("\n")
 
 
-def prepare_out_dir(path: str | None, names: list[str], force: bool) -> Path | None:
-    """Create the output folder; refuse to overwrite any of `names` unless `force`."""
+def prepare_out_dir(path: str | None, names: list[str], force: bool, *, create: bool = True) -> Path | None:
+    """Check the output folder: refuse to overwrite any of `names` unless `force`.
+
+    The folder is made now if `create`, else left for the caller to make once it has
+    something to write (so that a failed run leaves nothing behind).
+    """
     if path is None:
         return None
     out = Path(path)
@@ -65,5 +69,36 @@ def prepare_out_dir(path: str | None, names: list[str], force: bool) -> Path | N
         raise InputError(
             f"--out {path!r} already holds {', '.join(clash)}; pass --force to overwrite"
         )
-    out.mkdir(parents=True, exist_ok=True)
+    if create:
+        out.mkdir(parents=True, exist_ok=True)
     return out
+
+
+class DelayedProgress:
+    """Stage messages on stderr, shown only for stages still running after `delay` s.
+
+    Quick runs (and quick failures) print nothing but their result or their one-line
+    error; a long stage says what it is doing. Use as ``progress(message)`` at the start
+    of each stage, and ``close()`` at the end.
+    """
+
+    def __init__(self, prog: str, delay: float = 1.0):
+        self.prog, self.delay = prog, delay
+        self._timer = None
+
+    def __call__(self, message: str) -> None:
+        import threading
+
+        self.close()
+        self._timer = threading.Timer(self.delay, self._show, (message,))
+        self._timer.daemon = True
+        self._timer.start()
+
+    def _show(self, message: str) -> None:
+        sys.stderr.write(f"{self.prog}: {message} ...\n")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
