@@ -204,3 +204,35 @@ def test_fit_bad_images(capsys, tmp_path):
     # A failed run leaves no output folder behind.
     status, _, _ = run(capsys, "fit", str(blank), "--grid", "30cm", "--out", str(tmp_path / "never"))
     assert status == 2 and not (tmp_path / "never").exists()
+
+
+@pytest.mark.slow
+def test_fit_with_mcmc(capsys, tmp_path):
+    path, _ = example("checkerboard")
+    status, out, err = run(capsys, "fit", str(path), "--grid", "4cm", "--mcmc", "--json",
+                           "--out", str(tmp_path))
+    assert status == 0, err
+    result = json.loads(out)
+    posterior = result["posterior"]
+    # The least-squares value lies inside each 95% credible interval.
+    for name, interval in posterior["parameters"].items():
+        assert interval["low"] <= result["coefficients"][name] <= interval["high"], name
+    assert (tmp_path / "posterior.png").stat().st_size > 0
+    assert (tmp_path / "posterior_field.png").stat().st_size > 0
+    assert json.loads((tmp_path / "result.json").read_text())["posterior"] == posterior
+
+
+@pytest.mark.slow
+def test_compare_on_a_photo(capsys):
+    path, _ = example("checkerboard")
+    status, out, err = run(capsys, "compare", "--image", str(path), "--grid", "4cm", "--json")
+    assert status == 0, err
+    result = json.loads(out)
+    assert result["unit"] == "cm"
+    for key in ("worst_case", "linearized", "mcmc"):
+        assert set(result[key]) >= {"max_error", "median_error", "center_error", "area_below_1"}
+    # Many corners beat the paper's four: the worst case of the four-corner calibration
+    # with 1 cm vertex errors is far above the fit's 95% error at the centre.
+    assert result["worst_case"]["center_error"] > 10 * result["linearized"]["center_error"]
+    status, _, err = run(capsys, "compare", "--image", str(path))
+    assert status == 2 and "--grid" in err and err.count("\n") == 1

@@ -102,3 +102,31 @@ class DelayedProgress:
         if self._timer is not None:
             self._timer.cancel()
             self._timer = None
+
+
+def load_correspondences(args):
+    """The Correspondences of ``args.points`` (a fit-points CSV), with ``--sigma-px`` and
+    ``--sigma-floor`` applied where the file has no per-point columns for them."""
+    from ..correspondences import Correspondences, read_csv
+
+    floor_xy, image_pq, column_px, column_floor = read_csv(args.points)
+    for flag, value, column, name in (("--sigma-px", args.sigma_px, column_px, "sigma_px"),
+                                      ("--sigma-floor", args.sigma_floor, column_floor, "sigma_floor")):
+        if value is not None and column is not None:
+            raise InputError(f"{args.points!r} has per-point {name} columns: do not give {flag} too")
+        if value is not None and not (value >= 0 and math.isfinite(value)):
+            raise InputError(f"{flag} must be a number >= 0, got {value!r}")
+    return Correspondences.from_sigmas(
+        floor_xy, image_pq,
+        column_px if column_px is not None else args.sigma_px,
+        column_floor if column_floor is not None else args.sigma_floor,
+    )
+
+
+def frame_of(args, image_pq):
+    """``--frame``, or the smallest frame from (0, 0) holding all the pixels."""
+    import numpy as np
+
+    if args.frame:
+        return parse_frame(args.frame)
+    return float(np.ceil(image_pq[:, 0].max())), float(np.ceil(image_pq[:, 1].max()))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import VertexHelpFormatter, parse_frame, prepare_out_dir, print_json
+from ._common import DelayedProgress, VertexHelpFormatter, frame_of, load_correspondences, prepare_out_dir, print_json
 
 FIGURE = "compare.png"
 POSTERIOR_FIGURES = ["posterior.png", "posterior_field.png"]
@@ -29,10 +29,15 @@ with --points points.csv (the fit-points format): the least-squares fit of those
 and for the worst case the four-corner calibration of the fitted map (its floor points at
 the frame's corners, each coordinate wrong by +-DELTA).
 
+with --image PHOTO --grid LENGTH: the calibration of floorcal fit (the detected grid's
+corners, fitted robustly), and for the worst case the four-corner calibration of the
+fitted map as above; floor units are those of --grid.
+
 examples:
   floorcal compare
   floorcal compare --json
   floorcal compare --points corners.csv --sigma-px 0.3 --frame 640x480 --out cmp/
+  floorcal compare --image data/examples/tiles.jpg --grid 30cm
 """
 
 
@@ -46,9 +51,14 @@ def add_parser(subparsers) -> None:
         epilog=EPILOG,
         formatter_class=VertexHelpFormatter,
     )
-    parser.add_argument("--points", metavar="points.csv",
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--points", metavar="points.csv",
                         help="fit these point pairs instead of the worked example (format: "
                         "floorcal fit-points --help)")
+    source.add_argument("--image", metavar="PHOTO",
+                        help="calibrate from this photo of a floor grid instead (needs --grid)")
+    parser.add_argument("--grid", metavar="LENGTH",
+                        help="with --image: the grid's spacing, e.g. 30cm (floorcal fit --help)")
     parser.add_argument("--sigma-px", type=float, metavar="PX",
                         help="with --points: pixel noise, px per coordinate (default: the "
                         "file's columns, or estimated when no noise is stated)")
@@ -84,29 +94,10 @@ def add_parser(subparsers) -> None:
 
 
 def _fit_points_file(args):
-    import math
-
-    import numpy as np
-
-    from ..correspondences import Correspondences, read_csv
-    from ..errors import InputError
     from ..fit import fit_map
 
-    floor_xy, image_pq, column_px, column_floor = read_csv(args.points)
-    for flag, value, column, name in (("--sigma-px", args.sigma_px, column_px, "sigma_px"),
-                                      ("--sigma-floor", args.sigma_floor, column_floor, "sigma_floor")):
-        if value is not None and column is not None:
-            raise InputError(f"{args.points!r} has per-point {name} columns: do not give {flag} too")
-        if value is not None and not (value >= 0 and math.isfinite(value)):
-            raise InputError(f"{flag} must be a number >= 0, got {value!r}")
-    corr = Correspondences.from_sigmas(
-        floor_xy, image_pq,
-        column_px if column_px is not None else args.sigma_px,
-        column_floor if column_floor is not None else args.sigma_floor,
-    )
-    frame = parse_frame(args.frame) if args.frame else (
-        float(np.ceil(image_pq[:, 0].max())), float(np.ceil(image_pq[:, 1].max())))
-    return fit_map(corr), frame
+    corr = load_correspondences(args)
+    return fit_map(corr), frame_of(args, corr.image_pq)
 
 
 def _cell(value, unit: str) -> str:
@@ -159,11 +150,29 @@ def run(args) -> int:
 
     from ..compare import compare_uncertainty, compare_worked_example
 
+    if (args.image is None) != (args.grid is None):
+        raise InputError("--image and --grid go together: the photo and its grid's spacing")
     if args.points is None:
         for flag, value in (("--sigma-px", args.sigma_px), ("--sigma-floor", args.sigma_floor),
                             ("--frame", args.frame)):
             if value is not None:
-                raise InputError(f"{flag} goes with --points (the worked example states its own)")
+                raise InputError(f"{flag} goes with --points (the worked example and photos "
+                                 "state their own)")
+    if args.image is not None:
+        from ..calibrate import calibrate_image
+
+        waiting = DelayedProgress("floorcal compare")
+        try:
+            calibration = calibrate_image(args.image, args.grid, progress=waiting)
+        finally:
+            waiting.close()
+        frame = calibration.frame
+        comparison = compare_uncertainty(
+            calibration.fit, frame, delta=args.delta, step=args.step or max(frame) / 88.0,
+            unit=calibration.unit, n_walkers=args.walkers, n_steps=args.steps, seed=args.seed,
+            progress=progress,
+            description=f"{len(calibration.corners)} grid corners detected in {args.image}")
+    elif args.points is None:
         comparison = compare_worked_example(step=args.step or 2.0, delta=args.delta, n_walkers=args.walkers,
                                             n_steps=args.steps, seed=args.seed, progress=progress,
                                             scene_seed=args.scene_seed)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from ._common import DelayedProgress, VertexHelpFormatter, prepare_out_dir, print_json
 
 FILES = ("result.json", "overlay.png", "uncertainty.png", "birdseye.png")
+MCMC_FILES = ("posterior.png", "posterior_field.png")
 
 EPILOG = """\
 floor frame of the results: x forward (the grid direction closest to the camera's viewing
@@ -17,6 +18,9 @@ centres (as in OpenCV).
   overlay.png      the detected corners with their indices, the fitted grid, the horizon
   uncertainty.png  the 95% floor error of the calibration at every pixel
   birdseye.png     the floor rectified to a top view, with a scale bar
+with --mcmc also:
+  posterior.png        corner plot of the eight parameters' posterior (emcee)
+  posterior_field.png  the 95% credible floor error at every pixel
 
 example:
   floorcal fit data/examples/tiles.jpg --grid 30cm --out calib/
@@ -43,6 +47,9 @@ def add_parser(subparsers) -> None:
                         help="loss of the fit (default: cauchy, robust to bad corners)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the robust start's sampling (default: 0)")
+    parser.add_argument("--mcmc", action="store_true",
+                        help="also sample the posterior of the eight parameters (emcee) and "
+                        "report its 95%% credible intervals")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--out", metavar="DIR", help="write the result and figures there")
     parser.add_argument("--force", action="store_true", help="overwrite files in --out")
@@ -55,41 +62,60 @@ def run(args) -> int:
     from ..units import parse_length
 
     grid = parse_length(args.grid)
-    out = prepare_out_dir(args.out, list(FILES), args.force, create=False)
+    files = list(FILES) + (list(MCMC_FILES) if args.mcmc else [])
+    out = prepare_out_dir(args.out, files, args.force, create=False)
     image = read_image(args.image)
     progress = DelayedProgress("floorcal fit")
+    posterior = None
     try:
         calibration = calibrate_image(image, grid, loss=args.loss, rng=args.seed,
                                       progress=progress, source=args.image)
         document = calibration.summary()
+        if args.mcmc:
+            from ..posterior import sample_posterior
+
+            progress("sampling the posterior (emcee)")
+            posterior = sample_posterior(calibration.fit, seed=args.seed)
+            document["posterior"] = posterior.summary()
         if out is not None:
             progress("writing the figures")
-            _write_outputs(out, image, calibration, document)
+            _write_outputs(out, image, calibration, document, posterior)
     finally:
         progress.close()
     if args.json:
         print_json(document)
     else:
-        print(_text(calibration, out))
+        print(_text(calibration, out, files))
+        if posterior is not None:
+            print(posterior.format(calibration.unit))
     return 0
 
 
-def _write_outputs(out, image, calibration, document) -> None:
+def _write_outputs(out, image, calibration, document, posterior) -> None:
     import json
 
-    from ..plotting import plot_birdseye, plot_calibration_overlay, plot_uncertainty_field
+    import matplotlib.pyplot as plt
+
+    from ..plotting import (plot_birdseye, plot_calibration_overlay, plot_uncertainty_field,
+                            write_posterior_figures)
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "result.json").write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
-    plot_calibration_overlay(image, calibration).savefig(out / "overlay.png", dpi=100)
     field = calibration.uncertainty_field()
-    plot_uncertainty_field(field, calibration.fit, unit=calibration.unit).savefig(
-        out / "uncertainty.png", dpi=90)
     top, per_pixel, extent = calibration.birdseye(image)
-    plot_birdseye(top, per_pixel, extent, unit=calibration.unit).savefig(out / "birdseye.png", dpi=100)
+    figures = {
+        "overlay.png": plot_calibration_overlay(image, calibration),
+        "uncertainty.png": plot_uncertainty_field(field, calibration.fit, unit=calibration.unit),
+        "birdseye.png": plot_birdseye(top, per_pixel, extent, unit=calibration.unit),
+    }
+    for name, figure in figures.items():
+        figure.savefig(out / name, dpi=100)
+        plt.close(figure)
+    if posterior is not None:
+        write_posterior_figures(posterior, out, frame=calibration.frame, unit=calibration.unit)
 
 
-def _text(calibration, out) -> str:
+def _text(calibration, out, files) -> str:
     import math
 
     import numpy as np
@@ -128,5 +154,5 @@ def _text(calibration, out) -> str:
         lines.append(f"95% floor error at the image centre: {float(radius):.3g} {unit} "
                      f"(std x {math.sqrt(C[0, 0]):.3g}, std y {math.sqrt(C[1, 1]):.3g} {unit})")
     if out is not None:
-        lines.append(f"wrote {', '.join(str(out / name) for name in FILES)}")
+        lines.append(f"wrote {', '.join(str(out / name) for name in files)}")
     return "\n".join(lines)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import VertexHelpFormatter, parse_frame, prepare_out_dir, print_json
+from ._common import VertexHelpFormatter, frame_of, load_correspondences, prepare_out_dir, print_json
 
 FIGURE = "uncertainty_field.png"
 
@@ -71,30 +71,15 @@ def run(args) -> int:
 
     import numpy as np
 
-    from ..correspondences import Correspondences, read_csv
-    from ..errors import InputError
     from ..fit import fit_map
     from ..report import fit_summary, format_map
     from ..units import check_unit
 
     unit = check_unit(args.unit)
-    frame = parse_frame(args.frame) if args.frame else None
-    floor_xy, image_pq, column_px, column_floor = read_csv(args.points)
-    for flag, value, column, name in (("--sigma-px", args.sigma_px, column_px, "sigma_px"),
-                                      ("--sigma-floor", args.sigma_floor, column_floor, "sigma_floor")):
-        if value is not None and column is not None:
-            raise InputError(f"{args.points!r} has per-point {name} columns: do not give {flag} too")
-        if value is not None and not (value >= 0 and math.isfinite(value)):
-            raise InputError(f"{flag} must be a number >= 0, got {value!r}")
-    corr = Correspondences.from_sigmas(
-        floor_xy, image_pq,
-        column_px if column_px is not None else args.sigma_px,
-        column_floor if column_floor is not None else args.sigma_floor,
-    )
+    corr = load_correspondences(args)
     fit = fit_map(corr, loss=args.loss, estimate_scale=True if args.estimate_scale else None,
                   rng=args.seed)
-    if frame is None:
-        frame = (float(np.ceil(image_pq[:, 0].max())), float(np.ceil(image_pq[:, 1].max())))
+    frame = frame_of(args, corr.image_pq)
     out = prepare_out_dir(args.out, [FIGURE], args.force)
 
     if out is not None:
