@@ -851,7 +851,8 @@ def plot_calibration_overlay(image, calibration, *, label_every: int | None = No
     if len(origin):
         ax.plot(*origin[0], "s", ms=7, mfc="none", mec="magenta", label="origin (0, 0)")
     height, width = corners.image_shape[:2]
-    draw_horizon(ax, H, (-0.5, width - 0.5))
+    if _horizon_top(H, width) > -0.5 * height:  # only a horizon near the photo is worth a line
+        draw_horizon(ax, H, (-0.5, width - 0.5))
     ax.set_xlim(-0.5, width - 0.5)
     ax.set_ylim(height - 0.5, -0.5)
     ax.set_xlabel("p [px]")
