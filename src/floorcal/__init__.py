@@ -18,10 +18,13 @@ from .bounds import (
     rectangle_scan,
     sign_vectors,
 )
+from .calibrate import Calibration, CrossValidation, calibrate_image
+from .corners import GridCorners, detect_grid
 from .correspondences import Correspondences
 from .datasets import worked_example
 from .errors import (
     ChainTooShortError,
+    ChainTooShortWarning,
     ConvergenceError,
     CornerDetectionError,
     DegenerateGeometryError,
@@ -30,6 +33,7 @@ from .errors import (
 )
 from .exact import closed_form, exact_map, four_point_map, triangular_complexes
 from .fit import CramerRaoBound, FitResult, UncertaintyField, cramer_rao_bound, fit_map, fit_points
+from .posterior import Posterior, PosteriorField, gaussian_radius, sample_posterior
 from .projective import PARAMETER_NAMES, LineMap, ProjectiveMap, cross_ratio
 from .units import Length, parse_length
 
@@ -38,27 +42,35 @@ __version__ = "0.1.0"
 __all__ = [
     "PARAMETER_NAMES",
     "BoxWorstCase",
-    "ErrorField",
-    "Majorant",
-    "RectangleScan",
-    "Variations",
+    "Calibration",
     "ChainTooShortError",
+    "ChainTooShortWarning",
     "ConvergenceError",
     "CornerDetectionError",
     "Correspondences",
     "CramerRaoBound",
+    "CrossValidation",
     "DegenerateGeometryError",
+    "ErrorField",
     "FitResult",
     "FloorcalError",
+    "GridCorners",
     "InputError",
     "Length",
     "LineMap",
+    "Majorant",
+    "Posterior",
+    "PosteriorField",
     "ProjectiveMap",
+    "RectangleScan",
     "UncertaintyField",
+    "Variations",
     "box_worst_case",
+    "calibrate_image",
     "closed_form",
     "cramer_rao_bound",
     "cross_ratio",
+    "detect_grid",
     "error_field",
     "exact_map",
     "first_order_variations",
@@ -66,9 +78,11 @@ __all__ = [
     "fit_points",
     "floor_sensitivity",
     "four_point_map",
+    "gaussian_radius",
     "majorant",
     "parse_length",
     "rectangle_scan",
+    "sample_posterior",
     "sign_vectors",
     "triangular_complexes",
     "worked_example",

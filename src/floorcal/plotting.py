@@ -514,3 +514,381 @@ def plot_error_growth(rows, references, *, unit: str = "cm"):
     axes[0].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     return fig
+
+
+# -- posterior (mcmc) --
+
+
+def plot_corner(posterior, *, unit: str = "cm", bins: int = 40):
+    """Corner plot of the eight parameters' posterior (floorcal.Posterior).
+
+    Each parameter is shown in the fit's linearized standard deviations from the
+    least-squares value, (theta - theta_LS) / sigma_LS, so that every panel has the same
+    scale and the linearized Gaussian is the unit normal (drawn in red on the diagonal;
+    the red circles below it are its 1- and 2-sigma contours when the parameters are
+    uncorrelated). Where the posterior is Gaussian and agrees with the linearization,
+    the histograms follow the red curves.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    from .projective import PARAMETER_NAMES
+    from .report import parameter_units
+
+    fit = posterior.fit
+    sigma = fit.std
+    z = (posterior.samples - fit.map.as_vector()) / sigma
+    z_lin = np.linalg.cholesky(fit.covariance / np.outer(sigma, sigma))  # correlation factor
+    units = parameter_units(unit)
+    intervals = posterior.intervals()
+    n = z.shape[1]
+    fig, axes = plt.subplots(n, n, figsize=(11, 11))
+    low, high = np.percentile(z, 0.5, axis=0), np.percentile(z, 99.5, axis=0)
+    span = np.maximum(high - low, 1e-12)
+    low, high = low - 0.1 * span, high + 0.1 * span
+    t = np.linspace(0, 2 * np.pi, 100)
+    circle = np.stack([np.cos(t), np.sin(t)])
+    for i in range(n):
+        for j in range(n):
+            ax = axes[i, j]
+            if j > i:
+                ax.set_visible(False)
+                continue
+            if i == j:
+                ax.hist(z[:, i], bins=bins, range=(low[i], high[i]), density=True, color="tab:blue",
+                        histtype="stepfilled", alpha=0.6)
+                grid = np.linspace(low[i], high[i], 200)
+                ax.plot(grid, np.exp(-0.5 * grid**2) / np.sqrt(2 * np.pi), color="tab:red", lw=1.0)
+                lo, mid, hi = np.quantile(z[:, i], [0.025, 0.5, 0.975])
+                for v in (lo, mid, hi):
+                    ax.axvline(v, color="k", lw=0.7, ls="--" if v != mid else "-")
+                ax.set_yticks([])
+                lo_i, mid_i, hi_i = intervals[i]
+                ax.set_title(f"{PARAMETER_NAMES[i]} = {mid_i:.4g}\n[{lo_i:.4g}, {hi_i:.4g}] "
+                             f"{units[PARAMETER_NAMES[i]]}", fontsize=7)
+            else:
+                ax.hist2d(z[:, j], z[:, i], bins=bins, range=[[low[j], high[j]], [low[i], high[i]]],
+                          cmap="Blues", cmin=1)
+                # The linearized Gaussian's 1- and 2-sigma contours in this pair.
+                C = (z_lin @ z_lin.T)[np.ix_([j, i], [j, i])]
+                L = np.linalg.cholesky(C + 1e-12 * np.eye(2))
+                for k in (1.0, 2.0):
+                    ax.plot(*(k * L @ circle), color="tab:red", lw=0.7)
+                ax.plot(0, 0, "+", color="tab:red", ms=6)
+                ax.set_ylim(low[i], high[i])
+            ax.set_xlim(low[j], high[j])
+            ax.tick_params(labelsize=6)
+            if i < n - 1:
+                ax.set_xticklabels([])
+            else:
+                ax.set_xlabel(f"{PARAMETER_NAMES[j]} [sigma]", fontsize=8)
+            if j == 0 and i > 0:
+                ax.set_ylabel(f"{PARAMETER_NAMES[i]} [sigma]", fontsize=8)
+            elif i != j:
+                ax.set_yticklabels([])
+    fig.suptitle(f"posterior of the eight parameters, in linearized standard deviations from the "
+                 f"least-squares fit (red: the linearized Gaussian)\n{posterior.n_samples} samples, "
+                 f"{posterior.n_walkers} walkers x {posterior.n_steps} steps, acceptance "
+                 f"{np.mean(posterior.acceptance_fraction):.2f}, tau {posterior.autocorr_time.max():.0f} steps",
+                 fontsize=9)
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.06, top=0.92, wspace=0.08, hspace=0.25)
+    return fig
+
+
+def plot_posterior_field(field, fit=None, *, unit: str = "cm"):
+    """The MCMC floor error over the frame (floorcal.PosteriorField), in two panels.
+
+    Left: the 95% credible floor error (radius of the circle around the estimate holding
+    95% of the posterior floor points). Right: the far reach of the 95% interval of x
+    over its near reach, ``dx_plus / dx_minus``: 1 where the posterior is symmetric,
+    large where it has a long tail away from the camera (near the horizon).
+    """
+    fig, (left, right) = _figure(2, width=5.4, height=4.4)
+    H = getattr(fit, "map", None)
+    plot_field(field.radius95, field.grid, field.frame, ax=left, unit=unit, H=H,
+               title="MCMC: 95% credible floor error", label="95% floor error radius")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        skew = field.dx_plus / field.dx_minus
+    finite = skew[np.isfinite(skew)]
+    ladder = np.array([0.2, 0.33, 0.5, 0.67, 0.8, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0, 3.0, 5.0, 10.0, 100.0])
+    low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.9, 1.1)
+    first = max(0, int(np.searchsorted(ladder, low, side="right")) - 1)
+    last = min(len(ladder), int(np.searchsorted(ladder, high, side="left")) + 1)
+    levels = ladder[first:max(last, first + 2)]
+    plot_field(skew, field.grid, field.frame, ax=right, unit="ratio", levels=levels, H=H,
+               title="tail of x: far reach / near reach of its 95% interval", label="dx+ / dx-",
+               cmap="magma")
+    _mark_no_floor(left, field.grid, field.radius95)
+    _mark_no_floor(right, field.grid, field.radius95)
+    if fit is not None and hasattr(fit, "correspondences"):
+        for ax in (left, right):
+            ax.plot(*fit.correspondences.image_pq.T, "o", ms=3, mfc="white", mec="k", mew=0.5)
+            ax.set_xlim(0, field.frame[0])
+            ax.set_ylim(field.frame[1], 0)
+    fig.tight_layout()
+    return fig
+
+
+def _mark_no_floor(ax, grid, values) -> None:
+    """Grey where the estimate sees no floor (NaN), hatched where the error is unbounded
+    (inf: more than 5% of the posterior samples see no floor there)."""
+    import matplotlib.patches as mpatches
+
+    values = np.asarray(values, dtype=float)
+    handles, labels = ax.get_legend_handles_labels()
+    for mask, style, label in ((np.isnan(values), dict(colors=["0.75"]), "sees no floor"),
+                               (np.isposinf(values), dict(colors="none", hatches=["////"]), "unbounded")):
+        if mask.any():
+            ax.contourf(grid[..., 0], grid[..., 1], mask.astype(float), levels=[0.5, 1.5], **style)
+            patch = (mpatches.Patch(facecolor="0.75") if label == "sees no floor"
+                     else mpatches.Patch(facecolor="none", edgecolor="k", hatch="////"))
+            handles.append(patch)
+            labels.append(label)
+    if handles:
+        ax.legend(handles, labels, loc="lower right", fontsize=7)
+
+
+def plot_comparison(comparison):
+    """The worst-case, linearized and MCMC floor errors side by side on one colour scale
+    (floorcal.compare.Comparison)."""
+    c = comparison
+    titles = [f"(a) worst case, exact 4-corner calibration,\nvertex errors +-{c.delta:g} {c.unit}",
+              "(b) least squares, linearized 95%", "(c) least squares, MCMC 95% credible"]
+    fig = plot_fields_side_by_side([c.worst_case, c.linearized, c.mcmc], c.grid, c.frame, titles,
+                                   unit=c.unit, label="floor error radius", H=c.fit.map)
+    for ax in fig.axes[1:3]:  # the panels (b) and (c); the colour bars come after them
+        ax.plot(*c.fit.correspondences.image_pq.T, "o", ms=3, mfc="white", mec="k", mew=0.5)
+        ax.set_xlim(0, c.frame[0])
+        ax.set_ylim(c.frame[1], 0)
+    return fig
+
+
+def write_posterior_figures(posterior, out, *, frame, unit: str = "cm", step: float | None = None,
+                            dpi: int = 90):
+    """Write ``posterior.png`` (the corner plot) and ``posterior_field.png`` (the MCMC
+    floor error over the frame) to the folder `out`; return the posterior field.
+
+    `step` is the grid spacing in pixels (default: 1/100 of the frame's longer side).
+    """
+    from pathlib import Path
+
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    step = max(frame) / 100.0 if step is None else step
+    field = posterior.uncertainty_field(frame, step)
+    for name, fig in (("posterior.png", plot_corner(posterior, unit=unit)),
+                      ("posterior_field.png", plot_posterior_field(field, posterior.fit, unit=unit))):
+        fig.savefig(out / name, dpi=dpi)
+        plt.close(fig)
+    return field
+
+
+def plot_interval_tails(distance, estimate, linear_halfwidth, low, high, *, unit: str = "cm", ax=None,
+                        title: str | None = None):
+    """95% intervals of x along a line of pixels toward the horizon, linearized and MCMC.
+
+    Parameters
+    ----------
+    distance : (n,) array, floor units
+        The true floor x of each pixel (the horizontal axis).
+    estimate : (n,) array, floor units
+        The least-squares floor x.
+    linear_halfwidth : (n,) array, floor units
+        1.96 times the linearized standard deviation.
+    low, high : (n,) arrays, floor units
+        The MCMC equal-tailed interval (high may be inf: some samples see no floor).
+
+    The reaches are drawn relative to the distance, so that errors of a few per cent at
+    2 m and of tens of per cent at 40 m share one axis.
+    """
+    if ax is None:
+        fig, (ax,) = _figure(1, width=6.0, height=4.2)
+    else:
+        fig = ax.figure
+    d = np.asarray(distance, dtype=float)
+    far = np.where(np.isfinite(high), high - estimate, np.nan) / d
+    near = (estimate - np.asarray(low)) / d
+    ax.plot(d, 100 * far, "o-", color="tab:blue", label="MCMC: far reach (x_high - x)")
+    ax.plot(d, -100 * near, "o-", color="tab:cyan", label="MCMC: near reach (x_low - x)")
+    ax.plot(d, 100 * np.asarray(linear_halfwidth) / d, "s--", color="tab:red", label="linearized: +-1.96 sigma")
+    ax.plot(d, -100 * np.asarray(linear_halfwidth) / d, "s--", color="tab:red")
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_xscale("log")
+    ax.set_xticks(d)
+    ax.set_xticks([], minor=True)
+    ax.set_xticklabels([f"{v:g}" for v in d], fontsize=8)
+    ax.set_xlabel(f"distance of the floor point seen [{unit}]")
+    ax.set_ylabel("95% interval of x, relative to the distance [%]")
+    ax.grid(True, which="both", lw=0.3, color="0.85")
+    ax.legend(fontsize=7, loc="upper left")
+    if title:
+        ax.set_title(title, fontsize=9)
+    return fig
+
+
+def plot_coverage(rows, *, ax=None, title: str | None = None):
+    """Coverage of 95% intervals, linearized beside MCMC, one pair of bars per row.
+
+    Parameters
+    ----------
+    rows : list of (label, linearized, mcmc, trials)
+        Coverages as fractions; `trials` sets the binomial error bars (2 standard errors).
+    """
+    if ax is None:
+        fig, (ax,) = _figure(1, width=6.0, height=4.2)
+    else:
+        fig = ax.figure
+    labels = [r[0] for r in rows]
+    k = np.arange(len(rows))
+    for offset, index, colour, name in ((-0.2, 1, "tab:red", "linearized"), (0.2, 2, "tab:blue", "MCMC")):
+        values = np.array([r[index] for r in rows])
+        errors = 2 * np.sqrt(0.95 * 0.05 / np.array([r[3] for r in rows]))
+        ax.bar(k + offset, 100 * values, width=0.38, color=colour, label=name, yerr=100 * errors,
+               error_kw=dict(lw=0.8, capsize=2))
+    ax.axhline(95, color="k", lw=0.8)
+    ax.axhspan(92, 98, color="0.9", zorder=0, label="95% +- 3%")
+    ax.set_xticks(k)
+    ax.set_xticklabels(labels, rotation=30, ha="right", fontsize=8)
+    low = min(80.0, 100 * min(min(r[1], r[2]) for r in rows) - 3)
+    ax.set_ylim(low, 100)
+    ax.set_ylabel("true floor point inside the 95% interval [%]")
+    ax.legend(fontsize=7, loc="lower left")
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+# -- detection --------------------------------------------------------------------------
+
+
+def plot_grid_corners(image, corners, *, ax=None, truth_pq=None, label_every: int = 1,
+                      title: str | None = None):
+    """The image with the detected corners, their grid indices and the grid frame's axes.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3) array
+        The image the corners were found in (RGB for colour).
+    corners : GridCorners
+    truth_pq : (M, 2) array, pixels, optional
+        True corner positions, drawn as open circles.
+    label_every : int
+        Write the index (i, j) of every corner with i and j multiples of this.
+    """
+    fig = None
+    if ax is None:
+        fig, axes = _figure(1, width=7.0, height=5.4)
+        ax = axes[0]
+    ax.imshow(image, cmap="gray" if np.ndim(image) == 2 else None, interpolation="nearest")
+    if truth_pq is not None and len(truth_pq):
+        t = np.asarray(truth_pq)
+        ax.plot(t[:, 0], t[:, 1], "o", mfc="none", mec="tab:red", ms=7, mew=0.8, label="truth")
+    pq, ij = corners.image_pq, corners.grid_ij
+    ax.plot(pq[:, 0], pq[:, 1], "+", color="lime", ms=6, mew=1.2, label=f"floorcal ({len(pq)} corners)")
+    for (p, q), (i, j) in zip(pq, ij):
+        if i % label_every == 0 and j % label_every == 0:
+            ax.text(p + 3, q - 3, f"{i},{j}", color="yellow", fontsize=5)
+    origin = corners.grid_map.to_image([0.0, 0.0])
+    for axis, colour, name in (([1.0, 0.0], "tab:red", "x"), ([0.0, 1.0], "tab:cyan", "y")):
+        tip = corners.grid_map.to_image(axis)
+        ax.annotate("", xy=tip, xytext=origin, arrowprops=dict(arrowstyle="->", color=colour, lw=2))
+        ax.text(*tip, f" {name}", color=colour, fontsize=9, fontweight="bold")
+    height, width = corners.image_shape[:2]
+    ax.set_xlim(-0.5, width - 0.5)
+    ax.set_ylim(height - 0.5, -0.5)
+    ax.set_title(title or f"{corners.kind}: {len(pq)} corners", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_axis_off()
+    return fig if fig is not None else ax.figure
+
+
+# -- calibration from a photo (floorcal fit) ---------------------------------------------
+
+
+def _show_image(ax, image) -> None:
+    """A photo as OpenCV loads it (BGR or gray), pixel centres at integer coordinates."""
+    image = np.asarray(image)
+    if image.ndim == 3:
+        image = image[:, :, 2::-1] if image.shape[2] >= 3 else image[:, :, 0]
+    height, width = image.shape[:2]
+    ax.imshow(image, cmap="gray" if image.ndim == 2 else None,
+              extent=(-0.5, width - 0.5, height - 0.5, -0.5), interpolation="nearest")
+
+
+def plot_calibration_overlay(image, calibration, *, label_every: int | None = None):
+    """The photo with the detected corners and their indices, the fitted grid, the horizon.
+
+    Inliers are green dots, corners set aside by the robust fit red crosses; thin lines
+    are the grid lines of the fitted map, drawn over the detected lattice's extent (plus
+    one spacing).
+    """
+    fig, (ax,) = _figure(1, width=9.0, height=7.0)
+    _show_image(ax, image)
+    corners, fit = calibration.corners, calibration.fit
+    H, spacing = fit.map, calibration.grid.value
+    ij = corners.grid_ij
+    (i_lo, j_lo), (i_hi, j_hi) = ij.min(axis=0) - 1, ij.max(axis=0) + 1
+    t = np.linspace(0.0, 1.0, 60)
+    for i in range(i_lo, i_hi + 1):
+        line = np.column_stack([np.full_like(t, i), j_lo + t * (j_hi - j_lo)]) * spacing
+        ax.plot(*H.to_image(line).T, color="tab:cyan", lw=0.6, alpha=0.8)
+    for j in range(j_lo, j_hi + 1):
+        line = np.column_stack([i_lo + t * (i_hi - i_lo), np.full_like(t, j)]) * spacing
+        ax.plot(*H.to_image(line).T, color="tab:cyan", lw=0.6, alpha=0.8)
+    pq, inliers = corners.image_pq, fit.inliers
+    ax.plot(*pq[inliers].T, "o", ms=3, color="lime", label=f"corners used ({inliers.sum()})")
+    if (~inliers).any():
+        ax.plot(*pq[~inliers].T, "x", ms=6, color="red", label=f"set aside ({(~inliers).sum()})")
+    step = label_every or max(1, int(np.ceil(len(pq) / 120)))
+    for k in range(0, len(pq), step):
+        ax.annotate(f"{ij[k, 0]},{ij[k, 1]}", pq[k], textcoords="offset points", xytext=(3, 3),
+                    fontsize=6, color="yellow")
+    origin = pq[(ij == 0).all(axis=1)]
+    if len(origin):
+        ax.plot(*origin[0], "s", ms=7, mfc="none", mec="magenta", label="origin (0, 0)")
+    height, width = corners.image_shape[:2]
+    if _horizon_top(H, width) > -0.5 * height:  # only a horizon near the photo is worth a line
+        draw_horizon(ax, H, (-0.5, width - 0.5))
+    ax.set_xlim(-0.5, width - 0.5)
+    ax.set_ylim(height - 0.5, -0.5)
+    ax.set_xlabel("p [px]")
+    ax.set_ylabel("q [px]")
+    ax.legend(loc="lower right", fontsize=7)
+    ax.set_title(f"{len(pq)} corners ({corners.kind}), grid {calibration.grid}; "
+                 f"labels: lattice index (i, j)", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def _scale_bar_length(span: float) -> float:
+    """A round length (1, 2 or 5 times a power of ten) near a fifth of `span`."""
+    raw = span / 5.0
+    base = 10 ** np.floor(np.log10(raw))
+    return float(min((m * base for m in (1, 2, 5, 10)), key=lambda v: abs(v - raw)))
+
+
+def plot_birdseye(top, per_pixel: float, extent, *, unit: str = "cm"):
+    """The rectified top view (Calibration.birdseye) with floor axes and a scale bar."""
+    x_min, x_max, y_min, y_max = extent
+    fig, (ax,) = _figure(1, width=7.0, height=7.0)
+    top = np.asarray(top)
+    shown = top[:, :, 2::-1] if top.ndim == 3 else top
+    # Top-view column u is floor y (decreasing to the right), row v floor x (decreasing down).
+    ax.imshow(shown, cmap="gray" if top.ndim == 2 else None,
+              extent=(y_max, y_max - top.shape[1] * per_pixel, x_max - top.shape[0] * per_pixel, x_max))
+    length = _scale_bar_length(y_max - y_min)
+    y0, x0 = y_max - 0.05 * (y_max - y_min), x_max - top.shape[0] * per_pixel + 0.05 * (x_max - x_min)
+    ax.plot([y0, y0 - length], [x0, x0], color="white", lw=4, solid_capstyle="butt")
+    ax.plot([y0, y0 - length], [x0, x0], color="black", lw=1.5, solid_capstyle="butt")
+    ax.text(y0 - length / 2, x0 + 0.02 * (x_max - x_min), f"{length:g} {unit}", ha="center",
+            va="bottom", fontsize=9, color="black",
+            bbox=dict(facecolor="white", alpha=0.7, edgecolor="none", pad=1))
+    ax.set_xlabel(f"y [{unit}] (left is positive)")
+    ax.set_ylabel(f"x [{unit}] (forward)")
+    ax.set_title(f"top view, {per_pixel:.3g} {unit} per pixel", fontsize=10)
+    fig.tight_layout()
+    return fig

@@ -53,8 +53,12 @@ def print_json(document: dict) -> None:
     sys.stdout.write("\n")
 
 
-def prepare_out_dir(path: str | None, names: list[str], force: bool) -> Path | None:
-    """Create the output folder; refuse to overwrite any of `names` unless `force`."""
+def prepare_out_dir(path: str | None, names: list[str], force: bool, *, create: bool = True) -> Path | None:
+    """Check the output folder: refuse to overwrite any of `names` unless `force`.
+
+    The folder is made now if `create`, else left for the caller to make once it has
+    something to write (so that a failed run leaves nothing behind).
+    """
     if path is None:
         return None
     out = Path(path)
@@ -65,5 +69,64 @@ def prepare_out_dir(path: str | None, names: list[str], force: bool) -> Path | N
         raise InputError(
             f"--out {path!r} already holds {', '.join(clash)}; pass --force to overwrite"
         )
-    out.mkdir(parents=True, exist_ok=True)
+    if create:
+        out.mkdir(parents=True, exist_ok=True)
     return out
+
+
+class DelayedProgress:
+    """Stage messages on stderr, shown only for stages still running after `delay` s.
+
+    Quick runs (and quick failures) print nothing but their result or their one-line
+    error; a long stage says what it is doing. Use as ``progress(message)`` at the start
+    of each stage, and ``close()`` at the end.
+    """
+
+    def __init__(self, prog: str, delay: float = 1.0):
+        self.prog, self.delay = prog, delay
+        self._timer = None
+
+    def __call__(self, message: str) -> None:
+        import threading
+
+        self.close()
+        self._timer = threading.Timer(self.delay, self._show, (message,))
+        self._timer.daemon = True
+        self._timer.start()
+
+    def _show(self, message: str) -> None:
+        sys.stderr.write(f"{self.prog}: {message} ...\n")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+
+
+def load_correspondences(args):
+    """The Correspondences of ``args.points`` (a fit-points CSV), with ``--sigma-px`` and
+    ``--sigma-floor`` applied where the file has no per-point columns for them."""
+    from ..correspondences import Correspondences, read_csv
+
+    floor_xy, image_pq, column_px, column_floor = read_csv(args.points)
+    for flag, value, column, name in (("--sigma-px", args.sigma_px, column_px, "sigma_px"),
+                                      ("--sigma-floor", args.sigma_floor, column_floor, "sigma_floor")):
+        if value is not None and column is not None:
+            raise InputError(f"{args.points!r} has per-point {name} columns: do not give {flag} too")
+        if value is not None and not (value >= 0 and math.isfinite(value)):
+            raise InputError(f"{flag} must be a number >= 0, got {value!r}")
+    return Correspondences.from_sigmas(
+        floor_xy, image_pq,
+        column_px if column_px is not None else args.sigma_px,
+        column_floor if column_floor is not None else args.sigma_floor,
+    )
+
+
+def frame_of(args, image_pq):
+    """``--frame``, or the smallest frame from (0, 0) holding all the pixels."""
+    import numpy as np
+
+    if args.frame:
+        return parse_frame(args.frame)
+    return float(np.ceil(image_pq[:, 0].max())), float(np.ceil(image_pq[:, 1].max()))
