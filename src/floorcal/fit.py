@@ -111,51 +111,84 @@ _EYE2.flags.writeable = _EYE8.flags.writeable = _ONE.flags.writeable = False
 # -- casadi: the model, built once ---------------------------------------------------
 
 
-@lru_cache(maxsize=None)
-def _point_function(with_x: bool):
-    """casadi function of one point: (theta, x, p, l) -> ([J r]^T[, A^T]).
-
-    r = L (f(theta, x) - p) is the whitened residual of the projective map
-    f = ((a1 x + b1 y + c1) / (a x + b y + 1), (a2 x + b2 y + c2) / (a x + b y + 1)),
-    L = [[l0, 0], [l1, l2]] the whitening of the point's noise, J = dr/dtheta (2x8) and
-    A = dr/dx (2x2). [J r] is 2x9, so that one matrix product of the stacked rows gives
-    J^T J, J^T r and r^T r together. The outputs are transposed so that, read in casadi's
-    column-major order, they come out row by row.
-    """
+def _sx_residual(theta, x, p, l):
+    """SX: the whitened residual r = L (f(theta, x) - p) of one point (2,), of the
+    projective map f = ((a1 x + b1 y + c1) / (a x + b y + 1), (a2 x + b2 y + c2) /
+    (a x + b y + 1)), L = [[l0, 0], [l1, l2]] the whitening of the point's noise."""
     import casadi as ca
 
-    theta = ca.SX.sym("theta", 8)
-    x = ca.SX.sym("x", 2)
-    p = ca.SX.sym("p", 2)
-    l = ca.SX.sym("l", 3)
     depth = theta[6] * x[0] + theta[7] * x[1] + 1
     f = ca.vertcat(theta[0] * x[0] + theta[1] * x[1] + theta[2],
                    theta[3] * x[0] + theta[4] * x[1] + theta[5]) / depth
     e = f - p
-    r = ca.vertcat(l[0] * e[0], l[1] * e[0] + l[2] * e[1])
-    outputs = [ca.horzcat(ca.jacobian(r, theta), r).T]
-    if with_x:
-        outputs.append(ca.jacobian(r, x).T)
-    return ca.Function("point_x" if with_x else "point", [theta, x, p, l],
-                       [ca.densify(o) for o in outputs])
+    return ca.vertcat(l[0] * e[0], l[1] * e[0] + l[2] * e[1])
+
+
+#: The kinds of point function: residuals and their derivatives in theta ("reduced"),
+#: also in the floor point ("with_x"), or the Gold Standard's per-point pieces ("gold").
+_KINDS = ("reduced", "with_x", "gold")
+# Inputs of each kind beyond theta: (name, rows per point).
+_INPUTS = {"reduced": (("x", 2), ("p", 2), ("l", 3)),
+           "with_x": (("x", 2), ("p", 2), ("l", 3)),
+           "gold": (("X", 2), ("p", 2), ("l", 3), ("x", 2), ("lf", 3))}
 
 
 @lru_cache(maxsize=None)
-def _block_function(with_x: bool, shared: bool):
+def _point_function(kind: str):
+    """casadi function of one point: (theta, x, p, l) -> [J r]^T and, "with_x",
+    A^T; "gold": (theta, X, p, l, x, lf) -> [J r]^T, [E^T c]^T, [W^T g_x]^T, z.
+
+    r is :func:`_sx_residual`, J = dr/dtheta (2x8) and A = dr/dx (2x2). [J r] is 2x9,
+    so that one matrix product of the stacked rows gives J^T J, J^T r and r^T r
+    together. The outputs are transposed so that, read in casadi's column-major order,
+    they come out row by row.
+
+    The Gold Standard's point has residuals r at its true floor point X and
+    r_f = L_f (X - x) at its measured one x (L_f = [[lf0, 0], [lf1, lf2]]); with
+    A = dr/dX, V = A^T A + L_f^T L_f, W^T = A^T J, g_x = A^T r + L_f^T r_f, E^T = V^-1 W^T
+    and c = V^-1 g_x, eliminating dX leaves J^T J - W V^-1 W^T and J^T r - W V^-1 g_x
+    for the eight parameters: the [J r] rows' product less that of [E^T c] and
+    [W^T g_x]; dX = -c - E^T dtheta. z = |r|^2 + |r_f|^2.
+    """
+    import casadi as ca
+
+    theta = ca.SX.sym("theta", 8)
+    inputs = [ca.SX.sym(name, size) for name, size in _INPUTS[kind]]
+    x, p, l = inputs[:3]
+    r = _sx_residual(theta, x, p, l)
+    J = ca.jacobian(r, theta)
+    outputs = [ca.horzcat(J, r).T]
+    if kind == "with_x":
+        outputs.append(ca.jacobian(r, x).T)
+    if kind == "gold":
+        measured, lf = inputs[3:]
+        A = ca.jacobian(r, x)
+        Lf = ca.vertcat(ca.horzcat(lf[0], 0), ca.horzcat(lf[1], lf[2]))
+        r_f = ca.mtimes(Lf, x - measured)
+        V = ca.mtimes(A.T, A) + ca.mtimes(Lf.T, Lf)
+        V_inv = ca.vertcat(ca.horzcat(V[1, 1], -V[0, 1]), ca.horzcat(-V[1, 0], V[0, 0])) / ca.det(V)
+        WT, g_x = ca.mtimes(A.T, J), ca.mtimes(A.T, r) + ca.mtimes(Lf.T, r_f)
+        outputs += [ca.horzcat(ca.mtimes(V_inv, WT), ca.mtimes(V_inv, g_x)).T, ca.horzcat(WT, g_x).T,
+                    ca.dot(r, r) + ca.dot(r_f, r_f)]
+    return ca.Function(f"point_{kind}", [theta, *inputs], [ca.densify(o) for o in outputs])
+
+
+@lru_cache(maxsize=None)
+def _block_function(kind: str, shared: bool):
     """The point function over _BLOCK points (theta shared or one per point), expanded."""
     import casadi as ca
 
-    point = _point_function(with_x)
+    point = _point_function(kind)
     theta = ca.SX.sym("theta", 8, 1 if shared else _BLOCK)
-    inputs = [ca.SX.sym(name, size, _BLOCK) for name, size in (("x", 2), ("p", 2), ("l", 3))]
+    inputs = [ca.SX.sym(name, size, _BLOCK) for name, size in _INPUTS[kind]]
     outputs = point.map(_BLOCK).call([ca.repmat(theta, 1, _BLOCK) if shared else theta, *inputs])
     return ca.Function("block", [theta, *inputs], [ca.densify(o) for o in outputs])
 
 
 @lru_cache(maxsize=128)
-def _mapped_function(with_x: bool, shared: bool, blocks: int):
+def _mapped_function(kind: str, shared: bool, blocks: int):
     """The block function mapped over `blocks` blocks."""
-    return _block_function(with_x, shared).map(
+    return _block_function(kind, shared).map(
         f"blocks_{blocks}", "serial", blocks, [0] if shared else [], [])
 
 
@@ -333,14 +366,16 @@ class _Kernel:
 
     x, p (P, 2) and l (P, 3) are the padded points and whitenings: padding rows repeat
     the first point with zero whitening, so their residuals and derivatives are exactly
-    zero and every sum over the padded arrays is a sum over the points.
+    zero and every sum over the padded arrays is a sum over the points. The Gold
+    Standard's kernel (`floor`: the measured floor points (P, 2) and their whitenings
+    (P, 3), any invertible one in the padding) gives its per-point pieces.
     """
 
-    def __init__(self, x: np.ndarray, p: np.ndarray, l: np.ndarray, n: int, with_x: bool = False):
+    def __init__(self, x: np.ndarray, p: np.ndarray, l: np.ndarray, n: int, floor: tuple = ()):
         self.n, self.padded = n, len(x)
-        self.with_x = with_x
-        self.function = _mapped_function(with_x, True, self.padded // _BLOCK)
-        self.x, self.p, self.l = x, p, l
+        self.kind = "gold" if floor else "reduced"
+        self.function = _mapped_function(self.kind, True, self.padded // _BLOCK)
+        self.x, self.p, self.l, self.floor = x, p, l, floor
 
     def masked(self, mask: np.ndarray) -> _Kernel:
         """The same kernel with the points outside `mask` (N,) given zero weight."""
@@ -351,12 +386,14 @@ class _Kernel:
         return other
 
     def __call__(self, theta: np.ndarray, x: np.ndarray | None = None):
-        """[J r] (P, 2, 9)[, A (P, 2, 2)] at `theta`, for points `x` (P, 2) if given."""
-        outputs = [np.empty((self.padded, 2, 9))]
-        if self.with_x:
-            outputs.append(np.empty((self.padded, 2, 2)))
+        """[J r] (P, 2, 9) at `theta`, for points `x` (P, 2) if given; the Gold Standard's
+        also [E^T c], [W^T g_x] (P, 2, 9) and z (P,) (:func:`_point_function`)."""
+        P = self.padded
+        outputs = [np.empty((P, 2, 9))]
+        if self.floor:
+            outputs += [np.empty((P, 2, 9)), np.empty((P, 2, 9)), np.empty(P)]
         x = self.x if x is None else np.ascontiguousarray(x)
-        _run(self.function, (np.ascontiguousarray(theta), x, self.p, self.l), outputs)
+        _run(self.function, (np.ascontiguousarray(theta), x, self.p, self.l, *self.floor), outputs)
         return outputs
 
 
@@ -380,7 +417,7 @@ def _evaluate(theta: np.ndarray, x: np.ndarray, p: np.ndarray, l: np.ndarray, wi
         outputs = [np.empty((padded, 2, 9))]
         if with_x:
             outputs.append(np.empty((padded, 2, 2)))
-        _run(_mapped_function(with_x, shared, blocks), [head, *parts], outputs)
+        _run(_mapped_function("with_x" if with_x else "reduced", shared, blocks), [head, *parts], outputs)
         Jr[start:stop] = outputs[0][: stop - start]
         if with_x:
             A[start:stop] = outputs[1][: stop - start]
@@ -639,10 +676,11 @@ class _Problem:
         """The residual function of the solved map (made when first needed: an exact fit
         through four points does without)."""
         n, padded = self.n, len(self.xy_padded)
-        if self.forward:
-            l_px = _whitening_rows(self.cov_px, padded, 0.0)
-            return _Kernel(self.xy_padded, self.pq_padded, l_px, n, with_x=self.model == "both")
-        return _Kernel(self.pq_padded, self.xy_padded, _whitening_rows(self.cov_floor, padded, 0.0), n)
+        if not self.forward:
+            return _Kernel(self.pq_padded, self.xy_padded, _whitening_rows(self.cov_floor, padded, 0.0), n)
+        l_px = _whitening_rows(self.cov_px, padded, 0.0)
+        floor = (self.xy_padded, self.l_floor) if self.model == "both" else ()
+        return _Kernel(self.xy_padded, self.pq_padded, l_px, n, floor)
 
     @cached_property
     def l_floor(self) -> np.ndarray:
@@ -774,48 +812,23 @@ def _reduced_terms(kernel: _Kernel, theta, loss, scale2):
 
 
 def _gold_terms(problem: _Problem, kernel: _Kernel, theta, X, loss, scale2):
-    """Per-point blocks of the Gold Standard and their Schur complement.
-
-    Residuals of point i: r = L_p (f(theta, X_i) - p_i) and r_f = L_f (X_i - x_i). With
-    A = dr/dX, V = A^T A + L_f^T L_f (2x2), W^T = A^T J (2x8) and g_x = A^T r + L_f^T r_f,
-    eliminating dX_i leaves S = sum w (J^T J - W V^-1 W^T) and
-    g = sum w (J^T r - W V^-1 g_x) for the eight parameters.
-    """
-    Jr, A = kernel(theta, X)
-    r, J = Jr[..., 8], Jr[..., :8]
-    l00, l10, l11 = problem.l_floor.T
-    d = X - problem.xy_padded
-    rf0 = l00 * d[:, 0]
-    rf1 = l10 * d[:, 0] + l11 * d[:, 1]
-    z = (r[:, 0] ** 2 + r[:, 1] ** 2 + rf0**2 + rf1**2) / scale2
+    """(z, cost, G, pieces) of the Gold Standard at `theta` and true floor points X:
+    its Schur complement for the eight parameters (:func:`_point_function`), summed with
+    the loss's weights, as :func:`_reduced_terms` (G's row 8 is not used). Pieces:
+    [J r], [E^T c], [W^T g_x] (P, 2, 9)."""
+    Jr, EC, WG, z = kernel(theta, X)
+    if scale2 != 1.0:
+        z = z / scale2
     rho, w = _rho(loss, z)
-    a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
-    v00 = a00 * a00 + a10 * a10 + l00 * l00 + l10 * l10
-    v01 = a00 * a01 + a10 * a11 + l10 * l11
-    v11 = a01 * a01 + a11 * a11 + l11 * l11
-    det = v00 * v11 - v01 * v01
-    i00, i01, i11 = v11 / det, -v01 / det, v00 / det
-    J0, J1 = J[:, 0], J[:, 1]
-    WT = np.empty_like(J)
-    WT[:, 0] = a00[:, None] * J0 + a10[:, None] * J1
-    WT[:, 1] = a01[:, None] * J0 + a11[:, None] * J1
-    gx0 = a00 * r[:, 0] + a10 * r[:, 1] + l00 * rf0 + l10 * rf1
-    gx1 = a01 * r[:, 0] + a11 * r[:, 1] + l11 * rf1
-    ET = np.empty_like(J)
-    ET[:, 0] = i00[:, None] * WT[:, 0] + i01[:, None] * WT[:, 1]
-    ET[:, 1] = i01[:, None] * WT[:, 0] + i11[:, None] * WT[:, 1]
-    c = np.column_stack([i00 * gx0 + i01 * gx1, i01 * gx0 + i11 * gx1])  # V^-1 g_x
-    g_x = np.column_stack([gx0, gx1])
-    Jf, ETf, WTf = J.reshape(-1, 8), ET.reshape(-1, 8), WT.reshape(-1, 8)
-    if w is not None:
-        w2 = np.repeat(w, 2)[:, None]
-        Jw, ETw = Jf * w2, ETf * w2
+    M, E, W = Jr.reshape(-1, 9), EC.reshape(-1, 9), WG.reshape(-1, 9)
+    if w is None:
+        G = M.T @ M - E.T @ W
     else:
-        Jw, ETw = Jf, ETf
-    G = np.empty((9, 9))  # row 8 is not used
-    G[:8, :8] = (Jw.T @ Jf - ETw.T @ WTf) / scale2
-    G[:8, 8] = (Jw.T @ r.reshape(-1) - ETw.T @ g_x.reshape(-1)) / scale2
-    return z, float(rho.sum()), G, (J, ET, WT, c)
+        w2 = np.repeat(w, 2)[:, None]
+        G = (M * w2).T @ M - (E * w2).T @ W
+    if scale2 != 1.0:
+        G = G / scale2
+    return z, float(rho.sum()), G, (Jr, EC, WG)
 
 
 def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relative: bool,
@@ -857,8 +870,7 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
                 break
             trial_X = None
             if gold:  # dX = -V^-1 (g_x + W^T dtheta) = -c - E^T dtheta
-                _, ET, _, c = state.pieces
-                trial_X = X - c - np.column_stack([ET[:, 0] @ step, ET[:, 1] @ step])
+                trial_X = X - state.pieces[1] @ np.concatenate((step, _ONE))
             trial_theta = theta + step
             trial = terms(trial_theta, trial_X)
             state.evaluations += 1
@@ -1618,7 +1630,7 @@ def _information(problem, state, inliers, loss, solver_scale2, scale2, robust):
         J = state.pieces[0][..., :8].reshape(-1, 8)
         information = (J * w2).T @ J
         if problem.model == "both":
-            ET, WT = state.pieces[1].reshape(-1, 8), state.pieces[2].reshape(-1, 8)
+            ET, WT = state.pieces[1][..., :8].reshape(-1, 8), state.pieces[2][..., :8].reshape(-1, 8)
             information = information - (ET * w2).T @ WT
         return information, scale2 / _EFFICIENCY[loss]
     information = state.information if solver_scale2 == 1.0 else state.information * solver_scale2
