@@ -598,7 +598,8 @@ def _dlt(x: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 def _invert(theta: np.ndarray):
-    """Parameters of the inverse map (both normalized so H[2, 2] = 1), with the Jacobian.
+    """Parameters of the inverse map (both normalized so H[2, 2] = 1), with the Jacobian,
+    and H[2, 2] of the inverse matrix before the normalization.
 
     d(G^-1) = -G^-1 dG G^-1, i.e. vec(dH) = -(H (x) H^T) vec(dG); then the scaling.
     """
@@ -606,7 +607,7 @@ def _invert(theta: np.ndarray):
     D = -_kron3(H, H.T)[:, :8]
     h22 = float(H[2, 2])
     inverse = H.reshape(9)[:8] / h22
-    return inverse, (D[:8] - inverse[:, None] * D[8]) / h22
+    return inverse, (D[:8] - inverse[:, None] * D[8]) / h22, h22
 
 
 def _inverse_3x3(M: np.ndarray) -> np.ndarray:
@@ -904,7 +905,9 @@ def _with_z(state: _State, scale2: float) -> _State:
     """`state` with its z, which the linear loss's terms leave to the end."""
     if state.z is None:
         r = state.pieces[0][..., 8]
-        state.z = (r[:, 0] ** 2 + r[:, 1] ** 2) / scale2
+        state.z = r[:, 0] ** 2 + r[:, 1] ** 2
+        if scale2 != 1.0:
+            state.z /= scale2
     return state
 
 
@@ -1555,19 +1558,17 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
     result's are in units of the final noise scale^2 `scale2`."""
     n = corr.n
     rescale = solver_scale2 / max(scale2, _TINY_SCALE2) if math.isfinite(scale2) else 1.0
-    z = state.z[:n] * rescale
+    z = state.z[:n] * rescale if rescale != 1.0 else state.z[:n]
+    X_n = state.X[:n] if problem.model == "both" else problem.xy  # the true floor points
     if problem.forward:
         theta_f, Psi = state.theta, None
+        depth = X_n @ theta_f[6:] + 1.0
     else:
-        theta_f, Psi = _invert(state.theta)  # Psi: d theta_f / d theta (solved)
-    # Where the true floor points are, in normalized coordinates.
-    if problem.model == "pixel":
-        X_n = problem.xy
-    elif problem.model == "floor":
-        X_n = _batch_apply(state.theta[None], problem.pq)[0][0]
-    else:
-        X_n = state.X[:n]
-    front_n, in_front = _in_front(X_n @ theta_f[6:] + 1.0)
+        theta_f, Psi, h22 = _invert(state.theta)  # Psi: d theta_f / d theta (solved)
+        # The floor points seen at the pixels, x = g(p), have the depths 1 / (h22 w(p)),
+        # w the solved map g's depth at the pixel: the same signs as h22 w(p).
+        depth = (problem.pq @ state.theta[6:] + 1.0) * h22
+    front_n, in_front = _in_front(depth)
     if not robust:
         _refuse_points_behind(in_front)
     inliers = (z <= OUTLIER_CHI2) & in_front
