@@ -132,9 +132,11 @@ def _check_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
     # few are told apart exactly. (Sorting the keys costs half as much as sorting the
     # points lexicographically.)
     keys = np.sort(both[:, 0::2] + _KEY * both[:, 1::2], axis=0)
-    candidates = (keys[1:] == keys[:-1]).any(axis=0).tolist()
+    repeated = keys[1:] == keys[:-1]
+    # The plane only if any at all: the reduction along an axis costs three times as much.
+    candidates = repeated.any(axis=0).tolist() if repeated.any() else (False, False)
     n = len(both)
-    centroid = np.add.reduce(both, 0) / n  # faster than both.sum(axis=0)
+    centroid = np.ones(n) @ both / n  # faster than both.sum(axis=0)
     centred = both - centroid
     scatter = (centred.T @ centred).tolist()
     spreads = []

@@ -472,9 +472,8 @@ def _whitening(cov: np.ndarray) -> np.ndarray:
     return np.column_stack([1.0 / c00, -c10 / (c00 * c11), 1.0 / c11])
 
 
-def _whitening_row(cov: np.ndarray) -> tuple[float, float, float]:
-    """:func:`_whitening` of one 2x2 covariance, in floats."""
-    (s00, s01), (_, s11) = cov.tolist()
+def _whitening_row(s00: float, s01: float, s11: float) -> tuple[float, float, float]:
+    """:func:`_whitening` of one 2x2 covariance [[s00, s01], [s01, s11]], in floats."""
     c00 = math.sqrt(s00)
     c10 = s01 / c00
     c11 = math.sqrt(s11 - c10 * c10)
@@ -589,12 +588,14 @@ _MAX_PARAMETER = 1e8
 def _dlt(x: np.ndarray, p: np.ndarray) -> np.ndarray:
     """The normalized DLT: parameters (8,) of the algebraic least-squares map x -> p."""
     values, vectors, _ = _lapack().dsyevd(_dlt_system(x, p))
+    values = values.tolist()
     if values[1] <= _DLT_GAP_TOL * values[-1]:
         raise DegenerateGeometryError(_UNDETERMINED)
     h = vectors[:, 0]
-    if abs(h[8]) * _MAX_PARAMETER <= np.abs(h).max():
+    entries = h.tolist()
+    if abs(entries[8]) * _MAX_PARAMETER <= max(map(abs, entries)):
         raise DegenerateGeometryError(_ALL_IN_FRONT)
-    return h[:8] / h[8]
+    return h[:8] / entries[8]
 
 
 def _invert(theta: np.ndarray):
@@ -660,17 +661,26 @@ class _Problem:
         self.T_image, pq = _whiten(corr._spread[1], padded)
         self.xy_padded, self.pq_padded = xy, pq
         self.xy, self.pq = xy[:n], pq[:n]
-        cov_px = corr.cov_px
-        if cov_px is None and corr.cov_floor is None:
-            cov_px = _broadcast_2x2(_EYE2, n)
-        self.cov_px = _whitened_covariance(cov_px, self.T_image)
-        self.cov_floor = _whitened_covariance(corr.cov_floor, self.T_floor)
-        if self.cov_floor is None:
+        # The stated noise (pixel noise of an unknown scale if none is stated).
+        self.noise_px, self.noise_floor = corr.cov_px, corr.cov_floor
+        if corr.cov_px is None and corr.cov_floor is None:
+            self.noise_px = _broadcast_2x2(_EYE2, n)
+        if self.noise_floor is None:
             self.model, self.forward = "pixel", True
-        elif self.cov_px is None:
+        elif self.noise_px is None:
             self.model, self.forward = "floor", False
         else:
             self.model, self.forward = "both", True
+
+    @cached_property
+    def cov_px(self) -> np.ndarray | None:
+        """Pixel noise covariances (N, 2, 2) in whitened coordinates."""
+        return _whitened_covariance(self.noise_px, self.T_image)
+
+    @cached_property
+    def cov_floor(self) -> np.ndarray | None:
+        """Floor noise covariances (N, 2, 2) in whitened coordinates."""
+        return _whitened_covariance(self.noise_floor, self.T_floor)
 
     @cached_property
     def kernel(self) -> _Kernel:
@@ -678,15 +688,16 @@ class _Problem:
         through four points does without)."""
         n, padded = self.n, len(self.xy_padded)
         if not self.forward:
-            return _Kernel(self.pq_padded, self.xy_padded, _whitening_rows(self.cov_floor, padded, 0.0), n)
-        l_px = _whitening_rows(self.cov_px, padded, 0.0)
+            l_floor = _whitening_rows(self.noise_floor, self.T_floor, padded, 0.0)
+            return _Kernel(self.pq_padded, self.xy_padded, l_floor, n)
+        l_px = _whitening_rows(self.noise_px, self.T_image, padded, 0.0)
         floor = (self.xy_padded, self.l_floor) if self.model == "both" else ()
         return _Kernel(self.xy_padded, self.pq_padded, l_px, n, floor)
 
     @cached_property
     def l_floor(self) -> np.ndarray:
         """Whitenings (P, 3) of the floor noise (Gold Standard); padding: any invertible one."""
-        return _whitening_rows(self.cov_floor, len(self.xy_padded), (1.0, 0.0, 1.0))
+        return _whitening_rows(self.noise_floor, self.T_floor, len(self.xy_padded), (1.0, 0.0, 1.0))
 
     @property
     def L_floor(self) -> np.ndarray:
@@ -752,12 +763,19 @@ def _whitened_covariance(cov: np.ndarray | None, T: np.ndarray) -> np.ndarray | 
     return W @ cov @ W.T
 
 
-def _whitening_rows(cov: np.ndarray, padded: int, padding) -> np.ndarray:
-    """:func:`_whitening` of (N, 2, 2) covariances, padded to `padded` rows with
-    `padding` (computed once when all the covariances are one)."""
+def _whitening_rows(cov: np.ndarray, T: np.ndarray, padded: int, padding) -> np.ndarray:
+    """:func:`_whitening` of noise covariances (N, 2, 2) in whitened coordinates
+    (:func:`_whitened_covariance`), padded to `padded` rows with `padding` (in floats,
+    once, when all the covariances are one)."""
     n = len(cov)
     l = np.empty((padded, 3))
-    l[:n] = _whitening_row(cov[0]) if cov.strides[0] == 0 else _whitening(cov)
+    if cov.strides[0] == 0:
+        (w00, _), (w10, w11) = T[:2, :2].tolist()  # lower triangular
+        (c00, c01), (_, c11) = cov[0].tolist()
+        u = w10 * c00 + w11 * c01
+        l[:n] = _whitening_row(w00 * w00 * c00, w00 * u, w10 * u + w11 * (w10 * c01 + w11 * c11))
+    else:
+        l[:n] = _whitening(_whitened_covariance(cov, T))
     l[n:] = padding
     return l
 
