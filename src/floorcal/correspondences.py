@@ -214,8 +214,8 @@ class Correspondences:
         object.__setattr__(self, "_spread", _check_spreads(floor_xy, image_pq))
         cov_px = _checked_covariance(self.cov_px, n, "cov_px", "px")
         cov_floor = _checked_covariance(self.cov_floor, n, "cov_floor", "floor units")
-        floor_xy.flags.writeable = False
-        image_pq.flags.writeable = False
+        floor_xy.setflags(write=False)
+        image_pq.setflags(write=False)
         for name, value in (("floor_xy", floor_xy), ("image_pq", image_pq),
                             ("cov_px", cov_px), ("cov_floor", cov_floor)):
             object.__setattr__(self, name, value)

@@ -14,8 +14,12 @@ point, expanded once over a block of points and mapped over as many blocks as a 
 needs; they are evaluated through casadi's buffer interface, so a call costs about a
 microsecond plus the arithmetic. Noise on the floor only is fitted as the inverse map
 (image to floor), with the same function. A Levenberg-Marquardt loop forms the normal
-equations with numpy; with noise on both planes it eliminates the true floor points
-(2x2 blocks, Schur complement), so every step is an 8x8 solve.
+equations with numpy; with noise on both planes the point function also eliminates the
+true floor points (2x2 blocks, Schur complement), so every step is an 8x8 solve. The
+step, and at the end the covariance and its propagation to the paper's parameters, are
+casadi functions too: a fit is ~150 numpy and casadi calls, whose overhead (a
+microsecond each) is most of its time. Four points are interpolated exactly, and their
+covariance is the first-order propagation of the noise through the exact solve.
 """
 
 from __future__ import annotations
@@ -105,8 +109,8 @@ _CHUNK = 16384
 
 
 # Constants of the hot path (fits take ~100 us: creating even these costs a little).
-_EYE2, _EYE8, _ONE = np.eye(2), np.eye(8), np.ones(1)
-_EYE2.flags.writeable = _EYE8.flags.writeable = _ONE.flags.writeable = False
+_EYE2, _ONE = np.eye(2), np.ones(1)
+_EYE2.flags.writeable = _ONE.flags.writeable = False
 
 # -- casadi: the model, built once ---------------------------------------------------
 
@@ -124,10 +128,9 @@ def _sx_residual(theta, x, p, l):
     return ca.vertcat(l[0] * e[0], l[1] * e[0] + l[2] * e[1])
 
 
-#: The kinds of point function: residuals and their derivatives in theta ("reduced"),
-#: also in the floor point ("with_x"), or the Gold Standard's per-point pieces ("gold").
-_KINDS = ("reduced", "with_x", "gold")
-# Inputs of each kind beyond theta: (name, rows per point).
+# The kinds of point function: residuals and their derivatives in theta ("reduced"),
+# also in the floor point ("with_x"), or the Gold Standard's per-point pieces ("gold");
+# their inputs beyond theta: (name, rows per point).
 _INPUTS = {"reduced": (("x", 2), ("p", 2), ("l", 3)),
            "with_x": (("x", 2), ("p", 2), ("l", 3)),
            "gold": (("X", 2), ("p", 2), ("l", 3), ("x", 2), ("lf", 3))}
@@ -255,23 +258,40 @@ def _step_function():
     G = ca.SX.sym("G", 9, 9).T  # column-major read: transpose
     lam = ca.SX.sym("lam")
     A, g = G[:8, :8], G[:8, 8]
-    L = [[None] * 8 for _ in range(8)]
-    pivots = []
-    for j in range(8):
-        pivot = A[j, j] + lam * (ca.fabs(A[j, j]) + 1e-300) - sum((L[j][k] * L[j][k] for k in range(j)), ca.SX(0))
-        pivots.append(pivot)
-        L[j][j] = ca.sqrt(pivot)
-        for i in range(j + 1, 8):
-            L[i][j] = (A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), ca.SX(0))) / L[j][j]
+    L, pivots = _sx_cholesky(lambda i, j: A[i, j] + lam * (ca.fabs(A[i, i]) + 1e-300) if i == j else A[i, j])
     y = [None] * 8  # L y = -g, then L^T s = y
     for i in range(8):
-        y[i] = (-g[i] - sum((L[i][k] * y[k] for k in range(i)), ca.SX(0))) / L[i][i]
+        y[i] = (-g[i] - _sx_sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
     step = [None] * 8
     for i in reversed(range(8)):
-        step[i] = (y[i] - sum((L[k][i] * step[k] for k in range(i + 1, 8)), ca.SX(0))) / L[i][i]
+        step[i] = (y[i] - _sx_sum(L[k][i] * step[k] for k in range(i + 1, 8))) / L[i][i]
     s = ca.vertcat(*step)
     decrease = -2.0 * ca.dot(g, s) - ca.dot(s, ca.mtimes(A, s))
     return ca.Function("step", [G.T, lam], [ca.vertcat(s, decrease, ca.mmin(ca.vertcat(*pivots)))])
+
+
+def _sx_cholesky(entry, n: int = 8):
+    """SX: the lower Cholesky factor L (lists, n x n) of the symmetric matrix whose
+    lower-triangle entries are entry(i, j) (i >= j), and its pivots (the squares of L's
+    diagonal: all > 0 where the matrix is positive definite to rounding, else L holds
+    NaN)."""
+    import casadi as ca
+
+    L = [[None] * n for _ in range(n)]
+    pivots = []
+    for j in range(n):
+        pivots.append(entry(j, j) - _sx_sum(L[j][k] * L[j][k] for k in range(j)))
+        L[j][j] = ca.sqrt(pivots[-1])
+        for i in range(j + 1, n):
+            L[i][j] = (entry(i, j) - _sx_sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    return L, pivots
+
+
+def _sx_sum(terms):
+    """Sum of SX terms (0 for none)."""
+    import casadi as ca
+
+    return sum(terms, ca.SX(0))
 
 
 def _sx_inverse_factor(M):
@@ -282,17 +302,12 @@ def _sx_inverse_factor(M):
 
     n = M.shape[0]
     d = [1 / ca.sqrt(ca.fabs(M[i, i]) + 1e-300) for i in range(n)]
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        pivot = M[j, j] * d[j] * d[j] - sum((L[j][k] * L[j][k] for k in range(j)), ca.SX(0))
-        L[j][j] = ca.sqrt(pivot)
-        for i in range(j + 1, n):
-            L[i][j] = (M[i, j] * d[i] * d[j] - sum((L[i][k] * L[j][k] for k in range(j)), ca.SX(0))) / L[j][j]
+    L, _ = _sx_cholesky(lambda i, j: M[i, j] * d[i] * d[j], n)
     X = ca.SX(n, n)  # L^-1, lower triangular
     for i in range(n):
         X[i, i] = 1 / L[i][i]
         for j in range(i):
-            X[i, j] = -sum((L[i][k] * X[k, j] for k in range(j, i)), ca.SX(0)) * X[i, i]
+            X[i, j] = -_sx_sum(L[i][k] * X[k, j] for k in range(j, i)) * X[i, i]
     trace = ca.sum1(ca.sum2(X * X))  # trace(S^-1) = trace(X^T X)
     return ca.mtimes(X, ca.diag(ca.vertcat(*d))), n * trace
 
@@ -1715,8 +1730,8 @@ _FOUR = np.arange(4)
 # The exact fit's information must be this well conditioned, far inside what the
 # solver accepts (_MAX_CONDITION, and the DLT's test of the same degeneracy), so that
 # every set of points the solver would refuse goes to the solver. Likewise the map must
-# be far from singular: |det H| / |H|^3 is above 0.09 for any four points a camera sees
-# in general position, and below 1e-10 for three pixels (nearly) on a line.
+# be far from singular: |det H| / |H|^3 was above 0.09 for the well-spread quadrilaterals
+# of 500 random floor cameras, and is below 1e-10 for three pixels (nearly) on a line.
 _EXACT_MAX_CONDITION = 1e10
 _EXACT_MIN_DET = 1e-6
 
