@@ -549,7 +549,7 @@ def _dlt_system(x: np.ndarray, p: np.ndarray) -> np.ndarray:
     U = np.empty((n, 3, 3))
     U[:, 0, :2] = x
     U[:, 0, 2] = 1.0
-    U[:, 1:] = U[:, :1] * p[:, :, None]
+    np.multiply(U[:, :1], p[:, :, None], out=U[:, 1:])
     U = U.reshape(n, 9)
     G = (U.T @ U).ravel()
     first, sign, second, has_second = _DLT_FROM_GRAM
