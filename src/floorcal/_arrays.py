@@ -31,8 +31,8 @@ def as_points(values, name: str, *, n: int | None = None, min_n: int | None = No
         raise InputError(f"{name} must hold exactly {n} points, got {points.shape[0]}")
     if min_n is not None and points.shape[0] < min_n:
         raise InputError(f"{name} needs at least {min_n} points, got {points.shape[0]}")
-    bad = ~np.isfinite(points).all(axis=1)
-    if bad.any():
+    if not np.isfinite(points).all():
+        bad = ~np.isfinite(points).all(axis=1)
         rows = ", ".join(str(i) for i in np.flatnonzero(bad)[:5])
         raise InputError(f"{name} has NaN or infinite coordinates (rows {rows})")
     return points
