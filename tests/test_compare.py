@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from floorcal import InputError, error_field, exact_map, fit_map
+from floorcal.bounds import SCAN_RTOL
 from floorcal.cli import main
 from floorcal.compare import (
     METHODS,
@@ -38,8 +39,9 @@ def test_worst_case_is_the_papers_error_field(trikol):
     grid, radius, max_dx, max_dy = worst_case_errors(trikol.quad, trikol.frame, delta=1.0, step=4.0)
     field = error_field(trikol.quad, trikol.frame, delta=1.0, step=4.0)
     np.testing.assert_array_equal(grid, field.grid)
-    np.testing.assert_allclose(max_dx, field.max_dx, atol=ATOL_CM)
-    np.testing.assert_allclose(max_dy, field.max_dy, atol=ATOL_CM)
+    # The field's float32 scan may pick a vector whose error ties to SCAN_RTOL.
+    np.testing.assert_allclose(field.max_dx, max_dx, rtol=SCAN_RTOL, atol=ATOL_CM)
+    np.testing.assert_allclose(field.max_dy, max_dy, rtol=SCAN_RTOL, atol=ATOL_CM)
     # The largest displacement lies between the larger coordinate and their hypotenuse.
     assert np.all(radius >= np.maximum(max_dx, max_dy) - ATOL_CM)
     assert np.all(radius <= np.hypot(max_dx, max_dy) + ATOL_CM)

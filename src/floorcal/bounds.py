@@ -54,11 +54,19 @@ METHODS = ("exact", "linear", "box", "majorant")
 # The exact field is scanned in float32 (twice the speed of float64 and half the
 # memory traffic), then the error of the vector each pixel picked is computed again in
 # float64. The scan works on the differences of the perturbed and nominal inverse maps,
-# so its rounding is relative to the error itself: it can rank two vectors whose errors
-# differ by less than SCAN_RTOL the wrong way round, and the reported maximum can fall
-# short of the true one by that much (measured: below 3e-6 on the worked example and on
-# random cameras, for errors of 1 mm to 1 cm; tests/test_bounds.py).
-SCAN_RTOL = 1e-5
+# so its rounding is relative to the error itself (measured: below 3e-6 on the worked
+# example and on random cameras, for errors of 1 mm to 1 cm). Each error is kept as an
+# int32 key: the bits of |error| (ordered like the floats they are, for non-negative
+# floats) with the lowest _KEY_BITS replaced by the map's number counted down, so one
+# maximum keeps both the largest error and its vector (the smaller number on ties),
+# and the truncation costs at most 2^-15 (3.1e-5) relative. Two vectors whose errors
+# differ by less than SCAN_RTOL can be ranked the wrong way round, and the reported
+# maximum can fall short of the true one by that much (tests/test_bounds.py).
+SCAN_RTOL = 4e-5
+_KEY_BITS = 8
+_KEY_LAST = (1 << _KEY_BITS) - 1
+_KEY_MASK = 0x7FFFFFFF & ~_KEY_LAST  # drops the sign bit too: the key of |error|
+_INF_KEY = 0x7F800000  # float32 inf; keys at or above it mark pixels with no finite bound
 # The linearized field is evaluated in float32 too: its relative rounding, measured
 # against the float64 enumeration of the paper's first-order variations, is below 1e-6;
 # sensitivities that small relative to the row can get the wrong sign bit, which changes
@@ -707,9 +715,11 @@ def _vertex_scan(N0, Nk, p, q):
     one broadcast sum of a row and a column term, give
     x_k - x_0 = (E_k,u.r - x_0 E_k,w.r) / w_k (and likewise y, both at once), whose
     rounding is relative to the error itself rather than to the floor coordinates;
-    then the running maximum and its vector. The winner of each pixel is evaluated
-    again in float64 (SCAN_RTOL).
+    then the running maximum and its vector in one int32 key per error (SCAN_RTOL).
+    The winner of each pixel is evaluated again in float64.
     """
+    if len(Nk) > _KEY_LAST + 1:
+        raise ValueError(f"the scan numbers at most {_KEY_LAST + 1} maps in its keys, got {len(Nk)}")
     f32 = np.float32
     E = Nk - N0
     Ep = (E[:, :, 0, None] * p).astype(f32)  # (K, 3, np): the p terms of the differences
@@ -730,9 +740,8 @@ def _vertex_scan(N0, Nk, p, q):
         euv, t = np.empty((2, rows, npix), f32), np.empty((2, rows, npix), f32)
         ew, wk = np.empty((rows, npix), f32), np.empty((rows, npix), f32)
         beyond = np.empty((rows, npix), bool)
-        better = np.empty((2, rows, npix), bool)
-        best = np.full((2, rows, npix), -1.0, f32)
-        arg = np.zeros((2, rows, npix), np.int16)
+        key = t.view(np.int32)
+        best = np.zeros((2, rows, npix), np.int32)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             for k in range(len(Nk)):
                 np.add(Ep[k, 2][None, :], Eq[k, 2][:, None], out=ew)
@@ -744,12 +753,14 @@ def _vertex_scan(N0, Nk, p, q):
                 np.multiply(xy0_32, ew, out=t)
                 np.subtract(euv, t, out=t)
                 np.multiply(t, wk, out=t)
-                np.abs(t, out=t)
                 if crossing[k]:
-                    np.copyto(t, np.inf, where=beyond)
-                np.greater(t, best, out=better)
-                np.copyto(best, t, where=better)
-                np.copyto(arg, k, where=better)
+                    np.copyto(t, np.inf, where=beyond[None])
+                # |t| and the map's number in one int32 key (see _KEY_BITS).
+                np.bitwise_and(key, _KEY_MASK, out=key)
+                np.bitwise_or(key, _KEY_LAST - k, out=key)
+                np.maximum(best, key, out=best)
+            arg = (_KEY_LAST - (best & _KEY_LAST)).astype(np.int16)
+            unbounded = best >= _INF_KEY
             # The winners again, in float64 (each form's three numbers looked up per pixel).
             pp, qq2 = p[None, :], qq[:, None]
 
@@ -760,7 +771,7 @@ def _vertex_scan(N0, Nk, p, q):
                 a = arg[row]
                 numerator = form(E[:, row], a) - xy0[row] * form(E[:, 2], a)
                 value = np.abs(numerator / form(Nk[:, 2], a))
-                value[np.isinf(best[row])] = np.inf
+                value[unbounded[row]] = np.inf
                 value[~(w0 > 0)] = np.nan
                 out[row, i0:i1] = value
                 out_arg[row, i0:i1] = a
