@@ -227,10 +227,16 @@ class _Feature:
 
     The orientation has two channels (the double angle in the image) until a lattice
     homography `H` is given; then it is one channel, the orientation in the lattice frame.
+
+    `model` says how a corner is located in it (see _refine): "point", the centre of
+    point symmetry of a window (X-corners); "ridge", the crossing of two lines each
+    located on its own arms as the axis of a symmetric profile (grout lines); "edge",
+    the same with an antisymmetric profile (the boundaries of parquet blocks).
     """
 
-    def __init__(self, pyr: _Pyramid, kind: str, H: np.ndarray | None = None, base: int = 0):
-        self.pyr, self.kind, self.H, self.base = pyr, kind, H, base
+    def __init__(self, pyr: _Pyramid, kind: str, H: np.ndarray | None = None, base: int = 0,
+                 model: str = "point"):
+        self.pyr, self.kind, self.H, self.base, self.model = pyr, kind, H, base, model
         self.channels = 2 if (kind == "orientation" and H is None) else 1
         self._images: dict[int, np.ndarray] = {}
         self._samplers: dict[int, np.ndarray] = {}
@@ -239,7 +245,15 @@ class _Feature:
         """The same feature, in the frame of lattice H where that matters."""
         if self.kind == "gray":
             return self
-        return _Feature(self.pyr, self.kind, H, self.base)
+        return _Feature(self.pyr, self.kind, H, self.base, self.model)
+
+    def with_model(self, model: str) -> _Feature:
+        """The same feature (sharing its images), located with another corner model."""
+        if model == self.model:
+            return self
+        other = _Feature(self.pyr, self.kind, self.H, self.base, model)
+        other._images, other._samplers = self._images, self._samplers
+        return other
 
     def image(self, l: int) -> np.ndarray:
         """(H, W, C) float32."""
@@ -409,6 +423,8 @@ def _fit_homography(ij: np.ndarray, pq: np.ndarray, weights=None) -> np.ndarray:
     # A few Gauss-Newton steps on the geometric (pixel) error, in normalized coordinates.
     for _ in range(3):
         x = np.column_stack([a, np.ones(n)]) @ Hn.T
+        if not (np.abs(x[:, 2]) > 1e-12).all():
+            break  # a point on the line at infinity: keep the algebraic solution
         proj = x[:, :2] / x[:, 2:]
         r = (proj - b) * w[:, None]
         J = np.zeros((n, 2, 9))
@@ -420,7 +436,12 @@ def _fit_homography(ij: np.ndarray, pq: np.ndarray, weights=None) -> np.ndarray:
         J[:, 1, 6:8] = -(proj[:, 1:] * a) * inv[:, None]
         J[:, 1, 8] = -proj[:, 1] * inv
         J = (J * w[:, None, None]).reshape(2 * n, 9)
-        step = np.linalg.lstsq(J, -r.reshape(-1), rcond=None)[0]
+        try:
+            step = np.linalg.lstsq(J, -r.reshape(-1), rcond=None)[0]
+        except np.linalg.LinAlgError:
+            break
+        if not np.isfinite(step).all():
+            break
         Hn = Hn + step.reshape(3, 3)
         Hn /= np.linalg.norm(Hn)
     H = np.linalg.inv(Tb) @ Hn @ Ta
@@ -464,6 +485,10 @@ class _Refined:
     x: np.ndarray = None  # (N, 2) lattice coordinates of the refined corners
     offsets: np.ndarray = None  # (N,) largest brightness offset between opposite
     #                             quadrants, over the window's standard deviation
+    lines: np.ndarray = None  # (N,) for the arms models: the weaker family's edge energy
+    #                           on its lattice line over that half a cell away
+    line_sigma: np.ndarray = None  # (N, 2) arms models: standard deviation of each
+    #                                line's position across it, level-0 px
 
 
 def _cell_px(J: np.ndarray) -> np.ndarray:
@@ -531,7 +556,8 @@ def _inverse(A: np.ndarray) -> np.ndarray:
 
 def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
             target: float = 12.0, samples: int = 24, iterations: int = 4,
-            level: int | None = None, max_radius_px: float = np.inf) -> _Refined:
+            level: int | None = None, max_radius_px: float = np.inf,
+            prior_cells=None, prior_x=None) -> _Refined:
     """Move each corner to the centre of symmetry of the floor pattern around it.
 
     The floor pattern is symmetric under a half turn about each lattice corner x: the
@@ -558,6 +584,9 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     max_radius_px : float
         The window spans at most this (level-0 px) from the corner along either
         lattice direction.
+    prior_cells, prior_x : (N,) and (N, 2) arrays, optional
+        For the arms models: a Gaussian prior on the corner, centred on prior_x (default
+        x0) with this standard deviation (cells).
 
     Notes
     -----
@@ -571,6 +600,9 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     marginalized), scaled by the residual variance, in sandwich form for the window's
     weights, and mapped to pixels by the Jacobian of H.
     """
+    if feat.model != "point":
+        return _refine_arms(feat, H, x0, target=target, iterations=iterations, level=level,
+                            max_radius_px=max_radius_px, prior_cells=prior_cells, prior_x=prior_x)
     n = len(x0)
     out = _Refined(np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full(n, np.inf),
                    np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool))
@@ -701,6 +733,337 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     return out
 
 
+# -- refinement on the arms of a corner ----------------------------------------------
+#
+# A grout line's corner may lack one of its four arms (a segment not drawn, worn off, a
+# wall beside it), and point symmetry then holds along one line only: the corner slides
+# along it. Each of the two lattice lines through the corner is located here on its
+# own arms (the half-segments towards the neighbouring corners, up to half a cell, so
+# that neighbours share no pixels) as the axis of the profile across it, and the corner
+# is where the two lines cross.
+
+# Arms run from this far from the corner (level px) to _ARM_END_CELLS along the line.
+# They may cross the other line: its profile along them is the same on both sides of
+# theirs (it runs across them), so it neither adds to nor biases their residuals.
+_ARM_GAP_PX = 1.0
+_ARM_END_CELLS = 0.45
+# The profile across a line spans +-_ARM_ACROSS_CELLS of a cell, within
+# [_ARM_ACROSS_MIN_PX, _ARM_ACROSS_MAX_PX] level px (thin grout at coarse levels needs
+# a few px of room; a wide one near the camera, more).
+_ARM_ACROSS_CELLS = 0.1
+_ARM_ACROSS_MIN_PX = 4.0
+_ARM_ACROSS_MAX_PX = 10.0
+_ARM_ALONG = 8
+_ARM_PAIRS = 6
+# Prior on each line's turn about the corner, relative to the lattice homography (cells
+# of across offset per cell along): a line seen on one arm only takes its direction
+# from the lattice, within this.
+_ARM_TURN_SIGMA = 0.05
+# Arms: (family, sign); family 0 is the line i = const (its across coordinate is i).
+_ARMS = ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0))
+
+
+def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
+                 iterations: int = 4, level: int | None = None,
+                 max_radius_px: float = np.inf, prior_cells=None, prior_x=None) -> _Refined:
+    """Locate each corner as the crossing of its two lattice lines, each fitted to the
+    profile across it on its arms (see _refine for the parameters and the result).
+
+    Notes
+    -----
+    Line i = c_i + a_i (j - c_j) and line j = c_j + a_j (i - c_i) pass through the corner
+    (c_i, c_j), in lattice coordinates mapped to the image by H. On an arm of the first,
+    samples at (c_i + a_i t +- s, c_j + t) pair up across it; the residual is
+    ``F(+) - F(-) - nu`` for a symmetric profile ("ridge": a grout line, nu the tone
+    difference of the tiles either side) or ``F(+) + F(-) - nu`` for an antisymmetric
+    one ("edge": a block boundary, nu twice its mid level), one nu per arm. Gauss-Newton
+    solves for (c_i, c_j, a_i, a_j, nu) with Tukey weights and a Gaussian prior on the
+    turns a_i, a_j, and on (c_i, c_j) about `prior_x` (default x0) with standard deviation `prior_cells`
+    (cells, per corner; none if None), which keeps a line that shows nowhere near its
+    prediction from wandering off; the covariance of the corner is the sandwich form of
+    its 2 x 2 block, from the data alone.
+    """
+    n = len(x0)
+    out = _Refined(np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full(n, np.inf),
+                   np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool))
+    out.x = np.array(x0, float)
+    out.offsets = np.zeros(n)
+    out.line_sigma = np.full((n, 2), np.inf)
+    if n == 0:
+        return out
+    symmetric = feat.model == "ridge"
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    x = np.array(x0, float)
+    _, J0 = _map(H, x[:, None, :])
+    J0 = J0[:, 0]
+    levels = _level_for(J0, target, feat) if level is None else np.full(n, level)
+    area = np.abs(J0[:, 0, 0] * J0[:, 1, 1] - J0[:, 0, 1] * J0[:, 1, 0])
+    along = np.stack([np.linalg.norm(J0[:, :, 1], axis=1), np.linalg.norm(J0[:, :, 0], axis=1)], axis=1)
+    across = area[:, None] / np.maximum(along, 1e-12)  # (n, family): px between lines
+    di = J0[:, :, 0] / np.linalg.norm(J0[:, :, 0], axis=1, keepdims=True)
+    dj = J0[:, :, 1] / np.linalg.norm(J0[:, :, 1], axis=1, keepdims=True)
+    cos = np.abs((di * dj).sum(axis=1))
+    expected_ratio = (1.0 - cos) / (1.0 + cos)
+    frac_t = np.linspace(0.0, 1.0, _ARM_ALONG)
+    frac_s = (np.arange(_ARM_PAIRS) + 0.5) / _ARM_PAIRS
+    for l in np.unique(levels):
+        idx = np.flatnonzero(levels == l)
+        m = len(idx)
+        S = feat.sampler(int(l))
+        C = feat.channels
+        hgt, wid = S.shape[:2]
+        scale = 2.0**-l
+        noise_l = feat.noise(int(l))
+        Hl = H[idx].copy()
+        Hl[:, :2, :] *= scale
+        acr_px, alo_px = across[idx] * scale, along[idx] * scale
+        half = np.clip(_ARM_ACROSS_CELLS * acr_px, _ARM_ACROSS_MIN_PX, _ARM_ACROSS_MAX_PX)
+        half = np.minimum(half, 0.5 * max_radius_px * scale + 0.0 * half)
+        start = np.full((m, 2), _ARM_GAP_PX)
+        end = np.minimum(_ARM_END_CELLS * alo_px, max_radius_px * scale)
+        usable = (end - start >= 2.0).all(axis=1)
+        t_cells = (start[:, :, None] + (end - start)[:, :, None] * frac_t) / alo_px[:, :, None]  # (m, 2, T)
+        s_cells = half[:, :, None] * frac_s / acr_px[:, :, None]  # (m, 2, P)
+        # Sample layout (m, arm, T, P); lattice points of the pairs at the current fit.
+        fam = np.array([a[0] for a in _ARMS])
+        sgn = np.array([a[1] for a in _ARMS])
+        t = sgn[None, :, None, None] * t_cells[:, fam, :, None] * np.ones((1, 1, 1, _ARM_PAIRS))
+        s = s_cells[:, fam, None, :] * np.ones((1, 1, _ARM_ALONG, 1))
+        K = 4 * _ARM_ALONG * _ARM_PAIRS
+        t, s = t.reshape(m, K), s.reshape(m, K)
+        arm = np.repeat(np.arange(4), _ARM_ALONG * _ARM_PAIRS)
+        f0 = fam[arm] == 0  # (K,) samples on line i = const
+        xl = x[idx].copy()
+        x_prior = (xl if prior_x is None else np.asarray(prior_x, float)[idx]).copy()
+        turn = np.zeros((m, 2))
+        nu = np.zeros((m, 4))
+        prior = 1.0 / _ARM_TURN_SIGMA**2
+        pos_prior = (np.zeros(m) if prior_cells is None else
+                     1.0 / np.maximum(np.broadcast_to(np.asarray(prior_cells, float), (n,))[idx], 1e-6) ** 2)
+        spread = np.full(m, 2.0 * noise_l)
+        for it in range(iterations + 1):
+            # Lattice points: along family 0's arms, i = c_i + a_i t +- s, j = c_j + t.
+            off = np.where(f0[None], turn[:, :1] * t, turn[:, 1:] * t)
+            base = np.empty((m, K, 2))
+            base[..., 0] = xl[:, :1] + np.where(f0[None], off, t)
+            base[..., 1] = xl[:, 1:] + np.where(f0[None], t, off)
+            shift = np.zeros((m, K, 2))
+            shift[..., 0] = np.where(f0[None], s, 0.0)
+            shift[..., 1] = np.where(f0[None], 0.0, s)
+            plus, Jp = _map(Hl, base + shift)
+            minus, Jm = _map(Hl, base - shift)
+            inside = ((plus[..., 0] >= 0) & (plus[..., 0] <= wid - 1) & (plus[..., 1] >= 0)
+                      & (plus[..., 1] <= hgt - 1) & (minus[..., 0] >= 0) & (minus[..., 0] <= wid - 1)
+                      & (minus[..., 1] >= 0) & (minus[..., 1] <= hgt - 1))
+            sp, sm = _sample(S, plus), _sample(S, minus)
+            if C > 1:
+                sp, sm = sp[..., ::C], sm[..., ::C]
+            # Lattice gradients of F at both points: (grad F) . J[:, b].
+            gp = sp[..., 1:2] * Jp[..., 0, :] + sp[..., 2:3] * Jp[..., 1, :]  # (m, K, 2)
+            gm = sm[..., 1:2] * Jm[..., 0, :] + sm[..., 2:3] * Jm[..., 1, :]
+            g = gp - gm if symmetric else gp + gm
+            value = sp[..., 0] - sm[..., 0] if symmetric else sp[..., 0] + sm[..., 0]
+            rows = np.zeros((m, K, 8))
+            rows[..., 0] = g[..., 0]
+            rows[..., 1] = g[..., 1]
+            rows[..., 2] = np.where(f0[None], g[..., 0] * t, 0.0)
+            rows[..., 3] = np.where(f0[None], 0.0, g[..., 1] * t)
+            rows[..., 4 + arm] = -1.0
+            e = value - nu[:, arm]
+            w = inside.astype(float)
+            if it > 0:
+                spread = np.sqrt(_weighted_median(e**2, w) / 0.455 + (2.0 * noise_l) ** 2)
+                u = e / (_TUKEY_C * spread[:, None])
+                w = w * np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
+            Rw = rows * w[..., None]
+            A = np.matmul(Rw.transpose(0, 2, 1), rows)
+            lam = prior * spread**2
+            A[:, 2, 2] += lam
+            A[:, 3, 3] += lam
+            A += np.eye(8) * (1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] + 1e-30)
+            Ainv = _inverse(A)  # the data and the turns' prior: the covariance's
+            if it == iterations:
+                break
+            lam_pos = pos_prior * spread**2
+            Ap = A.copy()
+            Ap[:, 0, 0] += lam_pos
+            Ap[:, 1, 1] += lam_pos
+            grad = np.matmul(Rw.transpose(0, 2, 1), e[..., None])[..., 0]
+            grad[:, 2:4] += lam[:, None] * turn
+            grad[:, :2] += lam_pos[:, None] * (xl - x_prior)
+            step = -np.matmul(_inverse(Ap), grad[..., None])[..., 0]
+            step[inside.mean(axis=1) < 0.15] = 0.0
+            norm = np.linalg.norm(step[:, :2], axis=1)
+            step[:, :2] *= np.minimum(1.0, 0.1 / np.maximum(norm, 1e-12))[:, None]
+            step[:, 2:4] = np.clip(step[:, 2:4], -0.05, 0.05)
+            xl = xl + step[:, :2]
+            turn = turn + step[:, 2:4]
+            nu = nu + step[:, 4:]
+        wsum = w.sum(axis=1)
+        values = np.concatenate([sp[..., 0], sm[..., 0]], axis=1)
+        w2 = np.concatenate([w, w], axis=1)
+        mean = (w2 * values).sum(axis=1) / np.maximum(w2.sum(axis=1), 1e-12)
+        var = (w2 * (values - mean[:, None]) ** 2).sum(axis=1) / np.maximum(w2.sum(axis=1), 1e-12)
+        rss = (w * e**2).sum(axis=1)
+        k_eff = wsum**2 / np.maximum((w**2).sum(axis=1), 1e-30)
+        s2 = rss / np.maximum(wsum, 1e-30) * k_eff / np.maximum(k_eff - 8.0, 1.0)
+        B = np.matmul((rows * (w**2)[..., None]).transpose(0, 2, 1), rows)
+        cov_x = s2[:, None, None] * np.matmul(np.matmul(Ainv, B), Ainv)[:, :2, :2]
+        pq, Jc = _map(Hl, xl[:, None, :])
+        pq, Jc = pq[:, 0], Jc[:, 0]
+        cov = np.matmul(np.matmul(Jc, cov_x), Jc.transpose(0, 2, 1))
+        info = _inverse(np.matmul(np.matmul(Jc, Ainv[:, :2, :2]), Jc.transpose(0, 2, 1))
+                        + 1e-30 * np.eye(2))
+        tr = info[:, 0, 0] + info[:, 1, 1]
+        det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] * info[:, 1, 0]
+        disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
+        ratio = (tr / 2 - disc) / np.maximum(tr / 2 + disc, 1e-30)
+        out.x[idx] = xl
+        out.line_sigma[idx] = np.sqrt(np.maximum(np.diagonal(cov_x, axis1=1, axis2=2), 0.0)) * acr_px / scale
+        out.pq[idx] = pq / scale
+        out.cov[idx] = cov / scale**2
+        out.asymmetry[idx] = rss / np.maximum(wsum * 2.0 * var, 1e-30)
+        out.contrast[idx] = np.sqrt(var)
+        out.snr[idx] = np.sqrt(var) / max(noise_l, 1e-6)
+        out.crossing[idx] = ratio / np.maximum(expected_ratio[idx], 1e-3)
+        out.valid[idx] = inside.mean(axis=1)
+        out.ok[idx] = (usable & np.isfinite(xl).all(axis=1) & (det > 0)
+                       & np.isfinite(cov).all(axis=(1, 2)))
+    return out
+
+
+def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, reach_px: float,
+                   max_radius_px: float = np.inf):
+    """The response of each arm of each corner's two lines across +-`reach_px` (level-0
+    px) of the line: the profile across it, averaged along the arm, filtered for a
+    ridge (the scale-normalized second derivative at each of _SEARCH_SIGMAS_PX, signed)
+    or an edge (|d/du| at the smallest scale). Returns the responses (N, 2 families,
+    2 arms, scales, G), the offsets they are at (G,) in level px, and the line spacings
+    (N, 2) in level px."""
+    import cv2
+
+    n = len(x)
+    ridge = feat.model == "ridge"
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    scale = 2.0**-level
+    S = feat.sampler(level)
+    Hl = H.copy()
+    Hl[:, :2, :] *= scale
+    _, J = _map(Hl, x[:, None, :])
+    J = J[:, 0]
+    area = np.abs(J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0])
+    along = np.stack([np.linalg.norm(J[:, :, 1], axis=1), np.linalg.norm(J[:, :, 0], axis=1)], axis=1)
+    across = area[:, None] / np.maximum(along, 1e-12)
+    step_px = 0.5
+    nd = int(np.ceil(reach_px * scale / step_px))
+    sigmas = _SEARCH_SIGMAS_PX if ridge else _SEARCH_SIGMAS_PX[:1]
+    pad = int(np.ceil(3.0 * max(sigmas) / step_px))
+    grid = np.arange(-(nd + pad), nd + pad + 1) * step_px  # across, level px
+    frac_t = np.linspace(0.0, 1.0, _ARM_ALONG)
+    k = np.arange(-pad, pad + 1) * step_px
+    out = np.zeros((n, 2, 2, len(sigmas), 2 * nd + 1))
+    for family in (0, 1):
+        other = 1 - family
+        end = np.minimum(_ARM_END_CELLS * along[:, family], max_radius_px * scale)
+        t = (_ARM_GAP_PX + (end - _ARM_GAP_PX)[:, None] * frac_t) / along[:, family:family + 1]
+        t = np.concatenate([t, -t], axis=1)  # (n, 2 T) cells, both arms
+        u = grid[None, :] / across[:, family:family + 1]  # (n, G) cells across
+        pts = np.empty((n, t.shape[1], len(grid), 2))
+        pts[..., family] = x[:, family, None, None] + u[:, None, :]
+        pts[..., other] = x[:, other, None, None] + t[:, :, None]
+        p, _ = _map(Hl, pts.reshape(n, -1, 2))
+        v = _sample(S, p)[..., 0].reshape(n, 2, _ARM_ALONG, len(grid)).mean(axis=2)  # (n, arm, G)
+        flat = v.reshape(2 * n, -1).astype(np.float32)
+        for b, sigma in enumerate(sigmas):
+            g = np.exp(-0.5 * (k / sigma) ** 2)
+            g /= g.sum()
+            d1 = cv2.filter2D(flat, -1, (-k / sigma**2 * g)[None, ::-1].astype(np.float32),
+                              borderType=cv2.BORDER_REPLICATE).reshape(n, 2, -1)
+            if ridge:
+                # Scale-normalized second derivative (Lindeberg's ridge strength, gamma
+                # 3/4): a wide grout line answers at its centre, at its own scale. Less
+                # the first derivative at the same scale: an edge's flanks (a wall's
+                # foot, a rug's border) answer to the second derivative as well, but a
+                # ridge's centre has no slope.
+                d2 = cv2.filter2D(flat, -1, ((k**2 / sigma**4 - 1.0 / sigma**2) * g)[None, ::-1].astype(np.float32),
+                                  borderType=cv2.BORDER_REPLICATE).reshape(n, 2, -1)
+                r = np.sign(d2) * np.maximum(np.abs(d2) * sigma**1.5 - np.abs(d1) * sigma**0.5, 0.0)
+            else:
+                r = np.abs(d1)
+            out[:, family, :, b] = r[:, :, pad:pad + 2 * nd + 1]
+    return out, np.arange(-nd, nd + 1) * step_px, across
+
+
+def _search_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, level: int, reach_px: float,
+                  max_radius_px: float = np.inf) -> np.ndarray:
+    """Each corner's two lines found within +-`reach_px` (level-0 px) of their predicted
+    positions: the offsets of the strongest responses over both arms (_line_profiles:
+    a ridge keeps its sign along a line, an edge may not). Gauss-Newton's reach is about
+    the width of a line; a search reaches as far as asked. Returns the corrected lattice
+    positions (N, 2)."""
+    x = np.array(x0, float)
+    if len(x) == 0:
+        return x
+    for family in (0, 1):
+        response, offsets, across = _line_profiles(feat, H, x, level, reach_px, max_radius_px)
+        total = np.abs(response[:, family].sum(axis=1)).max(axis=1)  # the strongest scale
+        x[:, family] += offsets[np.argmax(total, axis=1)] / across[:, family]
+    return x
+
+
+def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(N, 2) how strongly each corner's two lines show: on the arm where it shows best,
+    the response at the line over the median of the responses farther than
+    _PRESENCE_AWAY_CELLS of a cell (and 3 px) away, within +-_PRESENCE_REACH_CELLS
+    (_line_profiles). A line that ends at the corner (a T junction) shows on one arm."""
+    n = len(x)
+    out = np.zeros((n, 2))
+    if n == 0:
+        return out
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    _, J = _map(H, x[:, None, :])
+    levels = _level_for(J[:, 0], _SEARCH_CELL_PX, feat)
+    for l in np.unique(levels):
+        idx = np.flatnonzero(levels == l)
+        reach = _PRESENCE_REACH_CELLS * float(np.median(_line_spacing_px(J[idx, 0])))
+        response, offsets, across = _line_profiles(feat, H[idx], x[idx], int(l), reach)
+        response = np.abs(response)  # (m, family, arm, scale, G)
+        c = len(offsets) // 2
+        at = response[..., c - 1:c + 2].max(axis=4)  # (m, family, arm, scale)
+        away = np.abs(offsets)[None, None, None, None, :] >= np.maximum(
+            _PRESENCE_AWAY_CELLS * across[:, :, None, None, None], 3.0)
+        away = np.broadcast_to(away, response.shape)
+        far = np.where(away, response, np.nan)
+        far = np.where(away.any(axis=4, keepdims=True), far, 0.0)
+        level_away = np.nanpercentile(far, _PRESENCE_PERCENTILE, axis=4)
+        # At the scale the line answers best on that arm (a highlight's smooth edge
+        # answers at the largest scale, a thin line at the smallest).
+        ratio = at / np.maximum(level_away, 1e-12)
+        best = np.argmax(at, axis=3)[..., None]
+        out[idx] = np.take_along_axis(ratio, best, axis=3)[..., 0].max(axis=2)
+    return out
+
+
+# A line shows at a corner when its response there is this many times the median of
+# the responses from _PRESENCE_AWAY_CELLS to _PRESENCE_REACH_CELLS of a cell away
+# (texture, highlights, the tiles' tone steps; the median, not a high percentile: a
+# wall or a rug's edge beside the line is no reason to miss it). On the moderate tile
+# renders, 95 % of the true corners reach 2 and their median is 17; nodes midway along
+# a line (one line only) stay under 6 but for the edges of rugs.
+_PRESENCE_AWAY_CELLS = 0.08
+_PRESENCE_REACH_CELLS = 0.3
+_MIN_PRESENCE = 3.0
+_PRESENCE_PERCENTILE = 50
+
+
+# Line searches reach at most this far (level px) at the level they run, with cells of
+# at least _SEARCH_CELL_PX there; ridges are sought at _SEARCH_SIGMAS_PX (level px),
+# from a thin line's width after the optics to a wide grout line near the camera.
+_SEARCH_SIGMAS_PX = (1.0, 2.0, 3.0)
+_SEARCH_REACH_PX = 6.0
+_SEARCH_CELL_PX = 16.0
+
+
 def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
                  final_level: int = 0, radius: float = 8.0, samples: int = 24,
                  iterations: int = 3, uncertainty_px=None) -> _Refined:
@@ -715,13 +1078,30 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     """
     n = len(x0)
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
-    _, J = _map(H, np.asarray(x0, float)[:, None, :])
+    x0 = np.asarray(x0, float)
+    x_prior = x0
+    _, J = _map(H, x0[:, None, :])
     start = _level_for(J[:, 0], target, feat)
     if uncertainty_px is not None:
         u = np.broadcast_to(np.asarray(uncertainty_px, float), (n,))
         start = np.minimum(start, np.maximum(0, np.ceil(np.log2(np.maximum(u, 1e-9)))).astype(int))
+        if feat.model != "point" and n:
+            # Lines are first found by a search over +-2 uncertainties, at the finest
+            # level where that is at most _SEARCH_REACH_PX level px (and the cells at
+            # least _SEARCH_CELL_PX): Gauss-Newton reaches only about a line's width.
+            reach = 2.0 * u
+            start = np.ceil(np.log2(np.maximum(reach / _SEARCH_REACH_PX, 1.0))).astype(int)
+            start = np.maximum(np.minimum(start, _level_for(J[:, 0], _SEARCH_CELL_PX, feat)), final_level)
+            x0 = x0.copy()
+            for l in np.unique(start):
+                idx = np.flatnonzero(start == l)
+                x0[idx] = _search_lines(feat, H[idx], x0[idx], int(l), float(reach[idx].max()),
+                                        max_radius_px=radius * 2.0 ** (int(l) + 1))
     start = np.maximum(start, final_level)
-    ref = _refine(feat, H, x0, iterations=iterations, samples=samples,
+    prior = {}
+    if feat.model != "point" and uncertainty_px is not None and n:
+        prior = {"prior_cells": u / np.maximum(_cell_px(J[:, 0]), 1e-9), "prior_x": x_prior}
+    ref = _refine(feat, H, x0, iterations=iterations, samples=samples, **prior,
                   level=None if uncertainty_px is None else int(start.max()),
                   target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
     if uncertainty_px is not None:
@@ -731,18 +1111,29 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             if l == start.max() or len(idx) == 0:
                 continue
             sub = _refine(feat, H[idx], np.asarray(x0, float)[idx], iterations=iterations, level=int(l),
-                          samples=samples, max_radius_px=radius * 2.0**l)
-            for name in ("pq", "cov", "asymmetry", "contrast", "snr", "crossing", "valid", "ok", "x", "offsets"):
-                getattr(ref, name)[idx] = getattr(sub, name)
+                          samples=samples, max_radius_px=radius * 2.0**l,
+                          **{k: v[idx] for k, v in prior.items()})
+            for name in _REFINED_FIELDS:
+                if getattr(sub, name) is not None:
+                    getattr(ref, name)[idx] = getattr(sub, name)
     for l in range(int(start.max()) - 1, final_level - 1, -1):
         idx = np.flatnonzero(start > l)
         if len(idx) == 0:
             continue
         sub = _refine(feat, H[idx], ref.x[idx], iterations=iterations, level=l,
-                      samples=samples, max_radius_px=radius * 2.0**l)
-        for name in ("pq", "cov", "asymmetry", "contrast", "snr", "crossing", "valid", "ok", "x", "offsets"):
-            getattr(ref, name)[idx] = getattr(sub, name)
+                      samples=samples, max_radius_px=radius * 2.0**l,
+                      **{k: v[idx] for k, v in prior.items()})
+        for name in _REFINED_FIELDS:
+            if getattr(sub, name) is not None:
+                getattr(ref, name)[idx] = getattr(sub, name)
+    if feat.model != "point" and n:
+        # Both lines must show at the corner (a line crossed by nothing gives no corner).
+        ref.lines = _line_presence(feat, H, ref.x).min(axis=1)
     return ref
+
+
+_REFINED_FIELDS = ("pq", "cov", "asymmetry", "contrast", "snr", "crossing", "valid", "ok", "x", "offsets",
+                   "line_sigma")
 
 
 _PATCH = 10  # rectified patches are _PATCH x _PATCH samples over one cell
@@ -957,11 +1348,15 @@ class _Templates:
 def _local_tests(ref: _Refined, x_start: np.ndarray, settings: _Settings) -> np.ndarray:
     """The tests a refined corner must pass on its own (see _Settings)."""
     shift = np.linalg.norm(ref.x - x_start, axis=1)
+    # Two crossing lines: from the point symmetry fit's information, or (arms models)
+    # from the edge energy of each family on its line.
+    crossing = (ref.crossing >= settings.min_crossing) if ref.lines is None else (
+        ref.lines >= _MIN_PRESENCE)
     return (
         ref.ok
         & (ref.valid >= settings.min_valid)
         & (ref.asymmetry <= settings.max_asymmetry)
-        & (ref.crossing >= settings.min_crossing)
+        & crossing
         & (ref.snr >= settings.min_snr)
         & (shift <= settings.max_shift_cells)
         & (ref.offsets <= settings.max_offset)
@@ -1128,39 +1523,360 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     ok5 = _local_tests(ref, x5, settings).reshape(P, 5).all(axis=1) & plausible
     for h in np.flatnonzero(ok5)[np.argsort(area[ok5])]:
         H = _fit_homography(five_ij, ref.pq.reshape(P, 5, 2)[h])
-        x1 = _SEED_IJ.copy()
-        cell = _cell_px(_jacobian(H, x1))
-        ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.06 * cell)
-        if not np.isfinite(ref2.pq).all():
-            continue
-        H = _fit_homography(_SEED_IJ, ref2.pq)
-        ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell)
-        ok2 = _local_tests(ref2, x1, settings)
-        # All nine, or eight when the ninth is out of the frame.
-        if ok2.sum() < 8 or (not ok2.all() and ref2.valid[~ok2].max() >= settings.min_valid):
-            continue
-        ij9, pq9 = _SEED_IJ[ok2], ref2.pq[ok2]
-        H = _fit_homography(ij9, pq9)
-        cell = _cell_px(_jacobian(H, ij9)).min()
-        if np.linalg.norm(_apply(H, ij9) - pq9, axis=1).max() > 0.08 * cell:
-            continue
+        seed = _verify_seed(feat, H, settings, first_uncertainty_cells=0.06)
+        if seed is not None:
+            return seed
+    return None
+
+
+def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
+                 first_uncertainty_cells: float) -> _Seed | None:
+    """The 3 x 3 patch of lattice nodes around node (0, 0) of the lattice H (lattice ->
+    level-0 px), refined and tested, or None.
+
+    The nine nodes are refined twice (from H, good to `first_uncertainty_cells` of a cell,
+    then from the homography through the refined ones); the patch is a seed if all nine
+    pass the local tests (eight when the ninth is out of the frame), lie on one
+    homography to 8 % of a cell, have the pattern on their lattice lines rather than half
+    a cell away, look alike, and, for a printed board, are X-corners throughout (the
+    last three for the point model; the arms models test each line at each corner).
+    """
+    x1 = _SEED_IJ.copy()
+    cell = _cell_px(_jacobian(H, x1))
+    ref2 = _refine_fine(feat, H, x1, uncertainty_px=first_uncertainty_cells * cell)
+    if not np.isfinite(ref2.pq).all():
+        return None
+    H = _fit_homography(_SEED_IJ, ref2.pq)
+    ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell)
+    ok2 = _local_tests(ref2, x1, settings)
+    # All nine, or eight when the ninth is out of the frame.
+    if ok2.sum() < 8 or (not ok2.all() and ref2.valid[~ok2].max() >= settings.min_valid):
+        return None
+    ij9, pq9 = _SEED_IJ[ok2], ref2.pq[ok2]
+    H = _fit_homography(ij9, pq9)
+    cell = _cell_px(_jacobian(H, ij9)).min()
+    if np.linalg.norm(_apply(H, ij9) - pq9, axis=1).max() > 0.08 * cell:
+        return None
+    patches, mask = _patches(feat, H, ij9)
+    templates = _Templates()
+    parity = (ij9.sum(axis=1) % 2).astype(int)
+    templates.add(patches, parity)
+    if feat.model == "point":
+        # (The arms models have tested each line at each corner already.)
         e = _line_energy(feat, H, ij9).sum(axis=0)
         contrast = e[:, 0] / np.maximum(e[:, 1], 1e-30)
         if contrast.min() < settings.min_line_contrast:
-            continue
-        patches, mask = _patches(feat, H, ij9)
-        templates = _Templates()
-        parity = (ij9.sum(axis=1) % 2).astype(int)
-        templates.add(patches, parity)
+            return None
         if _correlate(patches, mask, templates.get(parity)).min() < settings.min_correlation:
-            continue
-        if templates.alternating() and feat.kind == "gray":
-            # A printed board: a seed across its border has corners that are not X-corners.
-            passing, step = _x_corners(feat.pyr, H, ij9, with_step=True)
-            if float(np.max(step)) >= _BOARD_STEP and not passing.all():
-                continue
-        return _Seed(ij9.astype(int), pq9, H, templates)
-    return None
+            return None
+    if templates.alternating() and feat.kind == "gray":
+        # A printed board: a seed across its border has corners that are not X-corners.
+        passing, step = _x_corners(feat.pyr, H, ij9, with_step=True)
+        if float(np.max(step)) >= _BOARD_STEP and not passing.all():
+            return None
+    return _Seed(ij9.astype(int), pq9, H, templates)
+
+
+# -- seeds from line families --------------------------------------------------------
+#
+# A floor lattice is two families of equally spaced lines, each family meeting at a
+# vanishing point (at infinity when the lines are parallel in the image). Line segments
+# (cv2's LSD) vote for the two points; mapping the line through both (the lattice's
+# horizon) to infinity leaves the image an affine view of the floor, where the lines of
+# each family are parallel and equally spaced: a periodic fit of their positions gives the
+# spacing and phase, and a one-dimensional projective map (the cross-ratio of equally
+# spaced lines, floorcal.LineMap) absorbs what the estimated horizon is off by. The
+# lattice hypotheses then name the nodes to verify as seeds: every node at once, not
+# only those where corner candidates happen to cluster.
+
+# Segments shorter than this (px of the level they are found at) give no direction.
+_MIN_SEGMENT_PX = 6.0
+# A segment points at a vanishing point when the angle between them is under 1 degree,
+# or under 1.5 px over its length (short segments), and is an inlier within twice that.
+_VP_TOL_DEG = 1.0
+_VP_TOL_PX = 1.5
+_VP_SAMPLES = 400
+_VP_COUNT = 3
+# The two lattice families must cross at 15 degrees or more at the image centre.
+_MIN_FAMILY_ANGLE_DEG = 15.0
+# Segments of a family closer than this (px, across the lines) are one line: the two
+# edges of a grout line, or of a parquet's seam in the orientation field.
+_MERGE_LINES_PX = 4.0
+# A line lies on a lattice hypothesis within this (px), plus a fraction of the period for
+# the error of the estimated horizon (which makes the periods drift slowly).
+_PERIOD_TOL_PX = 2.0
+_PERIOD_SLACK = 0.06
+# Periods are tried from the differences of the positions of the strongest lines, over
+# 1 to 3 cells; the phases at the strongest lines.
+_PERIOD_LINES = 25
+_PERIOD_PHASES = 10
+_PERIOD_MAX_CELLS = 3
+# Cells narrower than this (px) do not count as support: seeds need room.
+_MIN_SUPPORT_CELL_PX = 8.0
+# Nodes tried as the centre of a seed, per hypothesis.
+_SEED_CENTRES = 6
+# The smallest cell of a seed, level-0 px.
+_MIN_SEED_CELL_PX = 12.0
+
+
+@dataclass
+class _Hypothesis:
+    H: np.ndarray  # (3, 3) lattice -> level-0 px
+    score: float  # weight (segment px) of the lines on it, penalized for gaps
+    kind: str  # the feature whose segments made it ("gray" or "orientation")
+    nodes: np.ndarray  # (K, 2) lattice nodes ranked as seed centres, best first
+
+
+def _segments(image: np.ndarray, scale: float) -> np.ndarray:
+    """LSD segments (N, 4) of a float image, as level-0 px (x0, y0, x1, y1).
+
+    The image is stretched to 8 bits between its 0.5 and 99.5 percentiles (LSD's gradient
+    thresholds are in gray levels); `scale` is the level's pixel size in level-0 px."""
+    import cv2
+
+    lo, hi = np.percentile(image, [0.5, 99.5])
+    u8 = np.clip((image - lo) * (255.0 / max(hi - lo, 1e-12)), 0, 255).astype(np.uint8)
+    found = cv2.createLineSegmentDetector(cv2.LSD_REFINE_NONE).detect(u8)[0]
+    if found is None:
+        return np.zeros((0, 4))
+    seg = found.reshape(-1, 4).astype(float)
+    length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
+    return seg[length >= _MIN_SEGMENT_PX] * scale
+
+
+def _vp_angle(v: np.ndarray, mid: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """(K, N) sine of the angle between segments (midpoints mid, unit directions d, both
+    (N, 2) normalized image coordinates) and the directions to points v (K, 3), homogeneous."""
+    u = v[:, None, :2] - mid[None] * v[:, None, 2:3]
+    cross = np.abs(u[..., 0] * d[None, :, 1] - u[..., 1] * d[None, :, 0])
+    return cross / np.maximum(np.linalg.norm(u, axis=2), 1e-300)
+
+
+def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
+    """Lattice hypotheses from segments (N, 4) in an image of `shape`, best first."""
+    hgt, wid = shape[:2]
+    centre = np.array([(wid - 1) / 2.0, (hgt - 1) / 2.0])
+    f = max(wid, hgt) / 2.0
+    if len(seg) < 8:
+        return []
+    # Normalized coordinates (centre at 0, about +-1 over the image): the homogeneous
+    # lines and points below stay well scaled, vanishing points at infinity included.
+    a = np.column_stack([(seg[:, :2] - centre) / f, np.ones(len(seg))])
+    b = np.column_stack([(seg[:, 2:] - centre) / f, np.ones(len(seg))])
+    lines = np.cross(a, b)
+    lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    mid = 0.5 * (a[:, :2] + b[:, :2])
+    d = b[:, :2] - a[:, :2]
+    length_px = np.linalg.norm(d, axis=1) * f
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    tol = np.maximum(np.sin(np.radians(_VP_TOL_DEG)), _VP_TOL_PX / length_px)
+    # Vanishing points: RANSAC over pairs of segments drawn by length, then the
+    # least-squares point of the inliers' lines; the inliers leave, the next is sought.
+    alive = np.ones(len(seg), bool)
+    points = []
+    for _ in range(_VP_COUNT):
+        idx = np.flatnonzero(alive)
+        if len(idx) < 4:
+            break
+        p = length_px[idx] / length_px[idx].sum()
+        pairs = rng.choice(idx, (_VP_SAMPLES, 2), p=p)
+        v = np.cross(lines[pairs[:, 0]], lines[pairs[:, 1]])
+        norm = np.linalg.norm(v, axis=1)
+        good = (pairs[:, 0] != pairs[:, 1]) & (norm > 1e-12)
+        if not good.any():
+            break
+        v = v[good] / norm[good, None]
+        score = ((_vp_angle(v, mid[idx], d[idx]) < tol[idx]) * length_px[idx]).sum(axis=1)
+        best = v[np.argmax(score)]
+        for _ in range(3):
+            inl = alive & (_vp_angle(best[None], mid, d)[0] < 2.0 * tol)
+            if inl.sum() < 2:
+                break
+            M = (lines[inl] * length_px[inl, None]).T @ lines[inl]
+            best = np.linalg.eigh(M)[1][:, 0]
+        inl = alive & (_vp_angle(best[None], mid, d)[0] < 2.0 * tol)
+        if inl.sum() < 4:
+            break
+        points.append((best, inl))
+        alive &= ~inl
+    out = []
+    for ka in range(len(points)):
+        for kb in range(ka + 1, len(points)):
+            hyp = _lattice_from_families(points[ka], points[kb], mid, length_px, f, centre, shape, kind)
+            if hyp is not None:
+                out.append(hyp)
+    out.sort(key=lambda h: -h.score)
+    return out
+
+
+def _family_direction(v: np.ndarray) -> np.ndarray:
+    """Direction (2,) of the lines through vanishing point v near the image centre."""
+    return v[:2] if abs(v[2]) < 1e-12 else v[:2] * np.sign(v[2])
+
+
+def _lattice_from_families(fa, fb, mid, length_px, f, centre, shape, kind) -> _Hypothesis | None:
+    """The lattice hypothesis of two families of segments (vanishing point, inlier mask)."""
+    (va, ia), (vb, ib) = fa, fb
+    da, db = _family_direction(va), _family_direction(vb)
+    cos = abs(da @ db) / max(np.linalg.norm(da) * np.linalg.norm(db), 1e-300)
+    if cos > np.cos(np.radians(_MIN_FAMILY_ANGLE_DEG)):
+        return None
+    h = np.cross(va, vb)
+    # The floor is on the side of the horizon where its segments are.
+    side = np.sign(((mid @ h[:2] + h[2]) * length_px).sum())
+    h = h * side / np.linalg.norm(h)
+    fits = []
+    for v, inl in ((va, ia), (vb, ib)):
+        fit = _family_fit(v, h, mid[inl], length_px[inl], f)
+        if fit is None:
+            return None
+        fits.append(fit)
+    H, nodes = _lattice_homography(h, fits, f, centre, shape)
+    if H is None:
+        return None
+    return _Hypothesis(H, min(fits[0][3], fits[1][3]), kind, nodes)
+
+
+def _family_fit(v, h, mid, length_px, f):
+    """Spacing of one family in the affine view: (line map (a1, c1, a), normal (2,),
+    inlier lines as (index k, u, coverage) rows, score), or None.
+
+    The family's lines through v map to parallel lines u = n . x' = const in the affine
+    view x' = x / (h . x); their positions are u_k = (a1 k + c1) / (a k + 1).
+    """
+    n = np.array([-v[1], v[0]])
+    n /= max(np.linalg.norm(n), 1e-300)
+    w = mid @ h[:2] + h[2]
+    nm = mid @ n
+    u = nm / w
+    # u per px at each segment: the gradient of u over the normalized coordinates, / f.
+    grad = n[None] / w[:, None] - nm[:, None] * h[None, :2] / w[:, None] ** 2
+    per_px = np.linalg.norm(grad, axis=1) / f
+    # Lines: segments within _MERGE_LINES_PX across the family are one.
+    order = np.argsort(u)
+    U, W, S = [], [], []
+    for k in order:
+        if U and u[k] - U[-1][-1] < _MERGE_LINES_PX * max(per_px[k], S[-1]):
+            U[-1].append(u[k])
+            W[-1].append(length_px[k])
+            S[-1] = min(S[-1], per_px[k])
+        else:
+            U.append([u[k]])
+            W.append([length_px[k]])
+            S.append(per_px[k])
+    if len(U) < MIN_LINES:
+        return None
+    U = np.array([np.average(x, weights=y) for x, y in zip(U, W)])
+    W = np.array([np.sum(y) for y in W])
+    S = np.array(S)
+    period = _periodic_fit(U, W, S)
+    if period is None:
+        return None
+    T, phase, score = period
+    fit = _line_map_fit(U, W, S, T, phase)
+    if fit is None:
+        return None
+    return fit[0], n, fit[1], score
+
+
+def _periodic_fit(U, W, S):
+    """(period, phase, score) of line positions U (L,) with weights W and u-per-px S, or None.
+
+    A line is on (T, phase) when within _PERIOD_TOL_PX (+ _PERIOD_SLACK of T) of a
+    multiple and the cells there are at least _MIN_SUPPORT_CELL_PX wide. The score is the
+    weight on it times the square of the share of the lines it predicts (between its
+    first and last supported ones) that are there: half the period would find the same
+    lines but predict twice as many.
+    """
+    top = U[np.argsort(-W)[:_PERIOD_LINES]]
+    iu = np.triu_indices(len(top), 1)
+    diff = np.abs(top[:, None] - top[None, :])[iu]
+    T = np.concatenate([diff / k for k in range(1, _PERIOD_MAX_CELLS + 1)])
+    T = T[T > 0]
+    if len(T) == 0:
+        return None
+    phases = top[:_PERIOD_PHASES]
+    Tc = T[:, None, None]
+    z = (U[None, None, :] - phases[None, :, None]) / Tc
+    k = np.round(z)
+    r = np.abs(z - k) * Tc
+    on = (r < _PERIOD_TOL_PX * S + _PERIOD_SLACK * Tc) & (Tc / S >= _MIN_SUPPORT_CELL_PX)
+    total = (on * W).sum(axis=2)
+    big = 1e12
+    ks = np.sort(np.where(on, k, big), axis=2)
+    distinct = ((np.diff(ks, axis=2) != 0) & (ks[..., 1:] < big)).sum(axis=2) + (ks[..., 0] < big)
+    span = np.max(np.where(on, k, -big), axis=2) - ks[..., 0] + 1
+    score = np.where(distinct >= MIN_LINES, total * (distinct / np.maximum(span, 1)) ** 2, 0.0)
+    a, b = np.unravel_index(np.argmax(score), score.shape)
+    if score[a, b] <= 0:
+        return None
+    return float(T[a]), float(phases[b]), float(score[a, b])
+
+
+def _line_map_fit(U, W, S, T, phase):
+    """The line map u_k = (a1 k + c1) / (a k + 1) through the lines on (T, phase):
+    ((a1, c1, a), (K, 2) rows of (k, u) of the lines on it), or None."""
+    a1, c1, a = T, phase, 0.0
+    k = np.round((U - phase) / T)
+    on = np.abs(U - phase - k * T) < _PERIOD_TOL_PX * S + _PERIOD_SLACK * T
+    for _ in range(4):
+        if len(np.unique(k[on])) < MIN_LINES:
+            return None
+        # Linear in (a1, c1, a): u (a k + 1) = a1 k + c1, weighted by length / px size.
+        kk, uu = k[on], U[on]
+        w = np.sqrt(W[on]) / S[on]
+        A = np.column_stack([kk, np.ones_like(kk), -kk * uu]) * w[:, None]
+        sol = np.linalg.lstsq(A, uu * w, rcond=None)[0]
+        if not np.isfinite(sol).all() or np.any(sol[2] * kk + 1.0 <= 0.2):
+            break
+        a1, c1, a = sol
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k = np.round((U - c1) / (a1 - a * U))
+            pred = (a1 * k + c1) / (a * k + 1.0)
+            on = np.isfinite(pred) & (a * k + 1.0 > 0.2) & (np.abs(pred - U) < _PERIOD_TOL_PX * S)
+    if len(np.unique(k[on])) < MIN_LINES or np.ptp(k[on]) > 400:
+        return None
+    return (a1, c1, a), np.column_stack([k[on], U[on]])
+
+
+def _lattice_homography(h, fits, f, centre, shape):
+    """The homography lattice -> level-0 px through the intersections of the two fitted
+    families, and the lattice nodes ranked as seed centres; (None, None) if degenerate."""
+    (ma, na, la, _), (mb, nb, lb, _) = fits
+    ka = np.arange(la[:, 0].min(), la[:, 0].max() + 1)
+    kb = np.arange(lb[:, 0].min(), lb[:, 0].max() + 1)
+    I, J = (g.ravel() for g in np.meshgrid(ka, kb, indexing="ij"))
+    ua = (ma[0] * I + ma[1]) / (ma[2] * I + 1.0)
+    ub = (mb[0] * J + mb[1]) / (mb[2] * J + 1.0)
+    N = np.array([na, nb])
+    if abs(np.linalg.det(N)) < 1e-9:
+        return None, None
+    xa = np.column_stack([ua, ub]) @ np.linalg.inv(N).T  # affine view
+    # Back from the affine view: x = h2 x' / (1 - h01 . x').
+    den = 1.0 - xa @ h[:2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        px = h[2] * xa / den[:, None] * f + centre
+    hgt, wid = shape[:2]
+    inside = (np.isfinite(px).all(axis=1) & (den * h[2] > 0) & (px[:, 0] >= 0) & (px[:, 0] <= wid - 1)
+              & (px[:, 1] >= 0) & (px[:, 1] <= hgt - 1))
+    ij = np.column_stack([I, J])[inside]
+    if len(np.unique(ij[:, 0])) < 2 or len(np.unique(ij[:, 1])) < 2:
+        return None, None
+    H = _fit_homography(ij, px[inside])
+    if not np.isfinite(H).all() or abs(np.linalg.det(H[:2, :2])) < 1e-12 * np.abs(H).max() ** 2:
+        return None, None
+    # Seed centres: nodes whose 3 x 3 lies in the frame with cells of _MIN_SEED_CELL_PX,
+    # ranked by how many of the 6 lines through the 3 x 3 were seen, then by cell size.
+    seen_a = np.isin(ij[:, 0:1] + np.array([-1, 0, 1]), la[:, 0]).sum(axis=1)
+    seen_b = np.isin(ij[:, 1:2] + np.array([-1, 0, 1]), lb[:, 0]).sum(axis=1)
+    nb9 = (ij[:, None, :] + _SEED_IJ[None].astype(int)).reshape(-1, 2)
+    p9 = _apply(H, nb9).reshape(-1, 9, 2)
+    cell = _cell_px(_jacobian(H, ij))
+    fits_frame = ((p9[..., 0] >= 0) & (p9[..., 0] <= wid - 1) & (p9[..., 1] >= 0)
+                  & (p9[..., 1] <= hgt - 1)).all(axis=1) & (cell >= _MIN_SEED_CELL_PX)
+    order = np.lexsort((-cell, -(seen_a + seen_b)))
+    order = order[fits_frame[order]]
+    return H, ij[order]
 
 
 # -- the lattice ---------------------------------------------------------------------
@@ -1278,6 +1994,9 @@ def _to_lattice(H: np.ndarray, pq: np.ndarray) -> np.ndarray:
     return _apply(np.linalg.inv(H), pq)
 
 
+_DEBUG = None
+
+
 def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: int = 100_000):
     """Grow the lattice ring by ring from a seed; returns the grid and the round count."""
     grid = _Grid()
@@ -1337,9 +2056,15 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         parity = front.sum(axis=1) % 2
         corr = _correlate(patches, mask, templates.get(parity))
         med = float(np.median(correlations))
-        ok &= corr >= max(settings.min_correlation, med - margin)
+        if feat.model == "point":
+            # Like the corners found so far. (Crossings of grout lines, seen on their
+            # arms, vary too much for a template: a T junction, a tile's texture.)
+            ok &= corr >= max(settings.min_correlation, med - margin)
         if x_corners and ok.any():
             ok[ok] = _x_corners(feat.pyr, H, ref.x[ok])
+        if _DEBUG is not None:
+            _DEBUG.append(dict(front=front, ref=ref, x0=x0, corr=corr, med=med, margin=margin, local=local,
+                               contrast_min=settings.min_contrast_ratio * float(np.median(contrasts)), ok=ok.copy(), H=H))
         grid.set(front[ok], _ACCEPTED, ref.pq[ok])
         grid.set(front[~ok], _REJECTED)
         templates.add(patches[ok], parity[ok])
@@ -1363,62 +2088,271 @@ class _Lattice:
     x_corners: bool = False
 
 
-def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> tuple[_Pyramid, _Lattice | None]:
-    from scipy.spatial import cKDTree
+def _orientation_image(pyr: _Pyramid, level: int) -> np.ndarray:
+    """The grain orientation at `level`, projected on its principal axis over the image:
+    the two kinds of parquet block come out light and dark, like a checkerboard."""
+    import cv2
 
-    pyr = _Pyramid(gray, _noise_sigma(gray))
-    first = max(0, int(np.ceil(np.log2(max(gray.shape) / 1024.0))))
-    t = time.perf_counter()
-    cand = _candidates(pyr, first, first + 4, per_level=200)
-    diagnostics["candidates"] = int(len(cand.pq))
-    diagnostics["time_candidates_s"] = time.perf_counter() - t
-    trees = {}
-    for l in np.unique(cand.level):
-        sel = np.flatnonzero(cand.level == l)
-        trees[l] = (cKDTree(cand.pq[sel]), sel)
-    best: _Lattice | None = None
-    tried = grown = 0
-    t = time.perf_counter()
-    # The grain is measured at the candidates' finest level: finer levels of a 12 MP photo
-    # would cost more than they show.
-    features = [_Feature(pyr, "gray"), _Feature(pyr, "orientation", base=first)]
-    # The strongest candidates of each level first, coarse levels first, the two
-    # features taking turns.
-    queues = []
-    ranked = np.lexsort((-cand.level, cand.rank))
-    for feat in features:
-        queues.append([(feat, int(k)) for k in ranked])
-    attempts = [item for pair in zip(*queues) for item in pair]
-    for feat, c in attempts:
-        if tried >= settings.max_seed_attempts:
-            break
-        if best is not None:
-            u = np.round(_to_lattice(best.H, cand.pq[c][None])).astype(int)
-            if (np.abs(u - best.ij).sum(axis=1) <= 1).any():
-                continue
-        if np.isnan(_cached_directions(feat, cand, c)).any():
-            continue  # no two line directions around it: not a corner
-        tried += 1
-        seed = _seed_rays(feat, cand, trees, c, settings)
-        if seed is None:
-            continue
+    F = pyr.level(level)
+    o1, o2 = _orientation_field(F, pyr.level_noise(level))
+    o1, o2 = cv2.pyrDown(o1), cv2.pyrDown(o2)
+    v = np.stack([o1.ravel(), o2.ravel()], axis=1).astype(float)
+    axis = np.linalg.eigh(v.T @ v)[1][:, -1]
+    return (o1 * axis[0] + o2 * axis[1]).astype(np.float32)
+
+
+def _hypotheses(pyr: _Pyramid, first: int, rng) -> list:
+    """Lattice hypotheses from the segments of the gray image at level `first` and of the
+    orientation image one level coarser (the grain is resolved at `first`, the blocks'
+    edges are smoother one level up), best first within each, the two taking turns."""
+    gray = _line_hypotheses(_segments(pyr.level(first), 2.0**first), pyr.shape(0), "gray", rng)
+    orientation = _line_hypotheses(_segments(_orientation_image(pyr, first), 2.0 ** (first + 1)),
+                                   pyr.shape(0), "orientation", rng)
+    out = []
+    for k in range(max(len(gray), len(orientation))):
+        out += [h[k] for h in (gray, orientation) if k < len(h)]
+    return out
+
+
+def _translated(H: np.ndarray, node) -> np.ndarray:
+    """H with its lattice origin moved to `node`."""
+    T = np.eye(3)
+    T[:2, 2] = node
+    return H @ T
+
+
+class _Search:
+    """The lattices grown so far, and the best."""
+
+    def __init__(self, pyr, shape, settings):
+        self.pyr, self.shape, self.settings = pyr, shape, settings
+        self.best: _Lattice | None = None
+        self.grown = 0
+        self.tried = 0
+
+    def covered(self, pq: np.ndarray) -> bool:
+        """Whether image point pq (2,) is within a node of the best lattice's corners."""
+        if self.best is None:
+            return False
+        u = np.round(_to_lattice(self.best.H, np.asarray(pq, float)[None])).astype(int)
+        return bool((np.abs(u - self.best.ij).sum(axis=1) <= 1).any())
+
+    def grow(self, feat: _Feature, seed: _Seed) -> None:
         growing = feat.with_lattice(seed.H)
         if growing is not feat:
             # Re-measure the seed in the lattice frame it defines.
             patches, _ = _patches(growing, seed.H, seed.ij.astype(float))
             seed.templates = _Templates()
             seed.templates.add(patches, seed.ij.sum(axis=1) % 2)
-        grid, rounds = _grow(growing, gray.shape, seed, settings)
-        grown += 1
+        grid, rounds = _grow(growing, self.shape, seed, self.settings)
+        self.grown += 1
         ij, pq = grid.accepted()
-        if best is None or len(ij) > len(best.ij):
-            best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates, grid.x_corners)
-        if len(best.ij) >= MIN_CORNERS or grown >= 3:
+        if self.best is None or len(ij) > len(self.best.ij):
+            self.best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates,
+                                 grid.x_corners)
+
+    def done(self) -> bool:
+        return (self.best is not None and len(self.best.ij) >= MIN_CORNERS) or self.grown >= 3
+
+
+# Line hypotheses tried, and the uncertainty of their nodes (cells) when refined as seeds.
+_MAX_HYPOTHESES = 6
+_HYPOTHESIS_UNCERTAINTY_CELLS = 0.15
+
+
+def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> tuple[_Pyramid, _Lattice | None]:
+    from scipy.spatial import cKDTree
+
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    first = max(0, int(np.ceil(np.log2(max(gray.shape) / 1024.0))))
+    # The grain is measured at the candidates' finest level: finer levels of a 12 MP photo
+    # would cost more than they show.
+    features = {"gray": _Feature(pyr, "gray"), "orientation": _Feature(pyr, "orientation", base=first)}
+    search = _Search(pyr, gray.shape, settings)
+    t = time.perf_counter()
+    hypotheses = _hypotheses(pyr, first, np.random.default_rng(0))
+    diagnostics["hypotheses"] = len(hypotheses)
+    diagnostics["time_hypotheses_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    for hyp in hypotheses[:_MAX_HYPOTHESES]:
+        for node in hyp.nodes[:_SEED_CENTRES]:
+            if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
+                continue
+            search.tried += 1
+            H = _translated(hyp.H, node)
+            feat = features[hyp.kind]
+            if feat.kind == "gray":
+                # X-corners (a printed board) are located by point symmetry; crossing
+                # lines (grout), each on its own arms.
+                passing, step = _x_corners(pyr, H, _SEED_IJ, with_step=True)
+                board = passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP
+                feat = feat.with_model("point" if board else "ridge")
+            seed = _verify_seed(feat, H, settings,
+                                first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
+            if seed is not None:
+                search.grow(feat, seed)
+                break
+        if search.done():
             break
-    diagnostics["seeds_tried"] = tried
-    diagnostics["lattices_grown"] = grown
-    diagnostics["time_growth_s"] = time.perf_counter() - t
-    return pyr, best
+    diagnostics["time_line_seeds_s"] = time.perf_counter() - t
+    if not search.done():
+        # Seeds around corner candidates: a small board among other lines, a floor whose
+        # lines LSD does not find.
+        t = time.perf_counter()
+        cand = _candidates(pyr, first, first + 4, per_level=200)
+        diagnostics["candidates"] = int(len(cand.pq))
+        diagnostics["time_candidates_s"] = time.perf_counter() - t
+        trees = {}
+        for l in np.unique(cand.level):
+            sel = np.flatnonzero(cand.level == l)
+            trees[l] = (cKDTree(cand.pq[sel]), sel)
+        t = time.perf_counter()
+        # The strongest candidates of each level first, coarse levels first, the two
+        # features taking turns.
+        ranked = np.lexsort((-cand.level, cand.rank))
+        queues = [[(feat, int(k)) for k in ranked] for feat in features.values()]
+        attempts = [item for pair in zip(*queues) for item in pair]
+        for feat, c in attempts:
+            if search.tried >= settings.max_seed_attempts or search.done():
+                break
+            if search.covered(cand.pq[c]):
+                continue
+            if np.isnan(_cached_directions(feat, cand, c)).any():
+                continue  # no two line directions around it: not a corner
+            search.tried += 1
+            seed = _seed_rays(feat, cand, trees, c, settings)
+            if seed is not None:
+                search.grow(feat, seed)
+        diagnostics["time_candidate_seeds_s"] = time.perf_counter() - t
+    diagnostics["seeds_tried"] = search.tried
+    diagnostics["lattices_grown"] = search.grown
+    return pyr, search.best
+
+
+# -- consistency ------------------------------------------------------------------
+#
+# A corner with a wrong index (a grout corner slid to a neighbouring crossing, a corner
+# found on a wall's foot instead of the row hidden under it) bends a calibration
+# silently. Before they are returned, every corner is checked against the homography of
+# its neighbours on the lattice (fitted without it, so that a lens's distortion, smooth
+# over a few cells, stays in the model), and against the homography of the whole
+# lattice (a region whose indices slipped by a cell is locally consistent, but not
+# globally). A doubtful corner is dropped rather than kept.
+
+# Neighbours: the corners within this many cells (Chebyshev distance), at least
+# _CHECK_MIN_NEIGHBOURS of them (else the window widens once, else the corner goes).
+_CHECK_RADIUS = 2
+_CHECK_MIN_NEIGHBOURS = 8
+# A corner goes when its squared Mahalanobis distance from its neighbours' prediction
+# exceeds this (chi-square with 2 dof: p = 3e-4), in units of the median over the
+# lattice when the stated covariances turn out too small (JPEG's correlated noise).
+_CHECK_CHI2 = 16.0
+# ... or when it is farther than this from the whole lattice's homography (cells): lens
+# distortion moves corners by a few hundredths of a cell, a slipped index by one.
+_CHECK_GLOBAL_CELLS = 0.25
+
+
+def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, alive: np.ndarray,
+                           radius: int):
+    """Each corner's position (N, 2) predicted by the homography of its alive neighbours
+    within `radius` cells (weighted least squares on their pixel errors: a DLT, then two
+    Gauss-Newton steps), and the prediction's covariance (N, 2, 2) from that fit; NaN
+    where there are fewer than _CHECK_MIN_NEIGHBOURS."""
+    n = len(ij)
+    pred = np.full((n, 2), np.nan)
+    pcov = np.full((n, 2, 2), np.nan)
+    lo = ij.min(axis=0) - radius
+    size = ij.max(axis=0) - lo + radius + 1
+    table = np.full(tuple(size), -1)
+    table[tuple((ij[alive] - lo).T)] = np.flatnonzero(alive)
+    d = np.array([(a, b) for a in range(-radius, radius + 1) for b in range(-radius, radius + 1)
+                  if (a, b) != (0, 0)], float)
+    k = ij[:, None, :] - lo + d[None].astype(int)
+    nb = table[k[..., 0], k[..., 1]]  # (n, K) neighbour index or -1
+    have = nb >= 0
+    sel = np.flatnonzero(have.sum(axis=1) >= _CHECK_MIN_NEIGHBOURS)
+    if len(sel) == 0:
+        return pred, pcov
+    have, nb = have[sel], np.where(have[sel], nb[sel], 0)
+    m, K = have.shape
+    var = np.trace(cov, axis1=1, axis2=2) / 2.0  # isotropic weights, px^2
+    P = pq[nb]  # (m, K, 2)
+    w = np.where(have, 1.0 / np.maximum(var[nb], 1e-12), 0.0)
+    # Pixels relative to the neighbours' centroid, over their spread: well conditioned.
+    wsum = w.sum(axis=1, keepdims=True)
+    c = (w[..., None] * P).sum(axis=1) / wsum
+    s = np.sqrt((w * ((P - c[:, None]) ** 2).sum(axis=2)).sum(axis=1) / wsum[:, 0]) + 1e-12
+    b = (P - c[:, None]) / s[:, None, None]
+    wn = w * s[:, None] ** 2  # weights in those units
+    a = np.broadcast_to(d, b.shape)
+    sw = np.sqrt(wn)
+    A = np.zeros((m, 2 * K, 9))
+    A[:, 0::2, 0:2], A[:, 0::2, 2] = a, 1.0
+    A[:, 0::2, 6:8], A[:, 0::2, 8] = -b[..., :1] * a, -b[..., 0]
+    A[:, 1::2, 3:5], A[:, 1::2, 5] = a, 1.0
+    A[:, 1::2, 6:8], A[:, 1::2, 8] = -b[..., 1:] * a, -b[..., 1]
+    A *= np.repeat(sw, 2, axis=1)[..., None]
+    h = np.linalg.svd(A, full_matrices=False)[2][:, -1]
+    h = h / np.where(np.abs(h[:, 8:]) > 1e-12, h[:, 8:], 1e-12)
+    theta = h[:, :8]
+    for it in range(3):
+        u = theta[:, None, 0] * a[..., 0] + theta[:, None, 1] * a[..., 1] + theta[:, None, 2]
+        v = theta[:, None, 3] * a[..., 0] + theta[:, None, 4] * a[..., 1] + theta[:, None, 5]
+        q = theta[:, None, 6] * a[..., 0] + theta[:, None, 7] * a[..., 1] + 1.0
+        q = np.where(np.abs(q) > 1e-9, q, 1e-9)
+        pu, pv = u / q, v / q
+        J = np.zeros((m, K, 2, 8))
+        J[..., 0, 0], J[..., 0, 1], J[..., 0, 2] = a[..., 0] / q, a[..., 1] / q, 1.0 / q
+        J[..., 1, 3], J[..., 1, 4], J[..., 1, 5] = a[..., 0] / q, a[..., 1] / q, 1.0 / q
+        J[..., 0, 6], J[..., 0, 7] = -pu * a[..., 0] / q, -pu * a[..., 1] / q
+        J[..., 1, 6], J[..., 1, 7] = -pv * a[..., 0] / q, -pv * a[..., 1] / q
+        Jw = (J * sw[..., None, None]).reshape(m, 2 * K, 8)
+        N = np.matmul(Jw.transpose(0, 2, 1), Jw) + 1e-12 * np.eye(8)
+        if it == 2:
+            break
+        e = (np.stack([pu, pv], axis=-1) - b) * sw[..., None]
+        theta = theta - np.linalg.solve(N, np.matmul(Jw.transpose(0, 2, 1), e.reshape(m, -1, 1)))[..., 0]
+    # At lattice offset (0, 0): (theta2, theta5); its Jacobian picks those parameters.
+    g = np.zeros((m, 2, 8))
+    g[:, 0, 2] = g[:, 1, 5] = 1.0
+    C = np.matmul(np.matmul(g, _inverse(N)), g.transpose(0, 2, 1))
+    pred[sel] = c + theta[:, [2, 5]] * s[:, None]
+    pcov[sel] = C * s[:, None, None] ** 2
+    return pred, pcov
+
+
+def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """(N,) which corners agree with their neighbours and with the whole lattice."""
+    n = len(ij)
+    alive = np.ones(n, bool)
+    if n == 0:
+        return alive
+    while alive.sum() > 0:
+        pred, pcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS)
+        missing = alive & ~np.isfinite(pred).all(axis=1)
+        if missing.any():
+            wide, wcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS + 1)
+            pred[missing], pcov[missing] = wide[missing], wcov[missing]
+        alone = alive & ~np.isfinite(pred).all(axis=1)
+        checked = alive & ~alone
+        r = np.where(checked[:, None], pq - pred, 0.0)
+        total = np.where(checked[:, None, None], cov + pcov, np.eye(2))
+        z2 = np.einsum("na,nab,nb->n", r, _inverse(total), r)
+        scale = max(1.0, float(np.median(z2[checked])) / 1.386) if checked.any() else 1.0
+        bad = checked & (z2 > _CHECK_CHI2 * scale)
+        drop = alone | (bad & (z2 > 4.0 * _CHECK_CHI2 * scale))
+        if bad.any():
+            drop[np.argmax(np.where(bad, z2, -np.inf))] = True
+        if not drop.any():
+            break
+        alive &= ~drop
+    if alive.sum() >= 4:
+        sel = np.flatnonzero(alive)
+        H = _fit_lattice(ij[sel], pq[sel])
+        cell = _cell_px(_jacobian(H, ij[sel].astype(float)))
+        far = np.linalg.norm(_apply(H, ij[sel]) - pq[sel], axis=1) > _CHECK_GLOBAL_CELLS * cell
+        alive[sel[far]] = False
+    return alive
 
 
 # -- the floor frame -----------------------------------------------------------------
@@ -1642,7 +2576,8 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
             f"no floor grid found in the {shape[1]} x {shape[0]} px image: "
             + ("no 3 x 3 patch of lattice corners anywhere" if best is None else
                f"the best lattice has only {found} corners")
-            + f" ({diagnostics.get('candidates', 0)} candidate corners examined; "
+            + f" ({diagnostics.get('hypotheses', 0)} line-family hypotheses and "
+            f"{diagnostics.get('candidates', 0)} candidate corners examined; "
             f"at least {MIN_CORNERS} corners in a lattice of {MIN_LINES} x {MIN_LINES} lines are needed)",
             found=found, expected=MIN_CORNERS,
         )
@@ -1657,6 +2592,10 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
     ij, pq, cov = best.ij[keep], ref.pq[keep], ref.cov[keep]
+    cov = cov * _COVARIANCE_SCALE[feat.kind] + _COVARIANCE_FLOOR_PX2 * np.eye(2)
+    consistent = _consistent(ij, pq, cov)
+    diagnostics["dropped_inconsistent"] = int((~consistent).sum())
+    ij, pq, cov = ij[consistent], pq[consistent], cov[consistent]
     diagnostics["time_refine_s"] = time.perf_counter() - t
     lines = min(len(np.unique(ij[:, 0])), len(np.unique(ij[:, 1]))) if len(ij) else 0
     if len(ij) < MIN_CORNERS or lines < MIN_LINES:
@@ -1670,7 +2609,6 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     residual = float(np.sqrt(np.mean(np.sum((_apply(H, ij) - pq) ** 2, axis=1))))
     grid_ij, H_grid = _floor_frame(ij, pq, H, shape)
     order = np.lexsort((grid_ij[:, 1], grid_ij[:, 0]))
-    cov = cov * _COVARIANCE_SCALE[feat.kind] + _COVARIANCE_FLOOR_PX2 * np.eye(2)
     kind = _kind(pyr, feat, best.templates, H, ij)
     diagnostics.update({"corners": int(len(ij)), "feature": feat.kind, "rounds": int(best.rounds),
                         "x_corners": bool(best.x_corners),
