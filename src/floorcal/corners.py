@@ -962,6 +962,8 @@ def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, rea
     frac_t = np.linspace(0.0, 1.0, _ARM_ALONG)
     k = np.arange(-pad, pad + 1) * step_px
     out = np.zeros((n, 2, 2, len(sigmas), 2 * nd + 1))
+    structure = np.zeros_like(out)
+    floor = np.zeros(len(sigmas))
     for family in (0, 1):
         other = 1 - family
         end = np.minimum(_ARM_END_CELLS * along[:, family], max_radius_px * scale)
@@ -972,26 +974,46 @@ def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, rea
         pts[..., family] = x[:, family, None, None] + u[:, None, :]
         pts[..., other] = x[:, other, None, None] + t[:, :, None]
         p, _ = _map(Hl, pts.reshape(n, -1, 2))
-        v = _sample(S, p)[..., 0].reshape(n, 2, _ARM_ALONG, len(grid)).mean(axis=2)  # (n, arm, G)
+        hgt, wid = S.shape[:2]
+        inside = ((p[..., 0] >= 0) & (p[..., 0] <= wid - 1) & (p[..., 1] >= 0) & (p[..., 1] <= hgt - 1))
+        inside = inside.reshape(n, 2, _ARM_ALONG, len(grid))
+        # The profile along the part of the arm inside the frame; none where under half is.
+        count = inside.sum(axis=2)
+        v = (_sample(S, p)[..., 0].reshape(n, 2, _ARM_ALONG, len(grid)) * inside).sum(axis=2) / np.maximum(count, 1)
+        outside = (count < _ARM_ALONG / 2).astype(np.float32)
         flat = v.reshape(2 * n, -1).astype(np.float32)
         for b, sigma in enumerate(sigmas):
             g = np.exp(-0.5 * (k / sigma) ** 2)
             g /= g.sum()
             d1 = cv2.filter2D(flat, -1, (-k / sigma**2 * g)[None, ::-1].astype(np.float32),
                               borderType=cv2.BORDER_REPLICATE).reshape(n, 2, -1)
+            k1 = -k / sigma**2 * g
             if ridge:
                 # Scale-normalized second derivative (Lindeberg's ridge strength, gamma
                 # 3/4): a wide grout line answers at its centre, at its own scale. Less
                 # the first derivative at the same scale: an edge's flanks (a wall's
                 # foot, a rug's border) answer to the second derivative as well, but a
                 # ridge's centre has no slope.
-                d2 = cv2.filter2D(flat, -1, ((k**2 / sigma**4 - 1.0 / sigma**2) * g)[None, ::-1].astype(np.float32),
+                k2 = (k**2 / sigma**4 - 1.0 / sigma**2) * g
+                d2 = cv2.filter2D(flat, -1, k2[None, ::-1].astype(np.float32),
                                   borderType=cv2.BORDER_REPLICATE).reshape(n, 2, -1)
                 r = np.sign(d2) * np.maximum(np.abs(d2) * sigma**1.5 - np.abs(d1) * sigma**0.5, 0.0)
+                st = np.abs(d2) * sigma**1.5 + np.abs(d1) * sigma**0.5
+                # What the pixel noise alone gives (mean |.| of a Gaussian of that
+                # standard deviation, the profile averaged over _ARM_ALONG samples).
+                floor[b] = 0.8 * (np.linalg.norm(k2) * sigma**1.5 + np.linalg.norm(k1) * sigma**0.5)
             else:
-                r = np.abs(d1)
+                r = st = np.abs(d1)
+                floor[b] = 0.8 * np.linalg.norm(k1)
+            # No response where the filter reaches beyond the frame (the border's
+            # replicated pixels make edges of their own).
+            reach_out = cv2.dilate(outside.reshape(2 * n, -1), np.ones((1, 2 * int(np.ceil(3 * sigma / step_px)) + 1),
+                                                                        np.uint8)).reshape(n, 2, -1) > 0
+            r = np.where(reach_out, 0.0, r)
             out[:, family, :, b] = r[:, :, pad:pad + 2 * nd + 1]
-    return out, np.arange(-nd, nd + 1) * step_px, across
+            structure[:, family, :, b] = st[:, :, pad:pad + 2 * nd + 1]
+    floor *= feat.noise(level) / np.sqrt(_ARM_ALONG)
+    return out, np.arange(-nd, nd + 1) * step_px, across, structure, floor
 
 
 def _search_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, level: int, reach_px: float,
@@ -1005,7 +1027,7 @@ def _search_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, level: int, rea
     if len(x) == 0:
         return x
     for family in (0, 1):
-        response, offsets, across = _line_profiles(feat, H, x, level, reach_px, max_radius_px)
+        response, offsets, across, _, _ = _line_profiles(feat, H, x, level, reach_px, max_radius_px)
         total = np.abs(response[:, family].sum(axis=1)).max(axis=1)  # the strongest scale
         x[:, family] += offsets[np.argmax(total, axis=1)] / across[:, family]
     return x
@@ -1022,20 +1044,25 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
         return out
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
     _, J = _map(H, x[:, None, :])
-    levels = _level_for(J[:, 0], _SEARCH_CELL_PX, feat)
+    # At the finest level the feature has (a thin line is faint at coarse ones), in
+    # groups of similar reach.
+    finest = feat.base if feat.kind == "orientation" else 0
+    spacing = _line_spacing_px(J[:, 0])
+    levels = np.full(n, finest) + 100 * np.floor(np.log2(np.maximum(spacing, 1.0))).astype(int)
     for l in np.unique(levels):
         idx = np.flatnonzero(levels == l)
-        reach = _PRESENCE_REACH_CELLS * float(np.median(_line_spacing_px(J[idx, 0])))
-        response, offsets, across = _line_profiles(feat, H[idx], x[idx], int(l), reach)
+        reach = _PRESENCE_REACH_CELLS * float(np.max(spacing[idx]))
+        response, offsets, across, structure, floor = _line_profiles(feat, H[idx], x[idx], finest, reach)
         response = np.abs(response)  # (m, family, arm, scale, G)
         c = len(offsets) // 2
         at = response[..., c - 1:c + 2].max(axis=4)  # (m, family, arm, scale)
         away = np.abs(offsets)[None, None, None, None, :] >= np.maximum(
             _PRESENCE_AWAY_CELLS * across[:, :, None, None, None], 3.0)
         away = np.broadcast_to(away, response.shape)
-        far = np.where(away, response, np.nan)
+        far = np.where(away, structure, np.nan)
         far = np.where(away.any(axis=4, keepdims=True), far, 0.0)
-        level_away = np.nanpercentile(far, _PRESENCE_PERCENTILE, axis=4)
+        # All structure away from the line (ridges, edges) counts, and the noise's.
+        level_away = np.maximum(np.nanpercentile(far, _PRESENCE_PERCENTILE, axis=4), floor)
         # At the scale the line answers best on that arm (a highlight's smooth edge
         # answers at the largest scale, a thin line at the smallest).
         ratio = at / np.maximum(level_away, 1e-12)
@@ -2157,7 +2184,7 @@ class _Search:
 
 # Line hypotheses tried, and the uncertainty of their nodes (cells) when refined as seeds.
 _MAX_HYPOTHESES = 6
-_HYPOTHESIS_UNCERTAINTY_CELLS = 0.15
+_HYPOTHESIS_UNCERTAINTY_CELLS = 0.04
 
 
 def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> tuple[_Pyramid, _Lattice | None]:
@@ -2248,8 +2275,9 @@ _CHECK_MIN_NEIGHBOURS = 8
 # lattice when the stated covariances turn out too small (JPEG's correlated noise).
 _CHECK_CHI2 = 16.0
 # ... or when it is farther than this from the whole lattice's homography (cells): lens
-# distortion moves corners by a few hundredths of a cell, a slipped index by one.
-_CHECK_GLOBAL_CELLS = 0.25
+# distortion moves corners by a few hundredths of a cell (at most 0.05 on the real
+# photos tried), a slipped index by one, a row slid onto a wall's foot by a fifth.
+_CHECK_GLOBAL_CELLS = 0.1
 
 
 def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, alive: np.ndarray,
@@ -2346,12 +2374,17 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
         if not drop.any():
             break
         alive &= ~drop
-    if alive.sum() >= 4:
+    # The whole lattice: the worst corner farther than _CHECK_GLOBAL_CELLS from the
+    # homography of all goes, until none is (a slipped edge row bends a homography of
+    # its own few rows, not that of all).
+    while alive.sum() > 4:
         sel = np.flatnonzero(alive)
         H = _fit_lattice(ij[sel], pq[sel])
         cell = _cell_px(_jacobian(H, ij[sel].astype(float)))
-        far = np.linalg.norm(_apply(H, ij[sel]) - pq[sel], axis=1) > _CHECK_GLOBAL_CELLS * cell
-        alive[sel[far]] = False
+        off = np.linalg.norm(_apply(H, ij[sel]) - pq[sel], axis=1) / cell
+        if off.max() <= _CHECK_GLOBAL_CELLS:
+            break
+        alive[sel[np.argmax(off)]] = False
     return alive
 
 
