@@ -557,7 +557,7 @@ def _inverse(A: np.ndarray) -> np.ndarray:
 def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
             target: float = 12.0, samples: int = 24, iterations: int = 4,
             level: int | None = None, max_radius_px: float = np.inf,
-            prior_cells=None, prior_x=None) -> _Refined:
+            prior_cells=None, prior_x=None, line_scale_px=None) -> _Refined:
     """Move each corner to the centre of symmetry of the floor pattern around it.
 
     The floor pattern is symmetric under a half turn about each lattice corner x: the
@@ -587,6 +587,9 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     prior_cells, prior_x : (N,) and (N, 2) arrays, optional
         For the arms models: a Gaussian prior on the corner, centred on prior_x (default
         x0) with this standard deviation (cells).
+    line_scale_px : (N, 2) array, optional
+        For the arms models: each line's scale (level-0 px), which sets the profile's
+        extent across it.
 
     Notes
     -----
@@ -602,7 +605,8 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     """
     if feat.model != "point":
         return _refine_arms(feat, H, x0, target=target, iterations=iterations, level=level,
-                            max_radius_px=max_radius_px, prior_cells=prior_cells, prior_x=prior_x)
+                            max_radius_px=max_radius_px, prior_cells=prior_cells, prior_x=prior_x,
+                            line_scale_px=line_scale_px)
     n = len(x0)
     out = _Refined(np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full(n, np.inf),
                    np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool))
@@ -753,19 +757,26 @@ _ARM_END_CELLS = 0.45
 _ARM_ACROSS_CELLS = 0.1
 _ARM_ACROSS_MIN_PX = 4.0
 _ARM_ACROSS_MAX_PX = 10.0
+# ... or three times the line's scale, when a search found it, but at least this (px).
+_ARM_ACROSS_MIN_PX_SCALED = 2.5
 _ARM_ALONG = 8
 _ARM_PAIRS = 6
 # Prior on each line's turn about the corner, relative to the lattice homography (cells
 # of across offset per cell along): a line seen on one arm only takes its direction
 # from the lattice, within this.
 _ARM_TURN_SIGMA = 0.05
+# An arm fitting this many times worse than the other arm of its line (residual over
+# profile variance, and at least _ARM_DROP_MIN) is left out.
+_ARM_DROP_RATIO = 3.0
+_ARM_DROP_MIN = 0.1
 # Arms: (family, sign); family 0 is the line i = const (its across coordinate is i).
 _ARMS = ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0))
 
 
 def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
                  iterations: int = 4, level: int | None = None,
-                 max_radius_px: float = np.inf, prior_cells=None, prior_x=None) -> _Refined:
+                 max_radius_px: float = np.inf, prior_cells=None, prior_x=None,
+                 line_scale_px=None) -> _Refined:
     """Locate each corner as the crossing of its two lattice lines, each fitted to the
     profile across it on its arms (see _refine for the parameters and the result).
 
@@ -817,8 +828,15 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         Hl = H[idx].copy()
         Hl[:, :2, :] *= scale
         acr_px, alo_px = across[idx] * scale, along[idx] * scale
-        half = np.clip(_ARM_ACROSS_CELLS * acr_px, _ARM_ACROSS_MIN_PX, _ARM_ACROSS_MAX_PX)
-        half = np.minimum(half, 0.5 * max_radius_px * scale + 0.0 * half)
+        if line_scale_px is None:
+            half = np.clip(_ARM_ACROSS_CELLS * acr_px, _ARM_ACROSS_MIN_PX, _ARM_ACROSS_MAX_PX)
+        else:
+            # Three times the line's own scale (the search's, level-0 px, widened by the
+            # pyramid's smoothing at this level): room for the line, not for what is
+            # beside it (a wall's foot, a rug's border).
+            width = np.sqrt((np.asarray(line_scale_px, float)[idx] * scale) ** 2 + 0.5**2)
+            half = np.clip(3.0 * width + 0.5, _ARM_ACROSS_MIN_PX_SCALED, _ARM_ACROSS_MAX_PX)
+        half = np.minimum(half, 0.5 * max_radius_px * scale)
         start = np.full((m, 2), _ARM_GAP_PX)
         end = np.minimum(_ARM_END_CELLS * alo_px, max_radius_px * scale)
         usable = (end - start >= 2.0).all(axis=1)
@@ -875,6 +893,19 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
                 spread = np.sqrt(_weighted_median(e**2, w) / 0.455 + (2.0 * noise_l) ** 2)
                 u = e / (_TUKEY_C * spread[:, None])
                 w = w * np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
+                # An arm that reaches a wall's foot, a chair leg or a rug's edge is not
+                # symmetric about the line: when one arm of a line fits far worse than
+                # the other, the line is taken from the other (and the lattice's turn).
+                vals = np.stack([value[:, arm == a] for a in range(4)], axis=1)  # (m, 4, T*P)
+                ea = np.stack([e[:, arm == a] for a in range(4)], axis=1)
+                wa = np.stack([w[:, arm == a] for a in range(4)], axis=1)
+                var_a = vals.var(axis=2) + (2.0 * noise_l) ** 2
+                fit_a = (wa * ea**2).sum(axis=2) / np.maximum(wa.sum(axis=2), 1e-12) / var_a
+                for a, b in ((0, 1), (2, 3)):
+                    worse = np.where(fit_a[:, a] > fit_a[:, b], a, b)
+                    ratio = np.maximum(fit_a[:, a], fit_a[:, b]) / np.maximum(np.minimum(fit_a[:, a], fit_a[:, b]), 1e-12)
+                    drop = (ratio > _ARM_DROP_RATIO) & (np.maximum(fit_a[:, a], fit_a[:, b]) > _ARM_DROP_MIN)
+                    w = np.where(drop[:, None] & (arm[None] == worse[:, None]), 0.0, w)
             Rw = rows * w[..., None]
             A = np.matmul(Rw.transpose(0, 2, 1), rows)
             lam = prior * spread**2
@@ -1022,15 +1053,19 @@ def _search_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, level: int, rea
     positions: the offsets of the strongest responses over both arms (_line_profiles:
     a ridge keeps its sign along a line, an edge may not). Gauss-Newton's reach is about
     the width of a line; a search reaches as far as asked. Returns the corrected lattice
-    positions (N, 2)."""
+    positions (N, 2) and each line's scale (N, 2), level-0 px."""
     x = np.array(x0, float)
+    width = np.full((len(x), 2), _SEARCH_SIGMAS_PX[0] * 2.0**level)
     if len(x) == 0:
-        return x
+        return x, width
     for family in (0, 1):
         response, offsets, across, _, _ = _line_profiles(feat, H, x, level, reach_px, max_radius_px)
-        total = np.abs(response[:, family].sum(axis=1)).max(axis=1)  # the strongest scale
-        x[:, family] += offsets[np.argmax(total, axis=1)] / across[:, family]
-    return x
+        total = np.abs(response[:, family].sum(axis=1))  # (n, scale, G)
+        flat = total.reshape(len(x), -1).argmax(axis=1)
+        best_scale, best_offset = np.unravel_index(flat, total.shape[1:])
+        x[:, family] += offsets[best_offset] / across[:, family]
+        width[:, family] = np.asarray(_SEARCH_SIGMAS_PX)[best_scale] * 2.0**level
+    return x, width
 
 
 def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -1120,14 +1155,16 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             start = np.ceil(np.log2(np.maximum(reach / _SEARCH_REACH_PX, 1.0))).astype(int)
             start = np.maximum(np.minimum(start, _level_for(J[:, 0], _SEARCH_CELL_PX, feat)), final_level)
             x0 = x0.copy()
+            widths = np.zeros((n, 2))
             for l in np.unique(start):
                 idx = np.flatnonzero(start == l)
-                x0[idx] = _search_lines(feat, H[idx], x0[idx], int(l), float(reach[idx].max()),
-                                        max_radius_px=radius * 2.0 ** (int(l) + 1))
+                x0[idx], widths[idx] = _search_lines(feat, H[idx], x0[idx], int(l), float(reach[idx].max()),
+                                                     max_radius_px=radius * 2.0 ** (int(l) + 1))
     start = np.maximum(start, final_level)
     prior = {}
     if feat.model != "point" and uncertainty_px is not None and n:
-        prior = {"prior_cells": u / np.maximum(_cell_px(J[:, 0]), 1e-9), "prior_x": x_prior}
+        prior = {"prior_cells": u / np.maximum(_cell_px(J[:, 0]), 1e-9), "prior_x": x_prior,
+                 "line_scale_px": widths}
     ref = _refine(feat, H, x0, iterations=iterations, samples=samples, **prior,
                   level=None if uncertainty_px is None else int(start.max()),
                   target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
@@ -1633,6 +1670,9 @@ _MERGE_LINES_PX = 4.0
 # the error of the estimated horizon (which makes the periods drift slowly).
 _PERIOD_TOL_PX = 2.0
 _PERIOD_SLACK = 0.06
+# Once the line map is fitted, lines are on it within _PERIOD_TOL_PX and this fraction of
+# a period (a grout line's two edges either side of its centre).
+_LINE_MAP_SLACK = 0.03
 # Periods are tried from the differences of the positions of the strongest lines, over
 # 1 to 3 cells; the phases at the strongest lines.
 _PERIOD_LINES = 25
@@ -1842,28 +1882,38 @@ def _periodic_fit(U, W, S):
 
 def _line_map_fit(U, W, S, T, phase):
     """The line map u_k = (a1 k + c1) / (a k + 1) through the lines on (T, phase):
-    ((a1, c1, a), (K, 2) rows of (k, u) of the lines on it), or None."""
+    ((a1, c1, a), (K, 2) rows of (k, u) of the lattice lines seen), or None.
+
+    The lines near each k (the two edges of a grout line, a seam's two sides) are merged
+    into their weighted mean before the fit; lines are on the map within _PERIOD_TOL_PX
+    plus _LINE_MAP_SLACK of a period."""
     a1, c1, a = T, phase, 0.0
     k = np.round((U - phase) / T)
     on = np.abs(U - phase - k * T) < _PERIOD_TOL_PX * S + _PERIOD_SLACK * T
+    rows = None
     for _ in range(4):
-        if len(np.unique(k[on])) < MIN_LINES:
+        ks = np.unique(k[on])
+        if len(ks) < MIN_LINES:
             return None
+        Uk = np.array([np.average(U[on & (k == v)], weights=W[on & (k == v)]) for v in ks])
+        Wk = np.array([W[on & (k == v)].sum() for v in ks])
+        Sk = np.array([S[on & (k == v)].min() for v in ks])
+        rows = np.column_stack([ks, Uk])
         # Linear in (a1, c1, a): u (a k + 1) = a1 k + c1, weighted by length / px size.
-        kk, uu = k[on], U[on]
-        w = np.sqrt(W[on]) / S[on]
-        A = np.column_stack([kk, np.ones_like(kk), -kk * uu]) * w[:, None]
-        sol = np.linalg.lstsq(A, uu * w, rcond=None)[0]
-        if not np.isfinite(sol).all() or np.any(sol[2] * kk + 1.0 <= 0.2):
+        w = np.sqrt(Wk) / Sk
+        A = np.column_stack([ks, np.ones_like(ks), -ks * Uk]) * w[:, None]
+        sol = np.linalg.lstsq(A, Uk * w, rcond=None)[0]
+        if not np.isfinite(sol).all() or np.any(sol[2] * ks + 1.0 <= 0.2):
             break
         a1, c1, a = sol
         with np.errstate(divide="ignore", invalid="ignore"):
             k = np.round((U - c1) / (a1 - a * U))
             pred = (a1 * k + c1) / (a * k + 1.0)
-            on = np.isfinite(pred) & (a * k + 1.0 > 0.2) & (np.abs(pred - U) < _PERIOD_TOL_PX * S)
-    if len(np.unique(k[on])) < MIN_LINES or np.ptp(k[on]) > 400:
+            on = (np.isfinite(pred) & (a * k + 1.0 > 0.2)
+                  & (np.abs(pred - U) < _PERIOD_TOL_PX * S + _LINE_MAP_SLACK * abs(a1)))
+    if rows is None or len(rows) < MIN_LINES or np.ptp(rows[:, 0]) > 400:
         return None
-    return (a1, c1, a), np.column_stack([k[on], U[on]])
+    return (a1, c1, a), rows
 
 
 def _lattice_homography(h, fits, f, centre, shape):
@@ -2248,6 +2298,13 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                 continue  # no two line directions around it: not a corner
             search.tried += 1
             seed = _seed_rays(feat, cand, trees, c, settings)
+            if seed is not None and feat.kind == "gray":
+                passing, step = _x_corners(pyr, seed.H, seed.ij.astype(float), with_step=True)
+                if not (passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP):
+                    # Not a printed board: crossing lines, located on their arms.
+                    feat = feat.with_model("ridge")
+                    seed = _verify_seed(feat, _translated(seed.H, seed.ij[0]), settings,
+                                        first_uncertainty_cells=0.02)
             if seed is not None:
                 search.grow(feat, seed)
         diagnostics["time_candidate_seeds_s"] = time.perf_counter() - t
