@@ -854,7 +854,12 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         xl = x[idx].copy()
         x_prior = (xl if prior_x is None else np.asarray(prior_x, float)[idx]).copy()
         turn = np.zeros((m, 2))
-        nu = np.zeros((m, 4))
+        # Nuisance terms (m, K, q): per arm, a ridge's tone difference (the two tiles
+        # beside it) or an edge's mid level.
+        D = np.broadcast_to((arm[:, None] == np.arange(4)[None]).astype(float), (m, K, 4))
+        q = D.shape[2]
+        npar = 4 + q
+        nu = np.zeros((m, q))
         prior = 1.0 / _ARM_TURN_SIGMA**2
         pos_prior = (np.zeros(m) if prior_cells is None else
                      1.0 / np.maximum(np.broadcast_to(np.asarray(prior_cells, float), (n,))[idx], 1e-6) ** 2)
@@ -881,13 +886,13 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             gm = sm[..., 1:2] * Jm[..., 0, :] + sm[..., 2:3] * Jm[..., 1, :]
             g = gp - gm if symmetric else gp + gm
             value = sp[..., 0] - sm[..., 0] if symmetric else sp[..., 0] + sm[..., 0]
-            rows = np.zeros((m, K, 8))
+            rows = np.zeros((m, K, npar))
             rows[..., 0] = g[..., 0]
             rows[..., 1] = g[..., 1]
             rows[..., 2] = np.where(f0[None], g[..., 0] * t, 0.0)
             rows[..., 3] = np.where(f0[None], 0.0, g[..., 1] * t)
-            rows[..., 4 + arm] = -1.0
-            e = value - nu[:, arm]
+            rows[..., 4:] = -D
+            e = value - np.matmul(D, nu[..., None])[..., 0]
             w = inside.astype(float)
             if it > 0:
                 spread = np.sqrt(_weighted_median(e**2, w) / 0.455 + (2.0 * noise_l) ** 2)
@@ -911,7 +916,7 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             lam = prior * spread**2
             A[:, 2, 2] += lam
             A[:, 3, 3] += lam
-            A += np.eye(8) * (1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] + 1e-30)
+            A += np.eye(npar) * (1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] + 1e-30)
             Ainv = _inverse(A)  # the data and the turns' prior: the covariance's
             if it == iterations:
                 break
@@ -937,7 +942,7 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         var = (w2 * (values - mean[:, None]) ** 2).sum(axis=1) / np.maximum(w2.sum(axis=1), 1e-12)
         rss = (w * e**2).sum(axis=1)
         k_eff = wsum**2 / np.maximum((w**2).sum(axis=1), 1e-30)
-        s2 = rss / np.maximum(wsum, 1e-30) * k_eff / np.maximum(k_eff - 8.0, 1.0)
+        s2 = rss / np.maximum(wsum, 1e-30) * k_eff / np.maximum(k_eff - npar, 1.0)
         B = np.matmul((rows * (w**2)[..., None]).transpose(0, 2, 1), rows)
         cov_x = s2[:, None, None] * np.matmul(np.matmul(Ainv, B), Ainv)[:, :2, :2]
         pq, Jc = _map(Hl, xl[:, None, :])
@@ -2301,10 +2306,12 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             if seed is not None and feat.kind == "gray":
                 passing, step = _x_corners(pyr, seed.H, seed.ij.astype(float), with_step=True)
                 if not (passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP):
-                    # Not a printed board: crossing lines, located on their arms.
-                    feat = feat.with_model("ridge")
-                    seed = _verify_seed(feat, _translated(seed.H, seed.ij[0]), settings,
-                                        first_uncertainty_cells=0.02)
+                    # Not a printed board: crossing lines are located on their arms (a
+                    # parquet's block corners, by their symmetry, if they are not lines).
+                    ridge = _verify_seed(feat.with_model("ridge"), seed.H, settings,
+                                         first_uncertainty_cells=0.02)
+                    if ridge is not None:
+                        feat, seed = feat.with_model("ridge"), ridge
             if seed is not None:
                 search.grow(feat, seed)
         diagnostics["time_candidate_seeds_s"] = time.perf_counter() - t
