@@ -2338,10 +2338,13 @@ _CHECK_MIN_NEIGHBOURS = 8
 # exceeds this (chi-square with 2 dof: p = 3e-4), in units of the median over the
 # lattice when the stated covariances turn out too small (JPEG's correlated noise).
 _CHECK_CHI2 = 16.0
-# ... or when it is farther than this from the whole lattice's homography (cells): lens
-# distortion moves corners by a few hundredths of a cell (at most 0.05 on the real
-# photos tried), a slipped index by one, a row slid onto a wall's foot by a fifth.
-_CHECK_GLOBAL_CELLS = 0.1
+# ... or when it is too far from the whole lattice's homography: beyond 5 robust
+# standard deviations of the corners' distances from it (chi-square, 2 dof: p = 4e-6)
+# and beyond 3 % of a cell and 1 px (a slipped index is a cell off, a row slid onto a
+# wall's foot a fifth of one).
+_CHECK_GLOBAL_SIGMAS = 5.0
+_CHECK_GLOBAL_CELLS = 0.03
+_CHECK_GLOBAL_MIN_PX = 1.0
 
 
 def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, alive: np.ndarray,
@@ -2438,17 +2441,22 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
         if not drop.any():
             break
         alive &= ~drop
-    # The whole lattice: the worst corner farther than _CHECK_GLOBAL_CELLS from the
-    # homography of all goes, until none is (a slipped edge row bends a homography of
-    # its own few rows, not that of all).
+    # The whole lattice: the worst corner too far from the homography of all goes,
+    # until none is (a slipped edge row, or a corner at the lattice's rim, bends a
+    # homography of its own few neighbours, not that of all). Too far: beyond
+    # _CHECK_GLOBAL_SIGMAS robust standard deviations of all the corners' distances
+    # (lens distortion makes them a pixel or more on real photos), and beyond
+    # _CHECK_GLOBAL_CELLS of a cell and _CHECK_GLOBAL_MIN_PX.
     while alive.sum() > 4:
         sel = np.flatnonzero(alive)
         H = _fit_lattice(ij[sel], pq[sel])
         cell = _cell_px(_jacobian(H, ij[sel].astype(float)))
-        off = np.linalg.norm(_apply(H, ij[sel]) - pq[sel], axis=1) / cell
-        if off.max() <= _CHECK_GLOBAL_CELLS:
+        off = np.linalg.norm(_apply(H, ij[sel]) - pq[sel], axis=1)
+        sigma = np.sqrt(np.median(off**2) / 1.386)
+        bound = np.maximum(np.maximum(_CHECK_GLOBAL_SIGMAS * sigma, _CHECK_GLOBAL_CELLS * cell), _CHECK_GLOBAL_MIN_PX)
+        if (off <= bound).all():
             break
-        alive[sel[np.argmax(off)]] = False
+        alive[sel[np.argmax(off / bound)]] = False
     return alive
 
 
