@@ -1091,7 +1091,7 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
     levels = np.full(n, finest) + 100 * np.floor(np.log2(np.maximum(spacing, 1.0))).astype(int)
     for l in np.unique(levels):
         idx = np.flatnonzero(levels == l)
-        reach = _PRESENCE_REACH_CELLS * float(np.max(spacing[idx]))
+        reach = min(_PRESENCE_REACH_CELLS * float(np.max(spacing[idx])), _PRESENCE_REACH_MAX_PX)
         response, offsets, across, structure, floor = _line_profiles(feat, H[idx], x[idx], finest, reach)
         response = np.abs(response)  # (m, family, arm, scale, G)
         c = len(offsets) // 2
@@ -1099,10 +1099,12 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
         away = np.abs(offsets)[None, None, None, None, :] >= np.maximum(
             _PRESENCE_AWAY_CELLS * across[:, :, None, None, None], 3.0)
         away = np.broadcast_to(away, response.shape)
-        far = np.where(away, structure, np.nan)
-        far = np.where(away.any(axis=4, keepdims=True), far, 0.0)
-        # All structure away from the line (ridges, edges) counts, and the noise's.
-        level_away = np.maximum(np.nanpercentile(far, _PRESENCE_PERCENTILE, axis=4), floor)
+        # The median of all structure away from the line (ridges, edges), and at least
+        # the noise's.
+        far = np.sort(np.where(away, structure, np.inf), axis=4)
+        count = away.sum(axis=4)
+        middle = np.take_along_axis(far, np.maximum(count - 1, 0)[..., None] // 2, axis=4)[..., 0]
+        level_away = np.maximum(np.where(count > 0, middle, 0.0), floor)
         # At the scale the line answers best on that arm (a highlight's smooth edge
         # answers at the largest scale, a thin line at the smallest).
         ratio = at / np.maximum(level_away, 1e-12)
@@ -1119,8 +1121,8 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
 # a line (one line only) stay under 6 but for the edges of rugs.
 _PRESENCE_AWAY_CELLS = 0.08
 _PRESENCE_REACH_CELLS = 0.3
+_PRESENCE_REACH_MAX_PX = 16.0
 _MIN_PRESENCE = 3.0
-_PRESENCE_PERCENTILE = 50
 
 
 # Line searches reach at most this far (level px) at the level they run, with cells of
@@ -1373,8 +1375,9 @@ class _Settings:
     min_asymmetry_bound: float = 0.05
     # Growth refines down to this pyramid level (0: full resolution).
     growth_level: int = 0
-    # Seeds tried before the image is declared gridless.
-    max_seed_attempts: int = 150
+    # Seeds around corner candidates tried, after the other seeds, before the image is
+    # declared gridless.
+    max_seed_attempts: int = 60
     # Largest brightness offset between opposite quadrants, over the window's standard
     # deviation: a lattice corner has its opposite cells alike (up to tile shades); the
     # corner of a board's border, a black square against a white margin, has not.
@@ -1613,7 +1616,7 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     x1 = _SEED_IJ.copy()
     cell = _cell_px(_jacobian(H, x1))
     ref2 = _refine_fine(feat, H, x1, uncertainty_px=first_uncertainty_cells * cell)
-    if not np.isfinite(ref2.pq).all():
+    if not np.isfinite(ref2.pq).all() or _local_tests(ref2, x1, settings).sum() < 8:
         return None
     H = _fit_homography(_SEED_IJ, ref2.pq)
     ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell)
@@ -1664,7 +1667,9 @@ _MIN_SEGMENT_PX = 6.0
 # or under 1.5 px over its length (short segments), and is an inlier within twice that.
 _VP_TOL_DEG = 1.0
 _VP_TOL_PX = 1.5
-_VP_SAMPLES = 400
+_VP_SAMPLES = 200
+# At most this many segments (the longest) take part.
+_MAX_SEGMENTS = 400
 _VP_COUNT = 3
 # The two lattice families must cross at 15 degrees or more at the image centre.
 _MIN_FAMILY_ANGLE_DEG = 15.0
@@ -1680,13 +1685,13 @@ _PERIOD_SLACK = 0.06
 _LINE_MAP_SLACK = 0.03
 # Periods are tried from the differences of the positions of the strongest lines, over
 # 1 to 3 cells; the phases at the strongest lines.
-_PERIOD_LINES = 25
-_PERIOD_PHASES = 10
+_PERIOD_LINES = 16
+_PERIOD_PHASES = 8
 _PERIOD_MAX_CELLS = 3
 # Cells narrower than this (px) do not count as support: seeds need room.
 _MIN_SUPPORT_CELL_PX = 8.0
 # Nodes tried as the centre of a seed, per hypothesis.
-_SEED_CENTRES = 6
+_SEED_CENTRES = 4
 # The smallest cell of a seed, level-0 px.
 _MIN_SEED_CELL_PX = 12.0
 
@@ -1713,7 +1718,8 @@ def _segments(image: np.ndarray, scale: float) -> np.ndarray:
         return np.zeros((0, 4))
     seg = found.reshape(-1, 4).astype(float)
     length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
-    return seg[length >= _MIN_SEGMENT_PX] * scale
+    order = np.argsort(-length)[:_MAX_SEGMENTS]
+    return seg[order[length[order] >= _MIN_SEGMENT_PX]] * scale
 
 
 def _vp_angle(v: np.ndarray, mid: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -2134,13 +2140,14 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             settings.max_asymmetry)), max_shift_cells=settings.max_growth_shift_cells)
         ok = _local_tests(ref, x0, local)
         ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
-        patches, mask = _patches(feat, H, ref.x)
         parity = front.sum(axis=1) % 2
-        corr = _correlate(patches, mask, templates.get(parity))
-        med = float(np.median(correlations))
+        corr, med = np.ones(len(front)), 1.0
         if feat.model == "point":
             # Like the corners found so far. (Crossings of grout lines, seen on their
             # arms, vary too much for a template: a T junction, a tile's texture.)
+            patches, mask = _patches(feat, H, ref.x)
+            corr = _correlate(patches, mask, templates.get(parity))
+            med = float(np.median(correlations))
             ok &= corr >= max(settings.min_correlation, med - margin)
         if x_corners and ok.any():
             ok[ok] = _x_corners(feat.pyr, H, ref.x[ok])
@@ -2149,7 +2156,8 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
                                contrast_min=settings.min_contrast_ratio * float(np.median(contrasts)), ok=ok.copy(), H=H))
         grid.set(front[ok], _ACCEPTED, ref.pq[ok])
         grid.set(front[~ok], _REJECTED)
-        templates.add(patches[ok], parity[ok])
+        if feat.model == "point":
+            templates.add(patches[ok], parity[ok])
         contrasts.extend(ref.contrast[ok][:100])
         correlations.extend(corr[ok][:100])
         asymmetries.extend(ref.asymmetry[ok][:100])
@@ -2183,17 +2191,15 @@ def _orientation_image(pyr: _Pyramid, level: int) -> np.ndarray:
     return (o1 * axis[0] + o2 * axis[1]).astype(np.float32)
 
 
-def _hypotheses(pyr: _Pyramid, first: int, rng) -> list:
-    """Lattice hypotheses from the segments of the gray image at level `first` and of the
-    orientation image one level coarser (the grain is resolved at `first`, the blocks'
-    edges are smoother one level up), best first within each, the two taking turns."""
-    gray = _line_hypotheses(_segments(pyr.level(first), 2.0**first), pyr.shape(0), "gray", rng)
-    orientation = _line_hypotheses(_segments(_orientation_image(pyr, first), 2.0 ** (first + 1)),
-                                   pyr.shape(0), "orientation", rng)
-    out = []
-    for k in range(max(len(gray), len(orientation))):
-        out += [h[k] for h in (gray, orientation) if k < len(h)]
-    return out
+def _hypotheses(pyr: _Pyramid, first: int, kind: str, rng) -> list:
+    """Lattice hypotheses from the segments of the gray image at level `first`
+    (kind "gray") or of the orientation image one level coarser ("orientation": the
+    grain is resolved at `first`, the blocks' edges are smoother one level up)."""
+    if kind == "gray":
+        seg = _segments(pyr.level(first), 2.0**first)
+    else:
+        seg = _segments(_orientation_image(pyr, first), 2.0 ** (first + 1))
+    return _line_hypotheses(seg, pyr.shape(0), kind, rng)
 
 
 def _translated(H: np.ndarray, node) -> np.ndarray:
@@ -2238,11 +2244,27 @@ class _Search:
 
 
 # Line hypotheses tried, and the uncertainty of their nodes (cells) when refined as seeds.
-_MAX_HYPOTHESES = 6
+_MAX_HYPOTHESES = 4
 _HYPOTHESIS_UNCERTAINTY_CELLS = 0.04
 
 
+def _is_board(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> bool:
+    """Whether the nodes are a printed board's X-corners (in the plain gray image)."""
+    passing, step = _x_corners(pyr, H, np.asarray(ij, float), with_step=True)
+    return bool(passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP)
+
+
+# Printed boards are sought first among this many of the strongest saddles of the gray
+# image (their X-corners are the strongest there); a board among other lines (a floor's
+# own) seldom makes line hypotheses of its own.
+_BOARD_CANDIDATES = 30
+
+
 def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> tuple[_Pyramid, _Lattice | None]:
+    """Seeds, and the lattice grown from the best. In turn, until a lattice of
+    MIN_CORNERS is grown: a printed board among the strongest saddles; the line
+    hypotheses of the gray image (tiles, boards); those of the orientation image
+    (parquet); seeds around the other corner candidates."""
     from scipy.spatial import cKDTree
 
     pyr = _Pyramid(gray, _noise_sigma(gray))
@@ -2251,67 +2273,81 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     # would cost more than they show.
     features = {"gray": _Feature(pyr, "gray"), "orientation": _Feature(pyr, "orientation", base=first)}
     search = _Search(pyr, gray.shape, settings)
+    rng = np.random.default_rng(0)
+    diagnostics["hypotheses"] = 0
+
     t = time.perf_counter()
-    hypotheses = _hypotheses(pyr, first, np.random.default_rng(0))
-    diagnostics["hypotheses"] = len(hypotheses)
-    diagnostics["time_hypotheses_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    for hyp in hypotheses[:_MAX_HYPOTHESES]:
-        for node in hyp.nodes[:_SEED_CENTRES]:
-            if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
-                continue
-            search.tried += 1
-            H = _translated(hyp.H, node)
-            feat = features[hyp.kind]
-            if feat.kind == "gray":
-                # X-corners (a printed board) are located by point symmetry; crossing
-                # lines (grout), each on its own arms.
-                passing, step = _x_corners(pyr, H, _SEED_IJ, with_step=True)
-                board = passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP
-                feat = feat.with_model("point" if board else "ridge")
-            seed = _verify_seed(feat, H, settings,
-                                first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
-            if seed is not None:
-                search.grow(feat, seed)
-                break
+    cand = _candidates(pyr, first, first + 4, per_level=200)
+    diagnostics["candidates"] = int(len(cand.pq))
+    trees = {}
+    for l in np.unique(cand.level):
+        sel = np.flatnonzero(cand.level == l)
+        trees[l] = (cKDTree(cand.pq[sel]), sel)
+    ranked = np.lexsort((-cand.level, cand.rank))
+    saddles = [int(k) for k in ranked if cand.kind[k] == 0][:_BOARD_CANDIDATES]
+    tried_candidates = set()
+    for c in saddles:
         if search.done():
             break
-    diagnostics["time_line_seeds_s"] = time.perf_counter() - t
+        tried_candidates.add(("gray", c))
+        if search.covered(cand.pq[c]) or np.isnan(_cached_directions(features["gray"], cand, c)).any():
+            continue
+        search.tried += 1
+        seed = _seed_rays(features["gray"], cand, trees, c, settings)
+        if seed is not None and _is_board(pyr, seed.H, seed.ij):
+            search.grow(features["gray"], seed)
+    diagnostics["time_board_seeds_s"] = time.perf_counter() - t
+
+    for kind in ("gray", "orientation"):
+        if search.done():
+            break
+        t = time.perf_counter()
+        hypotheses = _hypotheses(pyr, first, kind, rng)
+        diagnostics["hypotheses"] += len(hypotheses)
+        for hyp in hypotheses[:_MAX_HYPOTHESES]:
+            for node in hyp.nodes[:_SEED_CENTRES]:
+                if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
+                    continue
+                search.tried += 1
+                H = _translated(hyp.H, node)
+                feat = features[hyp.kind]
+                if feat.kind == "gray":
+                    # X-corners (a printed board) are located by point symmetry;
+                    # crossing lines (grout), each on its own arms.
+                    feat = feat.with_model("point" if _is_board(pyr, H, _SEED_IJ) else "ridge")
+                seed = _verify_seed(feat, H, settings,
+                                    first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
+                if seed is not None:
+                    search.grow(feat, seed)
+                    break
+            if search.done():
+                break
+        diagnostics[f"time_{kind}_lines_s"] = time.perf_counter() - t
+
     if not search.done():
-        # Seeds around corner candidates: a small board among other lines, a floor whose
-        # lines LSD does not find.
-        t = time.perf_counter()
-        cand = _candidates(pyr, first, first + 4, per_level=200)
-        diagnostics["candidates"] = int(len(cand.pq))
-        diagnostics["time_candidates_s"] = time.perf_counter() - t
-        trees = {}
-        for l in np.unique(cand.level):
-            sel = np.flatnonzero(cand.level == l)
-            trees[l] = (cKDTree(cand.pq[sel]), sel)
-        t = time.perf_counter()
-        # The strongest candidates of each level first, coarse levels first, the two
+        # Seeds around the other corner candidates: a floor whose lines LSD does not
+        # find. The strongest of each level first, coarse levels first, the two
         # features taking turns.
-        ranked = np.lexsort((-cand.level, cand.rank))
+        t = time.perf_counter()
         queues = [[(feat, int(k)) for k in ranked] for feat in features.values()]
         attempts = [item for pair in zip(*queues) for item in pair]
+        budget = search.tried + settings.max_seed_attempts
         for feat, c in attempts:
-            if search.tried >= settings.max_seed_attempts or search.done():
+            if search.tried >= budget or search.done():
                 break
-            if search.covered(cand.pq[c]):
+            if (feat.kind, c) in tried_candidates or search.covered(cand.pq[c]):
                 continue
             if np.isnan(_cached_directions(feat, cand, c)).any():
                 continue  # no two line directions around it: not a corner
             search.tried += 1
             seed = _seed_rays(feat, cand, trees, c, settings)
-            if seed is not None and feat.kind == "gray":
-                passing, step = _x_corners(pyr, seed.H, seed.ij.astype(float), with_step=True)
-                if not (passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP):
-                    # Not a printed board: crossing lines are located on their arms (a
-                    # parquet's block corners, by their symmetry, if they are not lines).
-                    ridge = _verify_seed(feat.with_model("ridge"), seed.H, settings,
-                                         first_uncertainty_cells=0.02)
-                    if ridge is not None:
-                        feat, seed = feat.with_model("ridge"), ridge
+            if seed is not None and feat.kind == "gray" and not _is_board(pyr, seed.H, seed.ij):
+                # Not a printed board: crossing lines are located on their arms (a
+                # parquet's block corners, by their symmetry, if they are not lines).
+                ridge = _verify_seed(feat.with_model("ridge"), seed.H, settings,
+                                     first_uncertainty_cells=0.02)
+                if ridge is not None:
+                    feat, seed = feat.with_model("ridge"), ridge
             if seed is not None:
                 search.grow(feat, seed)
         diagnostics["time_candidate_seeds_s"] = time.perf_counter() - t
@@ -2630,10 +2666,20 @@ def _grain_alternation(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> float:
 _PARQUET_ALTERNATION = 0.3
 
 
-def _kind(pyr, feat, templates, H, ij) -> str:
-    if feat.kind == "orientation" or _grain_alternation(pyr, H, ij) > _PARQUET_ALTERNATION:
+def _kind(pyr, lattice: _Lattice, H, ij) -> str:
+    """"checkerboard" for a printed board's X-corners, "parquet" where the grain turns
+    from cell to cell, "tiles" otherwise."""
+    if lattice.x_corners:
+        return "checkerboard"
+    if lattice.feature.kind == "orientation" or _grain_alternation(pyr, H, ij) > _PARQUET_ALTERNATION:
         return "parquet"
-    return "checkerboard" if templates.alternating() else "tiles"
+    if lattice.feature.model == "ridge":
+        return "tiles"
+    return "checkerboard" if lattice.templates.alternating() else "tiles"
+
+
+# Corners nearer the frame's edge than this (px) are left out.
+_EDGE_PX = 1.5
 
 
 def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
@@ -2696,6 +2742,11 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
+    # A corner at the frame's edge has its window cut in half, and may be one whose true
+    # place is just outside.
+    height, width = shape[:2]
+    keep &= ((ref.pq[:, 0] >= _EDGE_PX) & (ref.pq[:, 0] <= width - 1 - _EDGE_PX)
+             & (ref.pq[:, 1] >= _EDGE_PX) & (ref.pq[:, 1] <= height - 1 - _EDGE_PX))
     ij, pq, cov = best.ij[keep], ref.pq[keep], ref.cov[keep]
     cov = cov * _COVARIANCE_SCALE[feat.kind] + _COVARIANCE_FLOOR_PX2 * np.eye(2)
     consistent = _consistent(ij, pq, cov)
@@ -2714,7 +2765,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     residual = float(np.sqrt(np.mean(np.sum((_apply(H, ij) - pq) ** 2, axis=1))))
     grid_ij, H_grid = _floor_frame(ij, pq, H, shape)
     order = np.lexsort((grid_ij[:, 1], grid_ij[:, 0]))
-    kind = _kind(pyr, feat, best.templates, H, ij)
+    kind = _kind(pyr, best, H, ij)
     diagnostics.update({"corners": int(len(ij)), "feature": feat.kind, "rounds": int(best.rounds),
                         "x_corners": bool(best.x_corners),
                         "time_total_s": time.perf_counter() - start})
