@@ -182,6 +182,7 @@ def test_corners_beyond_the_wall_are_hidden_and_show_the_wall():
         difficulty="easy",
         seed=1,
         wall={"normal": [1, 0], "offset": 350.0, "paint": blue},
+        resolvable_sigmas=0.0,  # the geometry alone
     )
     beyond = r.corners_xy[:, 0] >= 350.0
     assert beyond.sum() >= 5 and (~beyond).sum() >= 5
@@ -240,12 +241,48 @@ def test_occluded_corners_are_covered():
 
 def test_horizon_in_view():
     camera = Camera(height=40.0, pitch_deg=12.0, focal_px=250.0, size=(320, 240), yaw_deg=30.0)
-    r = render(camera, "parquet", 20.0, difficulty="hard", seed=6, wall=None)
+    r = render(camera, "parquet", 20.0, difficulty="hard", seed=6, wall=None, resolvable_sigmas=0.0)
     A, B, C = r.floor_map.horizon()
     q_horizon = -(A * 160.0 + C) / B
     assert 5 < q_horizon < 235  # the horizon crosses the frame
     assert (r.corners_pq[:, 1] > q_horizon).all()
     assert r.step_px.min() >= 1.0 and (~r.visible).any() and r.visible.sum() >= 10
+
+
+def test_blurred_away_corners_are_not_visible():
+    """A corner is visible only where both its lines show above the noise: the far grout
+    under 4 px of defocus does not, the same floor in focus does, and the near floor
+    shows either way."""
+    camera = Camera(height=60.0, pitch_deg=20.0, focal_px=320.0, size=(320, 240), yaw_deg=12.0)
+    options = dict(wall=None, furniture=[], rug=False, missing_grout=0.0, grout_width=0.6,
+                   tile_colour=[0.85, 0.85, 0.82], grout_colour=[0.4, 0.4, 0.4])
+    sharp = ground_truth(camera, "tiles", 30.0, difficulty="moderate", seed=4, defocus_px=0.0, **options)
+    blurred = ground_truth(camera, "tiles", 30.0, difficulty="moderate", seed=4, defocus_px=4.0, **options)
+    np.testing.assert_array_equal(sharp["visible_geometric"], blurred["visible_geometric"])
+    geometric = sharp["visible_geometric"]
+    assert geometric.sum() >= 50
+    assert sharp["visible"].sum() >= 0.95 * geometric.sum()
+    assert blurred["visible"].sum() <= 0.5 * sharp["visible"].sum()
+    far = geometric & (sharp["pq"][:, 1] < 80)
+    near = geometric & (sharp["pq"][:, 1] > 160) & (sharp["clearance_px"] > 15)  # (3 PSF widths)
+    assert far.sum() >= 20 and near.sum() >= 3
+    assert (blurred["contrast_sigmas"][far] < sharp["contrast_sigmas"][far]).all()
+    assert blurred["visible"][far].mean() < 0.4 and blurred["visible"][near].all()
+    # The test can be switched off: the geometric definition.
+    off = ground_truth(camera, "tiles", 30.0, difficulty="moderate", seed=4, defocus_px=4.0,
+                       resolvable_sigmas=0.0, **options)
+    np.testing.assert_array_equal(off["visible"], geometric)
+
+
+def test_noise_sets_visibility():
+    """Same scene, more noise: fewer corners resolved; none without noise are lost."""
+    camera = Camera(height=80.0, pitch_deg=30.0, focal_px=320.0, size=(320, 240), yaw_deg=5.0)
+    options = dict(wall=None, furniture=[], rug=False, defocus_px=1.0)
+    quiet = ground_truth(camera, "parquet", 20.0, difficulty="moderate", seed=3, full_well=1e6, **options)
+    noisy = ground_truth(camera, "parquet", 20.0, difficulty="moderate", seed=3, full_well=200.0,
+                         read_noise=20.0, **options)
+    assert noisy["visible"].sum() < quiet["visible"].sum()
+    assert not (noisy["visible"] & ~quiet["visible"]).any()
 
 
 # -- reproducibility, files, options ---------------------------------------------------------
@@ -387,7 +424,7 @@ def test_scene_suite_spread_and_reproducible():
     assert np.ptp(yaws) > 180  # cameras face every way over the lattice
     for _, kw in suite[:12]:
         if kw["pattern"] != "planks":
-            assert ground_truth(**kw)["visible"].sum() >= 16
+            assert ground_truth(**kw)["visible_geometric"].sum() >= 16  # the rule it is drawn by
 
 
 def test_scene_suite_bad_arguments():

@@ -758,7 +758,8 @@ _ARM_ACROSS_CELLS = 0.1
 _ARM_ACROSS_MIN_PX = 4.0
 _ARM_ACROSS_MAX_PX = 10.0
 # ... or three times the line's scale, when a search found it, but at least this (px).
-_ARM_ACROSS_MIN_PX_SCALED = 2.5
+_ARM_ACROSS_MIN_PX_SCALED = 2.0
+_ARM_ACROSS_SCALES = 2.0
 _ARM_ALONG = 8
 _ARM_PAIRS = 6
 # Prior on each line's turn about the corner, relative to the lattice homography (cells
@@ -831,11 +832,11 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         if line_scale_px is None:
             half = np.clip(_ARM_ACROSS_CELLS * acr_px, _ARM_ACROSS_MIN_PX, _ARM_ACROSS_MAX_PX)
         else:
-            # Three times the line's own scale (the search's, level-0 px, widened by the
+            # Twice the line's own scale (the search's, level-0 px, widened by the
             # pyramid's smoothing at this level): room for the line, not for what is
             # beside it (a wall's foot, a rug's border).
             width = np.sqrt((np.asarray(line_scale_px, float)[idx] * scale) ** 2 + 0.5**2)
-            half = np.clip(3.0 * width + 0.5, _ARM_ACROSS_MIN_PX_SCALED, _ARM_ACROSS_MAX_PX)
+            half = np.clip(_ARM_ACROSS_SCALES * width + 0.5, _ARM_ACROSS_MIN_PX_SCALED, _ARM_ACROSS_MAX_PX)
         half = np.minimum(half, 0.5 * max_radius_px * scale)
         start = np.full((m, 2), _ARM_GAP_PX)
         end = np.minimum(_ARM_END_CELLS * alo_px, max_radius_px * scale)

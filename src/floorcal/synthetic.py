@@ -240,7 +240,7 @@ _SCENE_PRESETS = {
     "hard": (0.5, 0.5, (1, 2)),
 }
 
-_GENERAL_OPTIONS = {"color": True, "supersample": 1, "min_step_px": 3.0}
+_GENERAL_OPTIONS = {"color": True, "supersample": 1, "min_step_px": 3.0, "resolvable_sigmas": 3.0}
 _SCENE_OPTIONS = ("wall", "furniture", "rug", "lights")
 _MATERIAL_OPTIONS = {
     "tiles": (
@@ -1449,14 +1449,112 @@ class _Scene:
                 for line, cell, axis in ((i, j - 1, 0), (i, j, 0), (j, i - 1, 1), (j, i, 1))
             )
             visible &= drawn >= 2
+        geometric = visible.copy()
+        contrast = np.full(len(ij), np.inf)
+        k = self.opts["resolvable_sigmas"]
+        if k > 0 and visible.any():
+            index = np.flatnonzero(visible)
+            contrast[index], psf = self._resolvability(xy[index], pq[index])
+            contrast[~visible] = 0.0
+            # Resolved: each of the two lines shows at k noise standard deviations, and
+            # no occluder's or frame's edge comes within 3 PSF widths of the corner.
+            visible[index] &= (contrast[index] >= k) & (clearance[index] >= 3.0 * psf)
         return {
             "ij": ij.astype(np.int64),
             "pq": pq,
             "visible": visible,
+            "visible_geometric": geometric,
+            "contrast_sigmas": contrast,
             "occluded": occluded,
             "step_px": step,
             "clearance_px": clearance,
         }
+
+    def _resolvability(self, xy: np.ndarray, pq: np.ndarray):
+        """How well each corner's two lattice lines show in the photo, in units of the
+        photo's noise, and the PSF's width there (px).
+
+        On each line, a quarter of a cell along it on either side of the corner, the
+        noise-free radiance the renderer would draw (its own prefilter: the pixel, the
+        lens blur, the defocus at that depth, the lighting, vignetting, exposure) is
+        compared with that 1, 2, 3 and 5 px across it on both sides: the line's contrast
+        is the larger of a ridge's (the line against its sides' mean) and an edge's (half
+        the difference of its sides), the best offset and side. A corner's is that of
+        the fainter of its two lines (for parquet, or the amplitude of its grain if that
+        is larger), over the standard deviation of the gray value (the
+        mean of the channels, as detectors see it) at that radiance: shot and read noise
+        of the sensor and the 8-bit rounding of the sRGB values, each carried to linear
+        radiance (JPEG's error is not modelled).
+        """
+        opts, s = self.opts, self.spacing
+        width, height = self.camera.size
+        var_px = 1.0 / 12.0 + opts["optics_blur_px"] ** 2
+        n = len(xy)
+        offsets_px = np.array([1.0, 2.0, 3.0, 5.0])
+        best = np.full((n, 2), 0.0)
+        level = np.zeros((n, 2))
+        for axis in (0, 1):
+            along = np.zeros(2)
+            along[1 - axis] = 0.25 * s
+            for sign in (-1.0, 1.0):
+                P = xy + sign * along  # on the line
+                hom = np.column_stack([P, np.ones(n)]) @ self.H.T
+                p0 = hom[:, :2] / hom[:, 2:3]
+                # px per floor unit across the line: the image of a unit step along axis.
+                e = np.zeros(2)
+                e[axis] = 1e-3 * s
+                hom1 = np.column_stack([P + e, np.ones(n)]) @ self.H.T
+                per_unit = np.linalg.norm(hom1[:, :2] / hom1[:, 2:3] - p0, axis=1) / (1e-3 * s)
+                pts = [P]
+                for d in offsets_px:
+                    shift = np.zeros((n, 2))
+                    shift[:, axis] = d / np.maximum(per_unit, 1e-12)
+                    pts += [P + shift, P - shift]
+                floor = np.concatenate(pts)
+                homf = np.column_stack([floor, np.ones(len(floor))]) @ self.H.T
+                ok = homf[:, 2] > 0
+                pix = np.where(ok[:, None], homf[:, :2] / np.where(ok, homf[:, 2], 1.0)[:, None], 0.0)
+                radiance = self._shade(pix[:, 0], pix[:, 1], var_px).mean(axis=1)
+                cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+                r2 = ((pix[:, 0] - cx) ** 2 + (pix[:, 1] - cy) ** 2) / self.camera.focal_px**2
+                radiance = radiance * (1.0 + r2) ** (-2.0 * opts["vignetting"]) * opts["exposure"]
+                values = radiance.reshape(1 + 2 * len(offsets_px), n)
+                on, plus, minus = values[0], values[1::2], values[2::2]
+                ridge = np.abs(on[None] - 0.5 * (plus + minus))
+                edge = 0.5 * np.abs(plus - minus)
+                c = np.maximum(ridge, edge).max(axis=0)
+                better = c > best[:, axis]
+                best[better, axis] = c[better]
+                level[better, axis] = values[:, better].mean(axis=0)
+        weakest = np.argmin(best, axis=1)
+        contrast = best[np.arange(n), weakest]
+        signal = np.clip(level[np.arange(n), weakest], 1e-6, 1.0)
+        view = _View(self.Hi, pq[:, 0], pq[:, 1], var_px, opts["defocus_px"], self.w_focus)
+        if self.pattern == "parquet":
+            # A parquet's blocks show by their grain as much as by their edges: the
+            # amplitude of the grain's rings and figure (see _grain) after the blur, on
+            # the finer-resolved of the two grain directions at the corner.
+            hom = np.column_stack([xy, np.ones(n)]) @ self.H.T
+            p0 = hom[:, :2] / hom[:, 2:3]
+            per_metre = []
+            for axis in (0, 1):
+                e = np.zeros(2)
+                e[axis] = 1e-3 * s
+                hom1 = np.column_stack([xy + e, np.ones(n)]) @ self.H.T
+                per_metre.append(np.linalg.norm(hom1[:, :2] / hom1[:, 2:3] - p0, axis=1) / (1e-3 * s) * self.upm)
+            sig_m = view.sigma / np.maximum(np.maximum(per_metre[0], per_metre[1]), 1e-12)
+            grain = 0.05 * np.exp(-2.0 * np.pi**2 * (sig_m / 0.004) ** 2) + 0.04 * np.exp(
+                -2.0 * np.pi**2 * (sig_m / 0.017) ** 2)
+            contrast = np.maximum(contrast, grain * signal)
+        channels = 3.0 if opts["color"] else 1.0
+        var = np.zeros(n)
+        if opts["full_well"] is not None:
+            var += (signal * opts["full_well"] + opts["read_noise"] ** 2) / opts["full_well"] ** 2
+        # 8-bit rounding: 1/sqrt(12) DN, over the slope of the sRGB curve (DN per linear unit).
+        slope = 255.0 * np.where(signal <= 0.0031308, 12.92, 1.055 / 2.4 * signal ** (1.0 / 2.4 - 1.0))
+        var += (1.0 / np.sqrt(12.0) / slope) ** 2
+        sigma = np.sqrt(var / channels)
+        return contrast / sigma, view.sigma
 
 
 def _photograph(radiance: np.ndarray, opts: dict, rng: np.random.Generator):
@@ -1535,6 +1633,7 @@ def _check_options(opts: dict, pattern: str) -> None:
         raise InputError(f"supersample must be an integer from 1 to 16, got {supersample!r}")
     for name in (
         "min_step_px",
+        "resolvable_sigmas",
         "optics_blur_px",
         "defocus_px",
         "vignetting",
@@ -1753,8 +1852,13 @@ class Render:
         Lattice index; corner (i, j) is the floor point (i*spacing, j*spacing).
     visible : (N,) bool ndarray
         On the floor before the wall, not occluded, with its neighbouring grid lines at
-        least ``options["min_step_px"]`` away in the image (a detector can resolve it),
-        and, for tiles, at least two of its four grout segments drawn.
+        least ``options["min_step_px"]`` away in the image, for tiles at least two of its
+        four grout segments drawn (the geometric test), and resolved by the photo: both
+        its lines show at ``options["resolvable_sigmas"]`` (3) noise standard deviations
+        per pixel after the render's own blur, defocus, lighting and exposure (for
+        parquet, its lines or its grain), and no occluder's or frame's edge within three
+        PSF widths. ``ground_truth(..., resolvable_sigmas=0)`` gives the geometric test
+        alone.
     occluded : (N,) bool ndarray
         Covered by furniture (inside its silhouette) or under the rug.
     step_px : (N,) float ndarray, pixels
@@ -1975,6 +2079,9 @@ def render(
         - ``color`` (True): RGB, or grey (H, W) if False.
         - ``supersample`` (1): k x k sub-pixel samples per pixel (slower reference).
         - ``min_step_px`` (3.0): grid lines nearer than this make a corner not visible.
+        - ``resolvable_sigmas`` (3.0): a corner is visible only where both its lines
+          show at this many noise standard deviations (0: no such test; see
+          ``Render.visible``).
         - ``optics_blur_px``, ``defocus_px``: lens blur and defocus at infinite depth
           (Gaussian standard deviations, px); ``vignetting`` (0: none, 1: cos^4);
           ``lighting`` (strength of uneven light), ``highlights`` (0: no reflections of
@@ -2144,7 +2251,9 @@ def scene_suite(n: int = 60, seed: int = 0, size=(640, 480)) -> list:
             if pattern == "planks":
                 break
             truth = ground_truth(check, pattern, spacing, difficulty=difficulty, seed=scene_seed)
-            if truth["visible"].sum() >= _SUITE_MIN_VISIBLE:
+            # (The geometric test the suite was drawn with: the scenes do not depend on
+            # the photometric one.)
+            if truth["visible_geometric"].sum() >= _SUITE_MIN_VISIBLE:
                 break
         camera = Camera(focal_px=width / 2.0 / np.tan(fov / 2.0), size=(width, height), **pose)
         kwargs = {
