@@ -191,17 +191,21 @@ def _orientation_field(F: np.ndarray, noise: float, rho: float = _RHO_PX) -> tup
     return jpp - jqq, 2.0 * jpq
 
 
-def _lattice_orientation(F: np.ndarray, noise: float, H: np.ndarray, scale: float) -> np.ndarray:
+def _lattice_orientation(F: np.ndarray, noise: float, H: np.ndarray, scale: float,
+                         origin=(0, 0)) -> np.ndarray:
     """Orientation in the lattice frame: (T_ii - T_jj) / (T_ii + T_jj + floor), where T is
     the structure tensor of the gradient with respect to lattice coordinates (i, j).
 
     A parquet block whose grain runs along i gives +coherence, one along j -coherence,
     whatever the perspective: the field is a checkerboard symmetric about each corner.
-    `H` maps the lattice to level-0 px; F is at a level whose px are `scale` level-0 px.
+    `H` maps the lattice to level-0 px; F is at a level whose px are `scale` level-0 px,
+    and its pixel (0, 0) is that level's pixel `origin` (p, q) (F may be a crop).
     """
     jpp, jpq, jqq = _structure_tensor(F, noise)
     hgt, wid = F.shape
     q, p = np.mgrid[0:hgt, 0:wid].astype(np.float32)
+    p += origin[0]
+    q += origin[1]
     p *= scale
     q *= scale
     Hi = np.linalg.inv(H)
@@ -278,11 +282,55 @@ class _Feature:
             self._images[l] = np.ascontiguousarray(out)
         return self._images[l]
 
+    def with_windows(self, l: int, pq: np.ndarray, radius: float) -> _Feature:
+        """The same feature, with level `l` (finer than its base) computed only in
+        windows of `radius` level px around the level-0 points `pq` (N, 2): a 12 MP
+        photo's grain at its fine levels, where the corners are, not everywhere."""
+        other = _Feature(self.pyr, self.kind, self.H, self.base, self.model)
+        other._images, other._samplers = dict(self._images), dict(self._samplers)
+        other._samplers.pop(l, None)
+        other._windows = (l, np.asarray(pq, float) * 2.0**-l, float(radius))
+        return other
+
+    def _windowed_sampler(self, l: int) -> np.ndarray:
+        """The sampler of level l inside the windows (zero elsewhere); see with_windows."""
+        import cv2
+
+        _, centres, radius = self._windows
+        F = self.pyr.level(l)
+        hgt, wid = F.shape[:2]
+        C = self.channels
+        out = np.zeros((hgt, wid, 3 * C), np.float32)
+        # The structure tensor's smoothing needs this margin to be exact in the window.
+        margin = int(np.ceil(4.0 * (_GRAD_PX + _RHO_PX))) + 2
+        r = int(np.ceil(radius))
+        for p, q in np.round(centres).astype(int):
+            x0, x1 = max(p - r - margin, 0), min(p + r + margin + 1, wid)
+            y0, y1 = max(q - r - margin, 0), min(q + r + margin + 1, hgt)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                continue
+            crop = np.ascontiguousarray(F[y0:y1, x0:x1])
+            if self.H is None:
+                chans = list(_orientation_field(crop, self.pyr.level_noise(l)))
+            else:
+                chans = [_lattice_orientation(crop, self.pyr.level_noise(l), self.H, 2.0**l, (x0, y0))]
+            gp = [cv2.Scharr(c, cv2.CV_32F, 1, 0, scale=1.0 / 32.0) for c in chans]
+            gq = [cv2.Scharr(c, cv2.CV_32F, 0, 1, scale=1.0 / 32.0) for c in chans]
+            block = cv2.merge(chans + gp + gq).reshape(y1 - y0, x1 - x0, 3 * C)
+            ix0, iy0 = max(p - r, 0) - x0, max(q - r, 0) - y0
+            ix1, iy1 = min(p + r + 1, wid) - x0, min(q + r + 1, hgt) - y0
+            out[y0 + iy0:y0 + iy1, x0 + ix0:x0 + ix1] = block[iy0:iy1, ix0:ix1]
+        return out
+
     def sampler(self, l: int) -> np.ndarray:
         """(H, W, 3C) float32: the C channels, their p derivatives, their q derivatives."""
         import cv2
 
         if l not in self._samplers:
+            windows = getattr(self, "_windows", None)
+            if windows is not None and windows[0] == l:
+                self._samplers[l] = self._windowed_sampler(l)
+                return self._samplers[l]
             F = self.image(l)
             # Scharr's derivative: nearly free of the orientation bias that central
             # differences show on sharp edges (the line directions of seeds use it).
@@ -365,30 +413,30 @@ def _peaks(R: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
     return np.column_stack([p[order], q[order]]).astype(float), s[order]
 
 
-def _candidates(pyr: _Pyramid, first: int, last: int, per_level: int) -> _Candidates:
-    """Local maxima of the two saddle responses at pyramid levels first..last: at most
-    one per 300 level px^2 (a lattice cell is larger) and at least 5 % of the level's
-    strongest response."""
-    pqs, levels, kinds, ranks = [], [], [], []
+def _candidates(pyr: _Pyramid, first: int, last: int, per_level: int, kinds=(0, 1)) -> _Candidates:
+    """Local maxima of the saddle responses (`kinds`, see _Candidates) at pyramid levels
+    first..last: at most one per 300 level px^2 (a lattice cell is larger) and at least
+    5 % of the level's strongest response."""
+    pqs, levels, kinds_out, ranks = [], [], [], []
     for l in range(first, last + 1):
         F = pyr.level(l)
         if min(F.shape) < 24:
             break
         count = int(min(per_level, F.size / 300.0))
-        responses = (
-            _saddle_response((F,), sigma=1.5),
-            _saddle_response(_orientation_field(F, pyr.level_noise(l), rho=1.5), sigma=1.5),
-        )
-        for kind, R in enumerate(responses):
+        for kind in kinds:
+            if kind == 0:
+                R = _saddle_response((F,), sigma=1.5)
+            else:
+                R = _saddle_response(_orientation_field(F, pyr.level_noise(l), rho=1.5), sigma=1.5)
             pq, strength = _peaks(R, count)
             pq = pq[strength >= 0.05 * strength.max()] if len(pq) else pq
             pqs.append(pq * 2.0**l)
             levels.append(np.full(len(pq), l))
-            kinds.append(np.full(len(pq), kind))
+            kinds_out.append(np.full(len(pq), kind))
             ranks.append(np.arange(len(pq)))
     if not pqs:
         return _Candidates(np.zeros((0, 2)), np.zeros(0, int), np.zeros(0, int), np.zeros(0, int))
-    return _Candidates(np.concatenate(pqs), np.concatenate(levels), np.concatenate(kinds),
+    return _Candidates(np.concatenate(pqs), np.concatenate(levels), np.concatenate(kinds_out),
                        np.concatenate(ranks))
 
 
@@ -1524,7 +1572,8 @@ def _cached_directions(feat: _Feature, cand: _Candidates, k: int) -> np.ndarray:
     return cache[key][k]
 
 
-def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings: _Settings) -> _Seed | None:
+def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings: _Settings,
+               board_only: bool = False) -> _Seed | None:
     """A verified 3 x 3 patch of lattice around candidate `c`, or None.
 
     The two line directions through the candidate come from the gradients around it.
@@ -1596,6 +1645,8 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     ok5 = _local_tests(ref, x5, settings).reshape(P, 5).all(axis=1) & plausible
     for h in np.flatnonzero(ok5)[np.argsort(area[ok5])]:
         H = _fit_homography(five_ij, ref.pq.reshape(P, 5, 2)[h])
+        if board_only and not _is_board(feat.pyr, H, _SEED_IJ):
+            continue
         seed = _verify_seed(feat, H, settings, first_uncertainty_cells=0.06)
         if seed is not None:
             return seed
@@ -1616,11 +1667,12 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     """
     x1 = _SEED_IJ.copy()
     cell = _cell_px(_jacobian(H, x1))
-    ref2 = _refine_fine(feat, H, x1, uncertainty_px=first_uncertainty_cells * cell)
+    final = _final_level(feat)
+    ref2 = _refine_fine(feat, H, x1, uncertainty_px=first_uncertainty_cells * cell, final_level=final)
     if not np.isfinite(ref2.pq).all() or _local_tests(ref2, x1, settings).sum() < 8:
         return None
     H = _fit_homography(_SEED_IJ, ref2.pq)
-    ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell)
+    ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell, final_level=final)
     ok2 = _local_tests(ref2, x1, settings)
     # All nine, or eight when the ninth is out of the frame.
     if ok2.sum() < 8 or (not ok2.all() and ref2.valid[~ok2].max() >= settings.min_valid):
@@ -2086,6 +2138,20 @@ def _to_lattice(H: np.ndarray, pq: np.ndarray) -> np.ndarray:
 _DEBUG = None
 
 
+def _final_level(feat: _Feature) -> int:
+    """The finest level corners are refined at: one finer than the candidates' level of
+    an image over 1024 px (a 12 MP photo's level 1 locates a corner to hundredths of its
+    pixels; level 0 would cost seconds for the whole image's derivatives); the
+    orientation field's base level (where the grain is measured: at 12 MP a block is
+    100 px wide or more there)."""
+    return feat.base if feat.kind == "orientation" else max(_first_level(feat.pyr) - 1, 0)
+
+
+def _first_level(pyr: _Pyramid) -> int:
+    """The finest level seeds are sought at: the image at most 1024 px wide."""
+    return max(0, int(np.ceil(np.log2(max(pyr.shape(0)) / 1024.0))))
+
+
 def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: int = 100_000):
     """Grow the lattice ring by ring from a seed; returns the grid and the round count."""
     grid = _Grid()
@@ -2133,7 +2199,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         # Prediction uncertainty: twice the recent moves, and at least 3 % of a cell.
         uncertainty = np.maximum(2.0 * float(np.sqrt(np.mean(np.square(moves)))), 0.03 * _cell_px(J[inside]))
         ref = _refine_fine(feat, H, x0, uncertainty_px=uncertainty,
-                           final_level=max(settings.growth_level, feat.base if feat.kind == "orientation" else 0))
+                           final_level=max(settings.growth_level, _final_level(feat)))
         # Look like the corners found so far: as symmetric (within a factor), as
         # contrasted (within a factor), as alike the template (within a margin).
         local = replace(settings, max_asymmetry=float(np.clip(
@@ -2269,32 +2335,35 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     from scipy.spatial import cKDTree
 
     pyr = _Pyramid(gray, _noise_sigma(gray))
-    first = max(0, int(np.ceil(np.log2(max(gray.shape) / 1024.0))))
+    first = _first_level(pyr)
     # The grain is measured at the candidates' finest level: finer levels of a 12 MP photo
     # would cost more than they show.
     features = {"gray": _Feature(pyr, "gray"), "orientation": _Feature(pyr, "orientation", base=first)}
     search = _Search(pyr, gray.shape, settings)
     rng = np.random.default_rng(0)
     diagnostics["hypotheses"] = 0
+    diagnostics["candidates"] = 0
 
     t = time.perf_counter()
-    cand = _candidates(pyr, first, first + 4, per_level=200)
-    diagnostics["candidates"] = int(len(cand.pq))
-    trees = {}
-    for l in np.unique(cand.level):
-        sel = np.flatnonzero(cand.level == l)
-        trees[l] = (cKDTree(cand.pq[sel]), sel)
-    ranked = np.lexsort((-cand.level, cand.rank))
-    saddles = [int(k) for k in ranked if cand.kind[k] == 0][:_BOARD_CANDIDATES]
+
+    def candidates(kinds):
+        cand = _candidates(pyr, first, first + 4, per_level=200, kinds=kinds)
+        trees = {}
+        for l in np.unique(cand.level):
+            sel = np.flatnonzero(cand.level == l)
+            trees[l] = (cKDTree(cand.pq[sel]), sel)
+        return cand, trees, np.lexsort((-cand.level, cand.rank))
+
+    cand, trees, ranked = candidates((0,))
     tried_candidates = set()
-    for c in saddles:
+    for c in [int(k) for k in ranked][:_BOARD_CANDIDATES]:
         if search.done():
             break
-        tried_candidates.add(("gray", c))
+        tried_candidates.add(("gray", int(cand.level[c]), *np.round(cand.pq[c]).astype(int)))
         if search.covered(cand.pq[c]) or np.isnan(_cached_directions(features["gray"], cand, c)).any():
             continue
         search.tried += 1
-        seed = _seed_rays(features["gray"], cand, trees, c, settings)
+        seed = _seed_rays(features["gray"], cand, trees, c, settings, board_only=True)
         if seed is not None and _is_board(pyr, seed.H, seed.ij):
             search.grow(features["gray"], seed)
     diagnostics["time_board_seeds_s"] = time.perf_counter() - t
@@ -2330,13 +2399,16 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         # find. The strongest of each level first, coarse levels first, the two
         # features taking turns.
         t = time.perf_counter()
+        cand, trees, ranked = candidates((0, 1))
+        diagnostics["candidates"] = int(len(cand.pq))
         queues = [[(feat, int(k)) for k in ranked] for feat in features.values()]
         attempts = [item for pair in zip(*queues) for item in pair]
         budget = search.tried + settings.max_seed_attempts
         for feat, c in attempts:
             if search.tried >= budget or search.done():
                 break
-            if (feat.kind, c) in tried_candidates or search.covered(cand.pq[c]):
+            key = (feat.kind, int(cand.level[c]), *np.round(cand.pq[c]).astype(int))
+            if key in tried_candidates or search.covered(cand.pq[c]):
                 continue
             if np.isnan(_cached_directions(feat, cand, c)).any():
                 continue  # no two line directions around it: not a corner
@@ -2679,6 +2751,8 @@ def _kind(pyr, lattice: _Lattice, H, ij) -> str:
     return "checkerboard" if lattice.templates.alternating() else "tiles"
 
 
+# Refinement windows reach at most this far (level px) at each level.
+_WINDOW_RADIUS_PX = 8.0
 # Corners nearer the frame's edge than this (px) are left out.
 _EDGE_PX = 1.5
 
@@ -2738,8 +2812,13 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     x0 = _to_lattice(best.H, best.pq)
     # The orientation field exists from its base level up (finer levels of a large
     # photo would cost seconds for a grain the base level already resolves).
-    ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0,
-                       final_level=max(feat.base - 1, 0) if feat.kind == "orientation" else 0)
+    final = _final_level(feat)
+    if feat.kind == "orientation" and feat.base > 0:
+        # A large photo's grain was measured on a coarser level; the corners are
+        # finished one level finer, that level's field computed around them only.
+        final = feat.base - 1
+        feat = feat.with_windows(final, best.pq, radius=_WINDOW_RADIUS_PX + 2.0)
+    ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX)
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
