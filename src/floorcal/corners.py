@@ -191,17 +191,21 @@ def _orientation_field(F: np.ndarray, noise: float, rho: float = _RHO_PX) -> tup
     return jpp - jqq, 2.0 * jpq
 
 
-def _lattice_orientation(F: np.ndarray, noise: float, H: np.ndarray, scale: float) -> np.ndarray:
+def _lattice_orientation(F: np.ndarray, noise: float, H: np.ndarray, scale: float,
+                         origin=(0, 0)) -> np.ndarray:
     """Orientation in the lattice frame: (T_ii - T_jj) / (T_ii + T_jj + floor), where T is
     the structure tensor of the gradient with respect to lattice coordinates (i, j).
 
     A parquet block whose grain runs along i gives +coherence, one along j -coherence,
     whatever the perspective: the field is a checkerboard symmetric about each corner.
-    `H` maps the lattice to level-0 px; F is at a level whose px are `scale` level-0 px.
+    `H` maps the lattice to level-0 px; F is at a level whose px are `scale` level-0 px,
+    and its pixel (0, 0) is that level's pixel `origin` (p, q) (F may be a crop).
     """
     jpp, jpq, jqq = _structure_tensor(F, noise)
     hgt, wid = F.shape
     q, p = np.mgrid[0:hgt, 0:wid].astype(np.float32)
+    p += origin[0]
+    q += origin[1]
     p *= scale
     q *= scale
     Hi = np.linalg.inv(H)
@@ -227,10 +231,16 @@ class _Feature:
 
     The orientation has two channels (the double angle in the image) until a lattice
     homography `H` is given; then it is one channel, the orientation in the lattice frame.
+
+    `model` says how a corner is located in it (see _refine): "point", the centre of
+    point symmetry of a window (X-corners); "ridge", the crossing of two lines each
+    located on its own arms as the axis of a symmetric profile (grout lines); "edge",
+    the same with an antisymmetric profile (the boundaries of parquet blocks).
     """
 
-    def __init__(self, pyr: _Pyramid, kind: str, H: np.ndarray | None = None, base: int = 0):
-        self.pyr, self.kind, self.H, self.base = pyr, kind, H, base
+    def __init__(self, pyr: _Pyramid, kind: str, H: np.ndarray | None = None, base: int = 0,
+                 model: str = "point"):
+        self.pyr, self.kind, self.H, self.base, self.model = pyr, kind, H, base, model
         self.channels = 2 if (kind == "orientation" and H is None) else 1
         self._images: dict[int, np.ndarray] = {}
         self._samplers: dict[int, np.ndarray] = {}
@@ -239,7 +249,15 @@ class _Feature:
         """The same feature, in the frame of lattice H where that matters."""
         if self.kind == "gray":
             return self
-        return _Feature(self.pyr, self.kind, H, self.base)
+        return _Feature(self.pyr, self.kind, H, self.base, self.model)
+
+    def with_model(self, model: str) -> _Feature:
+        """The same feature (sharing its images), located with another corner model."""
+        if model == self.model:
+            return self
+        other = _Feature(self.pyr, self.kind, self.H, self.base, model)
+        other._images, other._samplers = self._images, self._samplers
+        return other
 
     def image(self, l: int) -> np.ndarray:
         """(H, W, C) float32."""
@@ -264,11 +282,55 @@ class _Feature:
             self._images[l] = np.ascontiguousarray(out)
         return self._images[l]
 
+    def with_windows(self, l: int, pq: np.ndarray, radius: float) -> _Feature:
+        """The same feature, with level `l` (finer than its base) computed only in
+        windows of `radius` level px around the level-0 points `pq` (N, 2): a 12 MP
+        photo's grain at its fine levels, where the corners are, not everywhere."""
+        other = _Feature(self.pyr, self.kind, self.H, self.base, self.model)
+        other._images, other._samplers = dict(self._images), dict(self._samplers)
+        other._samplers.pop(l, None)
+        other._windows = (l, np.asarray(pq, float) * 2.0**-l, float(radius))
+        return other
+
+    def _windowed_sampler(self, l: int) -> np.ndarray:
+        """The sampler of level l inside the windows (zero elsewhere); see with_windows."""
+        import cv2
+
+        _, centres, radius = self._windows
+        F = self.pyr.level(l)
+        hgt, wid = F.shape[:2]
+        C = self.channels
+        out = np.zeros((hgt, wid, 3 * C), np.float32)
+        # The structure tensor's smoothing needs this margin to be exact in the window.
+        margin = int(np.ceil(4.0 * (_GRAD_PX + _RHO_PX))) + 2
+        r = int(np.ceil(radius))
+        for p, q in np.round(centres).astype(int):
+            x0, x1 = max(p - r - margin, 0), min(p + r + margin + 1, wid)
+            y0, y1 = max(q - r - margin, 0), min(q + r + margin + 1, hgt)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                continue
+            crop = np.ascontiguousarray(F[y0:y1, x0:x1])
+            if self.H is None:
+                chans = list(_orientation_field(crop, self.pyr.level_noise(l)))
+            else:
+                chans = [_lattice_orientation(crop, self.pyr.level_noise(l), self.H, 2.0**l, (x0, y0))]
+            gp = [cv2.Scharr(c, cv2.CV_32F, 1, 0, scale=1.0 / 32.0) for c in chans]
+            gq = [cv2.Scharr(c, cv2.CV_32F, 0, 1, scale=1.0 / 32.0) for c in chans]
+            block = cv2.merge(chans + gp + gq).reshape(y1 - y0, x1 - x0, 3 * C)
+            ix0, iy0 = max(p - r, 0) - x0, max(q - r, 0) - y0
+            ix1, iy1 = min(p + r + 1, wid) - x0, min(q + r + 1, hgt) - y0
+            out[y0 + iy0:y0 + iy1, x0 + ix0:x0 + ix1] = block[iy0:iy1, ix0:ix1]
+        return out
+
     def sampler(self, l: int) -> np.ndarray:
         """(H, W, 3C) float32: the C channels, their p derivatives, their q derivatives."""
         import cv2
 
         if l not in self._samplers:
+            windows = getattr(self, "_windows", None)
+            if windows is not None and windows[0] == l:
+                self._samplers[l] = self._windowed_sampler(l)
+                return self._samplers[l]
             F = self.image(l)
             # Scharr's derivative: nearly free of the orientation bias that central
             # differences show on sharp edges (the line directions of seeds use it).
@@ -351,30 +413,30 @@ def _peaks(R: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
     return np.column_stack([p[order], q[order]]).astype(float), s[order]
 
 
-def _candidates(pyr: _Pyramid, first: int, last: int, per_level: int) -> _Candidates:
-    """Local maxima of the two saddle responses at pyramid levels first..last: at most
-    one per 300 level px^2 (a lattice cell is larger) and at least 5 % of the level's
-    strongest response."""
-    pqs, levels, kinds, ranks = [], [], [], []
+def _candidates(pyr: _Pyramid, first: int, last: int, per_level: int, kinds=(0, 1)) -> _Candidates:
+    """Local maxima of the saddle responses (`kinds`, see _Candidates) at pyramid levels
+    first..last: at most one per 300 level px^2 (a lattice cell is larger) and at least
+    5 % of the level's strongest response."""
+    pqs, levels, kinds_out, ranks = [], [], [], []
     for l in range(first, last + 1):
         F = pyr.level(l)
         if min(F.shape) < 24:
             break
         count = int(min(per_level, F.size / 300.0))
-        responses = (
-            _saddle_response((F,), sigma=1.5),
-            _saddle_response(_orientation_field(F, pyr.level_noise(l), rho=1.5), sigma=1.5),
-        )
-        for kind, R in enumerate(responses):
+        for kind in kinds:
+            if kind == 0:
+                R = _saddle_response((F,), sigma=1.5)
+            else:
+                R = _saddle_response(_orientation_field(F, pyr.level_noise(l), rho=1.5), sigma=1.5)
             pq, strength = _peaks(R, count)
             pq = pq[strength >= 0.05 * strength.max()] if len(pq) else pq
             pqs.append(pq * 2.0**l)
             levels.append(np.full(len(pq), l))
-            kinds.append(np.full(len(pq), kind))
+            kinds_out.append(np.full(len(pq), kind))
             ranks.append(np.arange(len(pq)))
     if not pqs:
         return _Candidates(np.zeros((0, 2)), np.zeros(0, int), np.zeros(0, int), np.zeros(0, int))
-    return _Candidates(np.concatenate(pqs), np.concatenate(levels), np.concatenate(kinds),
+    return _Candidates(np.concatenate(pqs), np.concatenate(levels), np.concatenate(kinds_out),
                        np.concatenate(ranks))
 
 
@@ -409,6 +471,8 @@ def _fit_homography(ij: np.ndarray, pq: np.ndarray, weights=None) -> np.ndarray:
     # A few Gauss-Newton steps on the geometric (pixel) error, in normalized coordinates.
     for _ in range(3):
         x = np.column_stack([a, np.ones(n)]) @ Hn.T
+        if not (np.abs(x[:, 2]) > 1e-12).all():
+            break  # a point on the line at infinity: keep the algebraic solution
         proj = x[:, :2] / x[:, 2:]
         r = (proj - b) * w[:, None]
         J = np.zeros((n, 2, 9))
@@ -420,7 +484,12 @@ def _fit_homography(ij: np.ndarray, pq: np.ndarray, weights=None) -> np.ndarray:
         J[:, 1, 6:8] = -(proj[:, 1:] * a) * inv[:, None]
         J[:, 1, 8] = -proj[:, 1] * inv
         J = (J * w[:, None, None]).reshape(2 * n, 9)
-        step = np.linalg.lstsq(J, -r.reshape(-1), rcond=None)[0]
+        try:
+            step = np.linalg.lstsq(J, -r.reshape(-1), rcond=None)[0]
+        except np.linalg.LinAlgError:
+            break
+        if not np.isfinite(step).all():
+            break
         Hn = Hn + step.reshape(3, 3)
         Hn /= np.linalg.norm(Hn)
     H = np.linalg.inv(Tb) @ Hn @ Ta
@@ -464,6 +533,10 @@ class _Refined:
     x: np.ndarray = None  # (N, 2) lattice coordinates of the refined corners
     offsets: np.ndarray = None  # (N,) largest brightness offset between opposite
     #                             quadrants, over the window's standard deviation
+    lines: np.ndarray = None  # (N,) for the arms models: the weaker family's edge energy
+    #                           on its lattice line over that half a cell away
+    line_sigma: np.ndarray = None  # (N, 2) arms models: standard deviation of each
+    #                                line's position across it, level-0 px
 
 
 def _cell_px(J: np.ndarray) -> np.ndarray:
@@ -531,7 +604,8 @@ def _inverse(A: np.ndarray) -> np.ndarray:
 
 def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
             target: float = 12.0, samples: int = 24, iterations: int = 4,
-            level: int | None = None, max_radius_px: float = np.inf) -> _Refined:
+            level: int | None = None, max_radius_px: float = np.inf,
+            prior_cells=None, prior_x=None, line_scale_px=None) -> _Refined:
     """Move each corner to the centre of symmetry of the floor pattern around it.
 
     The floor pattern is symmetric under a half turn about each lattice corner x: the
@@ -558,6 +632,12 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     max_radius_px : float
         The window spans at most this (level-0 px) from the corner along either
         lattice direction.
+    prior_cells, prior_x : (N,) and (N, 2) arrays, optional
+        For the arms models: a Gaussian prior on the corner, centred on prior_x (default
+        x0) with this standard deviation (cells).
+    line_scale_px : (N, 2) array, optional
+        For the arms models: each line's scale (level-0 px), which sets the profile's
+        extent across it.
 
     Notes
     -----
@@ -571,6 +651,10 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     marginalized), scaled by the residual variance, in sandwich form for the window's
     weights, and mapped to pixels by the Jacobian of H.
     """
+    if feat.model != "point":
+        return _refine_arms(feat, H, x0, target=target, iterations=iterations, level=level,
+                            max_radius_px=max_radius_px, prior_cells=prior_cells, prior_x=prior_x,
+                            line_scale_px=line_scale_px)
     n = len(x0)
     out = _Refined(np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full(n, np.inf),
                    np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool))
@@ -701,6 +785,403 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     return out
 
 
+# -- refinement on the arms of a corner ----------------------------------------------
+#
+# A grout line's corner may lack one of its four arms (a segment not drawn, worn off, a
+# wall beside it), and point symmetry then holds along one line only: the corner slides
+# along it. Each of the two lattice lines through the corner is located here on its
+# own arms (the half-segments towards the neighbouring corners, up to half a cell, so
+# that neighbours share no pixels) as the axis of the profile across it, and the corner
+# is where the two lines cross.
+
+# Arms run from this far from the corner (level px) to _ARM_END_CELLS along the line.
+# They may cross the other line: its profile along them is the same on both sides of
+# theirs (it runs across them), so it neither adds to nor biases their residuals.
+_ARM_GAP_PX = 1.0
+_ARM_END_CELLS = 0.45
+# The profile across a line spans +-_ARM_ACROSS_CELLS of a cell, within
+# [_ARM_ACROSS_MIN_PX, _ARM_ACROSS_MAX_PX] level px (thin grout at coarse levels needs
+# a few px of room; a wide one near the camera, more).
+_ARM_ACROSS_CELLS = 0.1
+_ARM_ACROSS_MIN_PX = 4.0
+_ARM_ACROSS_MAX_PX = 10.0
+# ... or three times the line's scale, when a search found it, but at least this (px).
+_ARM_ACROSS_MIN_PX_SCALED = 2.0
+_ARM_ACROSS_SCALES = 2.0
+_ARM_ALONG = 8
+_ARM_PAIRS = 6
+# Prior on each line's turn about the corner, relative to the lattice homography (cells
+# of across offset per cell along): a line seen on one arm only takes its direction
+# from the lattice, within this.
+_ARM_TURN_SIGMA = 0.05
+# An arm fitting this many times worse than the other arm of its line (residual over
+# profile variance, and at least _ARM_DROP_MIN) is left out.
+_ARM_DROP_RATIO = 3.0
+_ARM_DROP_MIN = 0.1
+# Arms: (family, sign); family 0 is the line i = const (its across coordinate is i).
+_ARMS = ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0))
+
+
+def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
+                 iterations: int = 4, level: int | None = None,
+                 max_radius_px: float = np.inf, prior_cells=None, prior_x=None,
+                 line_scale_px=None) -> _Refined:
+    """Locate each corner as the crossing of its two lattice lines, each fitted to the
+    profile across it on its arms (see _refine for the parameters and the result).
+
+    Notes
+    -----
+    Line i = c_i + a_i (j - c_j) and line j = c_j + a_j (i - c_i) pass through the corner
+    (c_i, c_j), in lattice coordinates mapped to the image by H. On an arm of the first,
+    samples at (c_i + a_i t +- s, c_j + t) pair up across it; the residual is
+    ``F(+) - F(-) - nu`` for a symmetric profile ("ridge": a grout line, nu the tone
+    difference of the tiles either side) or ``F(+) + F(-) - nu`` for an antisymmetric
+    one ("edge": a block boundary, nu twice its mid level), one nu per arm. Gauss-Newton
+    solves for (c_i, c_j, a_i, a_j, nu) with Tukey weights and a Gaussian prior on the
+    turns a_i, a_j, and on (c_i, c_j) about `prior_x` (default x0) with standard deviation `prior_cells`
+    (cells, per corner; none if None), which keeps a line that shows nowhere near its
+    prediction from wandering off; the covariance of the corner is the sandwich form of
+    its 2 x 2 block, from the data alone.
+    """
+    n = len(x0)
+    out = _Refined(np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full(n, np.inf),
+                   np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool))
+    out.x = np.array(x0, float)
+    out.offsets = np.zeros(n)
+    out.line_sigma = np.full((n, 2), np.inf)
+    if n == 0:
+        return out
+    symmetric = feat.model == "ridge"
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    x = np.array(x0, float)
+    _, J0 = _map(H, x[:, None, :])
+    J0 = J0[:, 0]
+    levels = _level_for(J0, target, feat) if level is None else np.full(n, level)
+    area = np.abs(J0[:, 0, 0] * J0[:, 1, 1] - J0[:, 0, 1] * J0[:, 1, 0])
+    along = np.stack([np.linalg.norm(J0[:, :, 1], axis=1), np.linalg.norm(J0[:, :, 0], axis=1)], axis=1)
+    across = area[:, None] / np.maximum(along, 1e-12)  # (n, family): px between lines
+    di = J0[:, :, 0] / np.linalg.norm(J0[:, :, 0], axis=1, keepdims=True)
+    dj = J0[:, :, 1] / np.linalg.norm(J0[:, :, 1], axis=1, keepdims=True)
+    cos = np.abs((di * dj).sum(axis=1))
+    expected_ratio = (1.0 - cos) / (1.0 + cos)
+    frac_t = np.linspace(0.0, 1.0, _ARM_ALONG)
+    frac_s = (np.arange(_ARM_PAIRS) + 0.5) / _ARM_PAIRS
+    for l in np.unique(levels):
+        idx = np.flatnonzero(levels == l)
+        m = len(idx)
+        S = feat.sampler(int(l))
+        C = feat.channels
+        hgt, wid = S.shape[:2]
+        scale = 2.0**-l
+        noise_l = feat.noise(int(l))
+        Hl = H[idx].copy()
+        Hl[:, :2, :] *= scale
+        acr_px, alo_px = across[idx] * scale, along[idx] * scale
+        if line_scale_px is None:
+            half = np.clip(_ARM_ACROSS_CELLS * acr_px, _ARM_ACROSS_MIN_PX, _ARM_ACROSS_MAX_PX)
+        else:
+            # Twice the line's own scale (the search's, level-0 px, widened by the
+            # pyramid's smoothing at this level): room for the line, not for what is
+            # beside it (a wall's foot, a rug's border).
+            width = np.sqrt((np.asarray(line_scale_px, float)[idx] * scale) ** 2 + 0.5**2)
+            half = np.clip(_ARM_ACROSS_SCALES * width + 0.5, _ARM_ACROSS_MIN_PX_SCALED, _ARM_ACROSS_MAX_PX)
+        half = np.minimum(half, 0.5 * max_radius_px * scale)
+        start = np.full((m, 2), _ARM_GAP_PX)
+        end = np.minimum(_ARM_END_CELLS * alo_px, max_radius_px * scale)
+        usable = (end - start >= 2.0).all(axis=1)
+        t_cells = (start[:, :, None] + (end - start)[:, :, None] * frac_t) / alo_px[:, :, None]  # (m, 2, T)
+        s_cells = half[:, :, None] * frac_s / acr_px[:, :, None]  # (m, 2, P)
+        # Sample layout (m, arm, T, P); lattice points of the pairs at the current fit.
+        fam = np.array([a[0] for a in _ARMS])
+        sgn = np.array([a[1] for a in _ARMS])
+        t = sgn[None, :, None, None] * t_cells[:, fam, :, None] * np.ones((1, 1, 1, _ARM_PAIRS))
+        s = s_cells[:, fam, None, :] * np.ones((1, 1, _ARM_ALONG, 1))
+        K = 4 * _ARM_ALONG * _ARM_PAIRS
+        t, s = t.reshape(m, K), s.reshape(m, K)
+        arm = np.repeat(np.arange(4), _ARM_ALONG * _ARM_PAIRS)
+        f0 = fam[arm] == 0  # (K,) samples on line i = const
+        xl = x[idx].copy()
+        x_prior = (xl if prior_x is None else np.asarray(prior_x, float)[idx]).copy()
+        turn = np.zeros((m, 2))
+        # Nuisance terms (m, K, q): per arm, a ridge's tone difference (the two tiles
+        # beside it) or an edge's mid level.
+        D = np.broadcast_to((arm[:, None] == np.arange(4)[None]).astype(float), (m, K, 4))
+        q = D.shape[2]
+        npar = 4 + q
+        nu = np.zeros((m, q))
+        prior = 1.0 / _ARM_TURN_SIGMA**2
+        pos_prior = (np.zeros(m) if prior_cells is None else
+                     1.0 / np.maximum(np.broadcast_to(np.asarray(prior_cells, float), (n,))[idx], 1e-6) ** 2)
+        spread = np.full(m, 2.0 * noise_l)
+        for it in range(iterations + 1):
+            # Lattice points: along family 0's arms, i = c_i + a_i t +- s, j = c_j + t.
+            off = np.where(f0[None], turn[:, :1] * t, turn[:, 1:] * t)
+            base = np.empty((m, K, 2))
+            base[..., 0] = xl[:, :1] + np.where(f0[None], off, t)
+            base[..., 1] = xl[:, 1:] + np.where(f0[None], t, off)
+            shift = np.zeros((m, K, 2))
+            shift[..., 0] = np.where(f0[None], s, 0.0)
+            shift[..., 1] = np.where(f0[None], 0.0, s)
+            plus, Jp = _map(Hl, base + shift)
+            minus, Jm = _map(Hl, base - shift)
+            inside = ((plus[..., 0] >= 0) & (plus[..., 0] <= wid - 1) & (plus[..., 1] >= 0)
+                      & (plus[..., 1] <= hgt - 1) & (minus[..., 0] >= 0) & (minus[..., 0] <= wid - 1)
+                      & (minus[..., 1] >= 0) & (minus[..., 1] <= hgt - 1))
+            sp, sm = _sample(S, plus), _sample(S, minus)
+            if C > 1:
+                sp, sm = sp[..., ::C], sm[..., ::C]
+            # Lattice gradients of F at both points: (grad F) . J[:, b].
+            gp = sp[..., 1:2] * Jp[..., 0, :] + sp[..., 2:3] * Jp[..., 1, :]  # (m, K, 2)
+            gm = sm[..., 1:2] * Jm[..., 0, :] + sm[..., 2:3] * Jm[..., 1, :]
+            g = gp - gm if symmetric else gp + gm
+            value = sp[..., 0] - sm[..., 0] if symmetric else sp[..., 0] + sm[..., 0]
+            rows = np.zeros((m, K, npar))
+            rows[..., 0] = g[..., 0]
+            rows[..., 1] = g[..., 1]
+            rows[..., 2] = np.where(f0[None], g[..., 0] * t, 0.0)
+            rows[..., 3] = np.where(f0[None], 0.0, g[..., 1] * t)
+            rows[..., 4:] = -D
+            e = value - np.matmul(D, nu[..., None])[..., 0]
+            w = inside.astype(float)
+            if it > 0:
+                spread = np.sqrt(_weighted_median(e**2, w) / 0.455 + (2.0 * noise_l) ** 2)
+                u = e / (_TUKEY_C * spread[:, None])
+                w = w * np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
+                # An arm that reaches a wall's foot, a chair leg or a rug's edge is not
+                # symmetric about the line: when one arm of a line fits far worse than
+                # the other, the line is taken from the other (and the lattice's turn).
+                vals = np.stack([value[:, arm == a] for a in range(4)], axis=1)  # (m, 4, T*P)
+                ea = np.stack([e[:, arm == a] for a in range(4)], axis=1)
+                wa = np.stack([w[:, arm == a] for a in range(4)], axis=1)
+                var_a = vals.var(axis=2) + (2.0 * noise_l) ** 2
+                fit_a = (wa * ea**2).sum(axis=2) / np.maximum(wa.sum(axis=2), 1e-12) / var_a
+                for a, b in ((0, 1), (2, 3)):
+                    worse = np.where(fit_a[:, a] > fit_a[:, b], a, b)
+                    ratio = np.maximum(fit_a[:, a], fit_a[:, b]) / np.maximum(np.minimum(fit_a[:, a], fit_a[:, b]), 1e-12)
+                    drop = (ratio > _ARM_DROP_RATIO) & (np.maximum(fit_a[:, a], fit_a[:, b]) > _ARM_DROP_MIN)
+                    w = np.where(drop[:, None] & (arm[None] == worse[:, None]), 0.0, w)
+            Rw = rows * w[..., None]
+            A = np.matmul(Rw.transpose(0, 2, 1), rows)
+            lam = prior * spread**2
+            A[:, 2, 2] += lam
+            A[:, 3, 3] += lam
+            A += np.eye(npar) * (1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] + 1e-30)
+            Ainv = _inverse(A)  # the data and the turns' prior: the covariance's
+            if it == iterations:
+                break
+            lam_pos = pos_prior * spread**2
+            Ap = A.copy()
+            Ap[:, 0, 0] += lam_pos
+            Ap[:, 1, 1] += lam_pos
+            grad = np.matmul(Rw.transpose(0, 2, 1), e[..., None])[..., 0]
+            grad[:, 2:4] += lam[:, None] * turn
+            grad[:, :2] += lam_pos[:, None] * (xl - x_prior)
+            step = -np.matmul(_inverse(Ap), grad[..., None])[..., 0]
+            step[inside.mean(axis=1) < 0.15] = 0.0
+            norm = np.linalg.norm(step[:, :2], axis=1)
+            step[:, :2] *= np.minimum(1.0, 0.1 / np.maximum(norm, 1e-12))[:, None]
+            step[:, 2:4] = np.clip(step[:, 2:4], -0.05, 0.05)
+            xl = xl + step[:, :2]
+            turn = turn + step[:, 2:4]
+            nu = nu + step[:, 4:]
+        wsum = w.sum(axis=1)
+        values = np.concatenate([sp[..., 0], sm[..., 0]], axis=1)
+        w2 = np.concatenate([w, w], axis=1)
+        mean = (w2 * values).sum(axis=1) / np.maximum(w2.sum(axis=1), 1e-12)
+        var = (w2 * (values - mean[:, None]) ** 2).sum(axis=1) / np.maximum(w2.sum(axis=1), 1e-12)
+        rss = (w * e**2).sum(axis=1)
+        k_eff = wsum**2 / np.maximum((w**2).sum(axis=1), 1e-30)
+        s2 = rss / np.maximum(wsum, 1e-30) * k_eff / np.maximum(k_eff - npar, 1.0)
+        B = np.matmul((rows * (w**2)[..., None]).transpose(0, 2, 1), rows)
+        cov_x = s2[:, None, None] * np.matmul(np.matmul(Ainv, B), Ainv)[:, :2, :2]
+        pq, Jc = _map(Hl, xl[:, None, :])
+        pq, Jc = pq[:, 0], Jc[:, 0]
+        cov = np.matmul(np.matmul(Jc, cov_x), Jc.transpose(0, 2, 1))
+        info = _inverse(np.matmul(np.matmul(Jc, Ainv[:, :2, :2]), Jc.transpose(0, 2, 1))
+                        + 1e-30 * np.eye(2))
+        tr = info[:, 0, 0] + info[:, 1, 1]
+        det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] * info[:, 1, 0]
+        disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
+        ratio = (tr / 2 - disc) / np.maximum(tr / 2 + disc, 1e-30)
+        out.x[idx] = xl
+        out.line_sigma[idx] = np.sqrt(np.maximum(np.diagonal(cov_x, axis1=1, axis2=2), 0.0)) * acr_px / scale
+        out.pq[idx] = pq / scale
+        out.cov[idx] = cov / scale**2
+        out.asymmetry[idx] = rss / np.maximum(wsum * 2.0 * var, 1e-30)
+        out.contrast[idx] = np.sqrt(var)
+        out.snr[idx] = np.sqrt(var) / max(noise_l, 1e-6)
+        out.crossing[idx] = ratio / np.maximum(expected_ratio[idx], 1e-3)
+        out.valid[idx] = inside.mean(axis=1)
+        out.ok[idx] = (usable & np.isfinite(xl).all(axis=1) & (det > 0)
+                       & np.isfinite(cov).all(axis=(1, 2)))
+    return out
+
+
+def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, reach_px: float,
+                   max_radius_px: float = np.inf):
+    """The response of each arm of each corner's two lines across +-`reach_px` (level-0
+    px) of the line: the profile across it, averaged along the arm, filtered for a
+    ridge (the scale-normalized second derivative at each of _SEARCH_SIGMAS_PX, signed)
+    or an edge (|d/du| at the smallest scale). Returns the responses (N, 2 families,
+    2 arms, scales, G), the offsets they are at (G,) in level px, and the line spacings
+    (N, 2) in level px."""
+    import cv2
+
+    n = len(x)
+    ridge = feat.model == "ridge"
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    scale = 2.0**-level
+    S = feat.sampler(level)
+    Hl = H.copy()
+    Hl[:, :2, :] *= scale
+    _, J = _map(Hl, x[:, None, :])
+    J = J[:, 0]
+    area = np.abs(J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0])
+    along = np.stack([np.linalg.norm(J[:, :, 1], axis=1), np.linalg.norm(J[:, :, 0], axis=1)], axis=1)
+    across = area[:, None] / np.maximum(along, 1e-12)
+    step_px = 0.5
+    nd = int(np.ceil(reach_px * scale / step_px))
+    sigmas = _SEARCH_SIGMAS_PX if ridge else _SEARCH_SIGMAS_PX[:1]
+    pad = int(np.ceil(3.0 * max(sigmas) / step_px))
+    grid = np.arange(-(nd + pad), nd + pad + 1) * step_px  # across, level px
+    frac_t = np.linspace(0.0, 1.0, _ARM_ALONG)
+    k = np.arange(-pad, pad + 1) * step_px
+    out = np.zeros((n, 2, 2, len(sigmas), 2 * nd + 1))
+    structure = np.zeros_like(out)
+    floor = np.zeros(len(sigmas))
+    for family in (0, 1):
+        other = 1 - family
+        end = np.minimum(_ARM_END_CELLS * along[:, family], max_radius_px * scale)
+        t = (_ARM_GAP_PX + (end - _ARM_GAP_PX)[:, None] * frac_t) / along[:, family:family + 1]
+        t = np.concatenate([t, -t], axis=1)  # (n, 2 T) cells, both arms
+        u = grid[None, :] / across[:, family:family + 1]  # (n, G) cells across
+        pts = np.empty((n, t.shape[1], len(grid), 2))
+        pts[..., family] = x[:, family, None, None] + u[:, None, :]
+        pts[..., other] = x[:, other, None, None] + t[:, :, None]
+        p, _ = _map(Hl, pts.reshape(n, -1, 2))
+        hgt, wid = S.shape[:2]
+        inside = ((p[..., 0] >= 0) & (p[..., 0] <= wid - 1) & (p[..., 1] >= 0) & (p[..., 1] <= hgt - 1))
+        inside = inside.reshape(n, 2, _ARM_ALONG, len(grid))
+        # The profile along the part of the arm inside the frame; none where under half is.
+        count = inside.sum(axis=2)
+        v = (_sample(S, p)[..., 0].reshape(n, 2, _ARM_ALONG, len(grid)) * inside).sum(axis=2) / np.maximum(count, 1)
+        outside = (count < _ARM_ALONG / 2).astype(np.float32)
+        flat = v.reshape(2 * n, -1).astype(np.float32)
+        for b, sigma in enumerate(sigmas):
+            g = np.exp(-0.5 * (k / sigma) ** 2)
+            g /= g.sum()
+            d1 = cv2.filter2D(flat, -1, (-k / sigma**2 * g)[None, ::-1].astype(np.float32),
+                              borderType=cv2.BORDER_REPLICATE).reshape(n, 2, -1)
+            k1 = -k / sigma**2 * g
+            if ridge:
+                # Scale-normalized second derivative (Lindeberg's ridge strength, gamma
+                # 3/4): a wide grout line answers at its centre, at its own scale. Less
+                # the first derivative at the same scale: an edge's flanks (a wall's
+                # foot, a rug's border) answer to the second derivative as well, but a
+                # ridge's centre has no slope.
+                k2 = (k**2 / sigma**4 - 1.0 / sigma**2) * g
+                d2 = cv2.filter2D(flat, -1, k2[None, ::-1].astype(np.float32),
+                                  borderType=cv2.BORDER_REPLICATE).reshape(n, 2, -1)
+                r = np.sign(d2) * np.maximum(np.abs(d2) * sigma**1.5 - np.abs(d1) * sigma**0.5, 0.0)
+                st = np.abs(d2) * sigma**1.5 + np.abs(d1) * sigma**0.5
+                # What the pixel noise alone gives (mean |.| of a Gaussian of that
+                # standard deviation, the profile averaged over _ARM_ALONG samples).
+                floor[b] = 0.8 * (np.linalg.norm(k2) * sigma**1.5 + np.linalg.norm(k1) * sigma**0.5)
+            else:
+                r = st = np.abs(d1)
+                floor[b] = 0.8 * np.linalg.norm(k1)
+            # No response where the filter reaches beyond the frame (the border's
+            # replicated pixels make edges of their own).
+            reach_out = cv2.dilate(outside.reshape(2 * n, -1), np.ones((1, 2 * int(np.ceil(3 * sigma / step_px)) + 1),
+                                                                        np.uint8)).reshape(n, 2, -1) > 0
+            r = np.where(reach_out, 0.0, r)
+            out[:, family, :, b] = r[:, :, pad:pad + 2 * nd + 1]
+            structure[:, family, :, b] = st[:, :, pad:pad + 2 * nd + 1]
+    floor *= feat.noise(level) / np.sqrt(_ARM_ALONG)
+    return out, np.arange(-nd, nd + 1) * step_px, across, structure, floor
+
+
+def _search_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, level: int, reach_px: float,
+                  max_radius_px: float = np.inf) -> np.ndarray:
+    """Each corner's two lines found within +-`reach_px` (level-0 px) of their predicted
+    positions: the offsets of the strongest responses over both arms (_line_profiles:
+    a ridge keeps its sign along a line, an edge may not). Gauss-Newton's reach is about
+    the width of a line; a search reaches as far as asked. Returns the corrected lattice
+    positions (N, 2) and each line's scale (N, 2), level-0 px."""
+    x = np.array(x0, float)
+    width = np.full((len(x), 2), _SEARCH_SIGMAS_PX[0] * 2.0**level)
+    if len(x) == 0:
+        return x, width
+    for family in (0, 1):
+        response, offsets, across, _, _ = _line_profiles(feat, H, x, level, reach_px, max_radius_px)
+        total = np.abs(response[:, family].sum(axis=1))  # (n, scale, G)
+        flat = total.reshape(len(x), -1).argmax(axis=1)
+        best_scale, best_offset = np.unravel_index(flat, total.shape[1:])
+        x[:, family] += offsets[best_offset] / across[:, family]
+        width[:, family] = np.asarray(_SEARCH_SIGMAS_PX)[best_scale] * 2.0**level
+    return x, width
+
+
+def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(N, 2) how strongly each corner's two lines show: on the arm where it shows best,
+    the response at the line over the median of the responses farther than
+    _PRESENCE_AWAY_CELLS of a cell (and 3 px) away, within +-_PRESENCE_REACH_CELLS
+    (_line_profiles). A line that ends at the corner (a T junction) shows on one arm."""
+    n = len(x)
+    out = np.zeros((n, 2))
+    if n == 0:
+        return out
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    _, J = _map(H, x[:, None, :])
+    # At the finest level the feature has (a thin line is faint at coarse ones), in
+    # groups of similar reach.
+    finest = feat.base if feat.kind == "orientation" else 0
+    spacing = _line_spacing_px(J[:, 0])
+    levels = np.full(n, finest) + 100 * np.floor(np.log2(np.maximum(spacing, 1.0))).astype(int)
+    for l in np.unique(levels):
+        idx = np.flatnonzero(levels == l)
+        reach = min(_PRESENCE_REACH_CELLS * float(np.max(spacing[idx])), _PRESENCE_REACH_MAX_PX)
+        response, offsets, across, structure, floor = _line_profiles(feat, H[idx], x[idx], finest, reach)
+        response = np.abs(response)  # (m, family, arm, scale, G)
+        c = len(offsets) // 2
+        at = response[..., c - 1:c + 2].max(axis=4)  # (m, family, arm, scale)
+        away = np.abs(offsets)[None, None, None, None, :] >= np.maximum(
+            _PRESENCE_AWAY_CELLS * across[:, :, None, None, None], 3.0)
+        away = np.broadcast_to(away, response.shape)
+        # The median of all structure away from the line (ridges, edges), and at least
+        # the noise's.
+        far = np.sort(np.where(away, structure, np.inf), axis=4)
+        count = away.sum(axis=4)
+        middle = np.take_along_axis(far, np.maximum(count - 1, 0)[..., None] // 2, axis=4)[..., 0]
+        level_away = np.maximum(np.where(count > 0, middle, 0.0), floor)
+        # At the scale the line answers best on that arm (a highlight's smooth edge
+        # answers at the largest scale, a thin line at the smallest).
+        ratio = at / np.maximum(level_away, 1e-12)
+        best = np.argmax(at, axis=3)[..., None]
+        out[idx] = np.take_along_axis(ratio, best, axis=3)[..., 0].max(axis=2)
+    return out
+
+
+# A line shows at a corner when its response there is this many times the median of
+# the responses from _PRESENCE_AWAY_CELLS to _PRESENCE_REACH_CELLS of a cell away
+# (texture, highlights, the tiles' tone steps; the median, not a high percentile: a
+# wall or a rug's edge beside the line is no reason to miss it). On the moderate tile
+# renders, 95 % of the true corners reach 2 and their median is 17; nodes midway along
+# a line (one line only) stay under 6 but for the edges of rugs.
+_PRESENCE_AWAY_CELLS = 0.08
+_PRESENCE_REACH_CELLS = 0.3
+_PRESENCE_REACH_MAX_PX = 16.0
+_MIN_PRESENCE = 3.0
+
+
+# Line searches reach at most this far (level px) at the level they run, with cells of
+# at least _SEARCH_CELL_PX there; ridges are sought at _SEARCH_SIGMAS_PX (level px),
+# from a thin line's width after the optics to a wide grout line near the camera.
+_SEARCH_SIGMAS_PX = (1.0, 2.0, 3.0)
+_SEARCH_REACH_PX = 6.0
+_SEARCH_CELL_PX = 16.0
+
+
 def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
                  final_level: int = 0, radius: float = 8.0, samples: int = 24,
                  iterations: int = 3, uncertainty_px=None) -> _Refined:
@@ -715,13 +1196,32 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     """
     n = len(x0)
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
-    _, J = _map(H, np.asarray(x0, float)[:, None, :])
+    x0 = np.asarray(x0, float)
+    x_prior = x0
+    _, J = _map(H, x0[:, None, :])
     start = _level_for(J[:, 0], target, feat)
     if uncertainty_px is not None:
         u = np.broadcast_to(np.asarray(uncertainty_px, float), (n,))
         start = np.minimum(start, np.maximum(0, np.ceil(np.log2(np.maximum(u, 1e-9)))).astype(int))
+        if feat.model != "point" and n:
+            # Lines are first found by a search over +-2 uncertainties, at the finest
+            # level where that is at most _SEARCH_REACH_PX level px (and the cells at
+            # least _SEARCH_CELL_PX): Gauss-Newton reaches only about a line's width.
+            reach = 2.0 * u
+            start = np.ceil(np.log2(np.maximum(reach / _SEARCH_REACH_PX, 1.0))).astype(int)
+            start = np.maximum(np.minimum(start, _level_for(J[:, 0], _SEARCH_CELL_PX, feat)), final_level)
+            x0 = x0.copy()
+            widths = np.zeros((n, 2))
+            for l in np.unique(start):
+                idx = np.flatnonzero(start == l)
+                x0[idx], widths[idx] = _search_lines(feat, H[idx], x0[idx], int(l), float(reach[idx].max()),
+                                                     max_radius_px=radius * 2.0 ** (int(l) + 1))
     start = np.maximum(start, final_level)
-    ref = _refine(feat, H, x0, iterations=iterations, samples=samples,
+    prior = {}
+    if feat.model != "point" and uncertainty_px is not None and n:
+        prior = {"prior_cells": u / np.maximum(_cell_px(J[:, 0]), 1e-9), "prior_x": x_prior,
+                 "line_scale_px": widths}
+    ref = _refine(feat, H, x0, iterations=iterations, samples=samples, **prior,
                   level=None if uncertainty_px is None else int(start.max()),
                   target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
     if uncertainty_px is not None:
@@ -731,18 +1231,29 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             if l == start.max() or len(idx) == 0:
                 continue
             sub = _refine(feat, H[idx], np.asarray(x0, float)[idx], iterations=iterations, level=int(l),
-                          samples=samples, max_radius_px=radius * 2.0**l)
-            for name in ("pq", "cov", "asymmetry", "contrast", "snr", "crossing", "valid", "ok", "x", "offsets"):
-                getattr(ref, name)[idx] = getattr(sub, name)
+                          samples=samples, max_radius_px=radius * 2.0**l,
+                          **{k: v[idx] for k, v in prior.items()})
+            for name in _REFINED_FIELDS:
+                if getattr(sub, name) is not None:
+                    getattr(ref, name)[idx] = getattr(sub, name)
     for l in range(int(start.max()) - 1, final_level - 1, -1):
         idx = np.flatnonzero(start > l)
         if len(idx) == 0:
             continue
         sub = _refine(feat, H[idx], ref.x[idx], iterations=iterations, level=l,
-                      samples=samples, max_radius_px=radius * 2.0**l)
-        for name in ("pq", "cov", "asymmetry", "contrast", "snr", "crossing", "valid", "ok", "x", "offsets"):
-            getattr(ref, name)[idx] = getattr(sub, name)
+                      samples=samples, max_radius_px=radius * 2.0**l,
+                      **{k: v[idx] for k, v in prior.items()})
+        for name in _REFINED_FIELDS:
+            if getattr(sub, name) is not None:
+                getattr(ref, name)[idx] = getattr(sub, name)
+    if feat.model != "point" and n:
+        # Both lines must show at the corner (a line crossed by nothing gives no corner).
+        ref.lines = _line_presence(feat, H, ref.x).min(axis=1)
     return ref
+
+
+_REFINED_FIELDS = ("pq", "cov", "asymmetry", "contrast", "snr", "crossing", "valid", "ok", "x", "offsets",
+                   "line_sigma")
 
 
 _PATCH = 10  # rectified patches are _PATCH x _PATCH samples over one cell
@@ -913,8 +1424,9 @@ class _Settings:
     min_asymmetry_bound: float = 0.05
     # Growth refines down to this pyramid level (0: full resolution).
     growth_level: int = 0
-    # Seeds tried before the image is declared gridless.
-    max_seed_attempts: int = 150
+    # Seeds around corner candidates tried, after the other seeds, before the image is
+    # declared gridless.
+    max_seed_attempts: int = 60
     # Largest brightness offset between opposite quadrants, over the window's standard
     # deviation: a lattice corner has its opposite cells alike (up to tile shades); the
     # corner of a board's border, a black square against a white margin, has not.
@@ -957,11 +1469,15 @@ class _Templates:
 def _local_tests(ref: _Refined, x_start: np.ndarray, settings: _Settings) -> np.ndarray:
     """The tests a refined corner must pass on its own (see _Settings)."""
     shift = np.linalg.norm(ref.x - x_start, axis=1)
+    # Two crossing lines: from the point symmetry fit's information, or (arms models)
+    # from the edge energy of each family on its line.
+    crossing = (ref.crossing >= settings.min_crossing) if ref.lines is None else (
+        ref.lines >= _MIN_PRESENCE)
     return (
         ref.ok
         & (ref.valid >= settings.min_valid)
         & (ref.asymmetry <= settings.max_asymmetry)
-        & (ref.crossing >= settings.min_crossing)
+        & crossing
         & (ref.snr >= settings.min_snr)
         & (shift <= settings.max_shift_cells)
         & (ref.offsets <= settings.max_offset)
@@ -1056,7 +1572,8 @@ def _cached_directions(feat: _Feature, cand: _Candidates, k: int) -> np.ndarray:
     return cache[key][k]
 
 
-def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings: _Settings) -> _Seed | None:
+def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings: _Settings,
+               board_only: bool = False) -> _Seed | None:
     """A verified 3 x 3 patch of lattice around candidate `c`, or None.
 
     The two line directions through the candidate come from the gradients around it.
@@ -1128,39 +1645,379 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     ok5 = _local_tests(ref, x5, settings).reshape(P, 5).all(axis=1) & plausible
     for h in np.flatnonzero(ok5)[np.argsort(area[ok5])]:
         H = _fit_homography(five_ij, ref.pq.reshape(P, 5, 2)[h])
-        x1 = _SEED_IJ.copy()
-        cell = _cell_px(_jacobian(H, x1))
-        ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.06 * cell)
-        if not np.isfinite(ref2.pq).all():
+        if board_only and not _is_board(feat.pyr, H, _SEED_IJ):
             continue
-        H = _fit_homography(_SEED_IJ, ref2.pq)
-        ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell)
-        ok2 = _local_tests(ref2, x1, settings)
-        # All nine, or eight when the ninth is out of the frame.
-        if ok2.sum() < 8 or (not ok2.all() and ref2.valid[~ok2].max() >= settings.min_valid):
-            continue
-        ij9, pq9 = _SEED_IJ[ok2], ref2.pq[ok2]
-        H = _fit_homography(ij9, pq9)
-        cell = _cell_px(_jacobian(H, ij9)).min()
-        if np.linalg.norm(_apply(H, ij9) - pq9, axis=1).max() > 0.08 * cell:
-            continue
+        seed = _verify_seed(feat, H, settings, first_uncertainty_cells=0.06)
+        if seed is not None:
+            return seed
+    return None
+
+
+def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
+                 first_uncertainty_cells: float) -> _Seed | None:
+    """The 3 x 3 patch of lattice nodes around node (0, 0) of the lattice H (lattice ->
+    level-0 px), refined and tested, or None.
+
+    The nine nodes are refined twice (from H, good to `first_uncertainty_cells` of a cell,
+    then from the homography through the refined ones); the patch is a seed if all nine
+    pass the local tests (eight when the ninth is out of the frame), lie on one
+    homography to 8 % of a cell, have the pattern on their lattice lines rather than half
+    a cell away, look alike, and, for a printed board, are X-corners throughout (the
+    last three for the point model; the arms models test each line at each corner).
+    """
+    x1 = _SEED_IJ.copy()
+    cell = _cell_px(_jacobian(H, x1))
+    final = _final_level(feat)
+    ref2 = _refine_fine(feat, H, x1, uncertainty_px=first_uncertainty_cells * cell, final_level=final)
+    if not np.isfinite(ref2.pq).all() or _local_tests(ref2, x1, settings).sum() < 8:
+        return None
+    H = _fit_homography(_SEED_IJ, ref2.pq)
+    ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell, final_level=final)
+    ok2 = _local_tests(ref2, x1, settings)
+    # All nine, or eight when the ninth is out of the frame.
+    if ok2.sum() < 8 or (not ok2.all() and ref2.valid[~ok2].max() >= settings.min_valid):
+        return None
+    ij9, pq9 = _SEED_IJ[ok2], ref2.pq[ok2]
+    H = _fit_homography(ij9, pq9)
+    cell = _cell_px(_jacobian(H, ij9)).min()
+    if np.linalg.norm(_apply(H, ij9) - pq9, axis=1).max() > 0.08 * cell:
+        return None
+    patches, mask = _patches(feat, H, ij9)
+    templates = _Templates()
+    parity = (ij9.sum(axis=1) % 2).astype(int)
+    templates.add(patches, parity)
+    if feat.model == "point":
+        # (The arms models have tested each line at each corner already.)
         e = _line_energy(feat, H, ij9).sum(axis=0)
         contrast = e[:, 0] / np.maximum(e[:, 1], 1e-30)
         if contrast.min() < settings.min_line_contrast:
-            continue
-        patches, mask = _patches(feat, H, ij9)
-        templates = _Templates()
-        parity = (ij9.sum(axis=1) % 2).astype(int)
-        templates.add(patches, parity)
+            return None
         if _correlate(patches, mask, templates.get(parity)).min() < settings.min_correlation:
-            continue
-        if templates.alternating() and feat.kind == "gray":
-            # A printed board: a seed across its border has corners that are not X-corners.
-            passing, step = _x_corners(feat.pyr, H, ij9, with_step=True)
-            if float(np.max(step)) >= _BOARD_STEP and not passing.all():
-                continue
-        return _Seed(ij9.astype(int), pq9, H, templates)
-    return None
+            return None
+    if templates.alternating() and feat.kind == "gray":
+        # A printed board: a seed across its border has corners that are not X-corners.
+        passing, step = _x_corners(feat.pyr, H, ij9, with_step=True)
+        if float(np.max(step)) >= _BOARD_STEP and not passing.all():
+            return None
+    return _Seed(ij9.astype(int), pq9, H, templates)
+
+
+# -- seeds from line families --------------------------------------------------------
+#
+# A floor lattice is two families of equally spaced lines, each family meeting at a
+# vanishing point (at infinity when the lines are parallel in the image). Line segments
+# (cv2's LSD) vote for the two points; mapping the line through both (the lattice's
+# horizon) to infinity leaves the image an affine view of the floor, where the lines of
+# each family are parallel and equally spaced: a periodic fit of their positions gives the
+# spacing and phase, and a one-dimensional projective map (the cross-ratio of equally
+# spaced lines, floorcal.LineMap) absorbs what the estimated horizon is off by. The
+# lattice hypotheses then name the nodes to verify as seeds: every node at once, not
+# only those where corner candidates happen to cluster.
+
+# Segments shorter than this (px of the level they are found at) give no direction.
+_MIN_SEGMENT_PX = 6.0
+# A segment points at a vanishing point when the angle between them is under 1 degree,
+# or under 1.5 px over its length (short segments), and is an inlier within twice that.
+_VP_TOL_DEG = 1.0
+_VP_TOL_PX = 1.5
+_VP_SAMPLES = 200
+# At most this many segments (the longest) take part.
+_MAX_SEGMENTS = 400
+_VP_COUNT = 3
+# The two lattice families must cross at 15 degrees or more at the image centre.
+_MIN_FAMILY_ANGLE_DEG = 15.0
+# Segments of a family closer than this (px, across the lines) are one line: the two
+# edges of a grout line, or of a parquet's seam in the orientation field.
+_MERGE_LINES_PX = 4.0
+# A line lies on a lattice hypothesis within this (px), plus a fraction of the period for
+# the error of the estimated horizon (which makes the periods drift slowly).
+_PERIOD_TOL_PX = 2.0
+_PERIOD_SLACK = 0.06
+# Once the line map is fitted, lines are on it within _PERIOD_TOL_PX and this fraction of
+# a period (a grout line's two edges either side of its centre).
+_LINE_MAP_SLACK = 0.03
+# Periods are tried from the differences of the positions of the strongest lines, over
+# 1 to 3 cells; the phases at the strongest lines.
+_PERIOD_LINES = 16
+_PERIOD_PHASES = 8
+_PERIOD_MAX_CELLS = 3
+# Cells narrower than this (px) do not count as support: seeds need room.
+_MIN_SUPPORT_CELL_PX = 8.0
+# Nodes tried as the centre of a seed, per hypothesis.
+_SEED_CENTRES = 4
+# The smallest cell of a seed, level-0 px.
+_MIN_SEED_CELL_PX = 12.0
+
+
+@dataclass
+class _Hypothesis:
+    H: np.ndarray  # (3, 3) lattice -> level-0 px
+    score: float  # weight (segment px) of the lines on it, penalized for gaps
+    kind: str  # the feature whose segments made it ("gray" or "orientation")
+    nodes: np.ndarray  # (K, 2) lattice nodes ranked as seed centres, best first
+
+
+def _segments(image: np.ndarray, scale: float) -> np.ndarray:
+    """LSD segments (N, 4) of a float image, as level-0 px (x0, y0, x1, y1).
+
+    The image is stretched to 8 bits between its 0.5 and 99.5 percentiles (LSD's gradient
+    thresholds are in gray levels); `scale` is the level's pixel size in level-0 px."""
+    import cv2
+
+    lo, hi = np.percentile(image, [0.5, 99.5])
+    u8 = np.clip((image - lo) * (255.0 / max(hi - lo, 1e-12)), 0, 255).astype(np.uint8)
+    found = cv2.createLineSegmentDetector(cv2.LSD_REFINE_NONE).detect(u8)[0]
+    if found is None:
+        return np.zeros((0, 4))
+    seg = found.reshape(-1, 4).astype(float)
+    length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
+    order = np.argsort(-length)[:_MAX_SEGMENTS]
+    return seg[order[length[order] >= _MIN_SEGMENT_PX]] * scale
+
+
+def _vp_angle(v: np.ndarray, mid: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """(K, N) sine of the angle between segments (midpoints mid, unit directions d, both
+    (N, 2) normalized image coordinates) and the directions to points v (K, 3), homogeneous."""
+    u = v[:, None, :2] - mid[None] * v[:, None, 2:3]
+    cross = np.abs(u[..., 0] * d[None, :, 1] - u[..., 1] * d[None, :, 0])
+    return cross / np.maximum(np.linalg.norm(u, axis=2), 1e-300)
+
+
+def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
+    """Lattice hypotheses from segments (N, 4) in an image of `shape`, best first."""
+    hgt, wid = shape[:2]
+    centre = np.array([(wid - 1) / 2.0, (hgt - 1) / 2.0])
+    f = max(wid, hgt) / 2.0
+    if len(seg) < 8:
+        return []
+    # Normalized coordinates (centre at 0, about +-1 over the image): the homogeneous
+    # lines and points below stay well scaled, vanishing points at infinity included.
+    a = np.column_stack([(seg[:, :2] - centre) / f, np.ones(len(seg))])
+    b = np.column_stack([(seg[:, 2:] - centre) / f, np.ones(len(seg))])
+    lines = np.cross(a, b)
+    lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    mid = 0.5 * (a[:, :2] + b[:, :2])
+    d = b[:, :2] - a[:, :2]
+    length_px = np.linalg.norm(d, axis=1) * f
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    tol = np.maximum(np.sin(np.radians(_VP_TOL_DEG)), _VP_TOL_PX / length_px)
+    # Vanishing points: RANSAC over pairs of segments drawn by length, then the
+    # least-squares point of the inliers' lines; the inliers leave, the next is sought.
+    alive = np.ones(len(seg), bool)
+    points = []
+    for _ in range(_VP_COUNT):
+        idx = np.flatnonzero(alive)
+        if len(idx) < 4:
+            break
+        p = length_px[idx] / length_px[idx].sum()
+        pairs = rng.choice(idx, (_VP_SAMPLES, 2), p=p)
+        v = np.cross(lines[pairs[:, 0]], lines[pairs[:, 1]])
+        norm = np.linalg.norm(v, axis=1)
+        good = (pairs[:, 0] != pairs[:, 1]) & (norm > 1e-12)
+        if not good.any():
+            break
+        v = v[good] / norm[good, None]
+        score = ((_vp_angle(v, mid[idx], d[idx]) < tol[idx]) * length_px[idx]).sum(axis=1)
+        best = v[np.argmax(score)]
+        for _ in range(3):
+            inl = alive & (_vp_angle(best[None], mid, d)[0] < 2.0 * tol)
+            if inl.sum() < 2:
+                break
+            M = (lines[inl] * length_px[inl, None]).T @ lines[inl]
+            best = np.linalg.eigh(M)[1][:, 0]
+        inl = alive & (_vp_angle(best[None], mid, d)[0] < 2.0 * tol)
+        if inl.sum() < 4:
+            break
+        points.append((best, inl))
+        alive &= ~inl
+    out = []
+    for ka in range(len(points)):
+        for kb in range(ka + 1, len(points)):
+            hyp = _lattice_from_families(points[ka], points[kb], mid, length_px, f, centre, shape, kind)
+            if hyp is not None:
+                out.append(hyp)
+    out.sort(key=lambda h: -h.score)
+    return out
+
+
+def _family_direction(v: np.ndarray) -> np.ndarray:
+    """Direction (2,) of the lines through vanishing point v near the image centre."""
+    return v[:2] if abs(v[2]) < 1e-12 else v[:2] * np.sign(v[2])
+
+
+def _lattice_from_families(fa, fb, mid, length_px, f, centre, shape, kind) -> _Hypothesis | None:
+    """The lattice hypothesis of two families of segments (vanishing point, inlier mask)."""
+    (va, ia), (vb, ib) = fa, fb
+    da, db = _family_direction(va), _family_direction(vb)
+    cos = abs(da @ db) / max(np.linalg.norm(da) * np.linalg.norm(db), 1e-300)
+    if cos > np.cos(np.radians(_MIN_FAMILY_ANGLE_DEG)):
+        return None
+    h = np.cross(va, vb)
+    # The floor is on the side of the horizon where its segments are.
+    side = np.sign(((mid @ h[:2] + h[2]) * length_px).sum())
+    h = h * side / np.linalg.norm(h)
+    fits = []
+    for v, inl in ((va, ia), (vb, ib)):
+        fit = _family_fit(v, h, mid[inl], length_px[inl], f)
+        if fit is None:
+            return None
+        fits.append(fit)
+    H, nodes = _lattice_homography(h, fits, f, centre, shape)
+    if H is None:
+        return None
+    return _Hypothesis(H, min(fits[0][3], fits[1][3]), kind, nodes)
+
+
+def _family_fit(v, h, mid, length_px, f):
+    """Spacing of one family in the affine view: (line map (a1, c1, a), normal (2,),
+    inlier lines as (index k, u, coverage) rows, score), or None.
+
+    The family's lines through v map to parallel lines u = n . x' = const in the affine
+    view x' = x / (h . x); their positions are u_k = (a1 k + c1) / (a k + 1).
+    """
+    n = np.array([-v[1], v[0]])
+    n /= max(np.linalg.norm(n), 1e-300)
+    w = mid @ h[:2] + h[2]
+    nm = mid @ n
+    u = nm / w
+    # u per px at each segment: the gradient of u over the normalized coordinates, / f.
+    grad = n[None] / w[:, None] - nm[:, None] * h[None, :2] / w[:, None] ** 2
+    per_px = np.linalg.norm(grad, axis=1) / f
+    # Lines: segments within _MERGE_LINES_PX across the family are one.
+    order = np.argsort(u)
+    U, W, S = [], [], []
+    for k in order:
+        if U and u[k] - U[-1][-1] < _MERGE_LINES_PX * max(per_px[k], S[-1]):
+            U[-1].append(u[k])
+            W[-1].append(length_px[k])
+            S[-1] = min(S[-1], per_px[k])
+        else:
+            U.append([u[k]])
+            W.append([length_px[k]])
+            S.append(per_px[k])
+    if len(U) < MIN_LINES:
+        return None
+    U = np.array([np.average(x, weights=y) for x, y in zip(U, W)])
+    W = np.array([np.sum(y) for y in W])
+    S = np.array(S)
+    period = _periodic_fit(U, W, S)
+    if period is None:
+        return None
+    T, phase, score = period
+    fit = _line_map_fit(U, W, S, T, phase)
+    if fit is None:
+        return None
+    return fit[0], n, fit[1], score
+
+
+def _periodic_fit(U, W, S):
+    """(period, phase, score) of line positions U (L,) with weights W and u-per-px S, or None.
+
+    A line is on (T, phase) when within _PERIOD_TOL_PX (+ _PERIOD_SLACK of T) of a
+    multiple and the cells there are at least _MIN_SUPPORT_CELL_PX wide. The score is the
+    weight on it times the square of the share of the lines it predicts (between its
+    first and last supported ones) that are there: half the period would find the same
+    lines but predict twice as many.
+    """
+    top = U[np.argsort(-W)[:_PERIOD_LINES]]
+    iu = np.triu_indices(len(top), 1)
+    diff = np.abs(top[:, None] - top[None, :])[iu]
+    T = np.concatenate([diff / k for k in range(1, _PERIOD_MAX_CELLS + 1)])
+    T = T[T > 0]
+    if len(T) == 0:
+        return None
+    phases = top[:_PERIOD_PHASES]
+    Tc = T[:, None, None]
+    z = (U[None, None, :] - phases[None, :, None]) / Tc
+    k = np.round(z)
+    r = np.abs(z - k) * Tc
+    on = (r < _PERIOD_TOL_PX * S + _PERIOD_SLACK * Tc) & (Tc / S >= _MIN_SUPPORT_CELL_PX)
+    total = (on * W).sum(axis=2)
+    big = 1e12
+    ks = np.sort(np.where(on, k, big), axis=2)
+    distinct = ((np.diff(ks, axis=2) != 0) & (ks[..., 1:] < big)).sum(axis=2) + (ks[..., 0] < big)
+    span = np.max(np.where(on, k, -big), axis=2) - ks[..., 0] + 1
+    score = np.where(distinct >= MIN_LINES, total * (distinct / np.maximum(span, 1)) ** 2, 0.0)
+    a, b = np.unravel_index(np.argmax(score), score.shape)
+    if score[a, b] <= 0:
+        return None
+    return float(T[a]), float(phases[b]), float(score[a, b])
+
+
+def _line_map_fit(U, W, S, T, phase):
+    """The line map u_k = (a1 k + c1) / (a k + 1) through the lines on (T, phase):
+    ((a1, c1, a), (K, 2) rows of (k, u) of the lattice lines seen), or None.
+
+    The lines near each k (the two edges of a grout line, a seam's two sides) are merged
+    into their weighted mean before the fit; lines are on the map within _PERIOD_TOL_PX
+    plus _LINE_MAP_SLACK of a period."""
+    a1, c1, a = T, phase, 0.0
+    k = np.round((U - phase) / T)
+    on = np.abs(U - phase - k * T) < _PERIOD_TOL_PX * S + _PERIOD_SLACK * T
+    rows = None
+    for _ in range(4):
+        ks = np.unique(k[on])
+        if len(ks) < MIN_LINES:
+            return None
+        Uk = np.array([np.average(U[on & (k == v)], weights=W[on & (k == v)]) for v in ks])
+        Wk = np.array([W[on & (k == v)].sum() for v in ks])
+        Sk = np.array([S[on & (k == v)].min() for v in ks])
+        rows = np.column_stack([ks, Uk])
+        # Linear in (a1, c1, a): u (a k + 1) = a1 k + c1, weighted by length / px size.
+        w = np.sqrt(Wk) / Sk
+        A = np.column_stack([ks, np.ones_like(ks), -ks * Uk]) * w[:, None]
+        sol = np.linalg.lstsq(A, Uk * w, rcond=None)[0]
+        if not np.isfinite(sol).all() or np.any(sol[2] * ks + 1.0 <= 0.2):
+            break
+        a1, c1, a = sol
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k = np.round((U - c1) / (a1 - a * U))
+            pred = (a1 * k + c1) / (a * k + 1.0)
+            on = (np.isfinite(pred) & (a * k + 1.0 > 0.2)
+                  & (np.abs(pred - U) < _PERIOD_TOL_PX * S + _LINE_MAP_SLACK * abs(a1)))
+    if rows is None or len(rows) < MIN_LINES or np.ptp(rows[:, 0]) > 400:
+        return None
+    return (a1, c1, a), rows
+
+
+def _lattice_homography(h, fits, f, centre, shape):
+    """The homography lattice -> level-0 px through the intersections of the two fitted
+    families, and the lattice nodes ranked as seed centres; (None, None) if degenerate."""
+    (ma, na, la, _), (mb, nb, lb, _) = fits
+    ka = np.arange(la[:, 0].min(), la[:, 0].max() + 1)
+    kb = np.arange(lb[:, 0].min(), lb[:, 0].max() + 1)
+    I, J = (g.ravel() for g in np.meshgrid(ka, kb, indexing="ij"))
+    ua = (ma[0] * I + ma[1]) / (ma[2] * I + 1.0)
+    ub = (mb[0] * J + mb[1]) / (mb[2] * J + 1.0)
+    N = np.array([na, nb])
+    if abs(np.linalg.det(N)) < 1e-9:
+        return None, None
+    xa = np.column_stack([ua, ub]) @ np.linalg.inv(N).T  # affine view
+    # Back from the affine view: x = h2 x' / (1 - h01 . x').
+    den = 1.0 - xa @ h[:2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        px = h[2] * xa / den[:, None] * f + centre
+    hgt, wid = shape[:2]
+    inside = (np.isfinite(px).all(axis=1) & (den * h[2] > 0) & (px[:, 0] >= 0) & (px[:, 0] <= wid - 1)
+              & (px[:, 1] >= 0) & (px[:, 1] <= hgt - 1))
+    ij = np.column_stack([I, J])[inside]
+    if len(np.unique(ij[:, 0])) < 2 or len(np.unique(ij[:, 1])) < 2:
+        return None, None
+    H = _fit_homography(ij, px[inside])
+    if not np.isfinite(H).all() or abs(np.linalg.det(H[:2, :2])) < 1e-12 * np.abs(H).max() ** 2:
+        return None, None
+    # Seed centres: nodes whose 3 x 3 lies in the frame with cells of _MIN_SEED_CELL_PX,
+    # ranked by how many of the 6 lines through the 3 x 3 were seen, then by cell size.
+    seen_a = np.isin(ij[:, 0:1] + np.array([-1, 0, 1]), la[:, 0]).sum(axis=1)
+    seen_b = np.isin(ij[:, 1:2] + np.array([-1, 0, 1]), lb[:, 0]).sum(axis=1)
+    nb9 = (ij[:, None, :] + _SEED_IJ[None].astype(int)).reshape(-1, 2)
+    p9 = _apply(H, nb9).reshape(-1, 9, 2)
+    cell = _cell_px(_jacobian(H, ij))
+    fits_frame = ((p9[..., 0] >= 0) & (p9[..., 0] <= wid - 1) & (p9[..., 1] >= 0)
+                  & (p9[..., 1] <= hgt - 1)).all(axis=1) & (cell >= _MIN_SEED_CELL_PX)
+    order = np.lexsort((-cell, -(seen_a + seen_b)))
+    order = order[fits_frame[order]]
+    return H, ij[order]
 
 
 # -- the lattice ---------------------------------------------------------------------
@@ -1278,6 +2135,23 @@ def _to_lattice(H: np.ndarray, pq: np.ndarray) -> np.ndarray:
     return _apply(np.linalg.inv(H), pq)
 
 
+_DEBUG = None
+
+
+def _final_level(feat: _Feature) -> int:
+    """The finest level corners are refined at: one finer than the candidates' level of
+    an image over 1024 px (a 12 MP photo's level 1 locates a corner to hundredths of its
+    pixels; level 0 would cost seconds for the whole image's derivatives); the
+    orientation field's base level (where the grain is measured: at 12 MP a block is
+    100 px wide or more there)."""
+    return feat.base if feat.kind == "orientation" else max(_first_level(feat.pyr) - 1, 0)
+
+
+def _first_level(pyr: _Pyramid) -> int:
+    """The finest level seeds are sought at: the image at most 1024 px wide."""
+    return max(0, int(np.ceil(np.log2(max(pyr.shape(0)) / 1024.0))))
+
+
 def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: int = 100_000):
     """Grow the lattice ring by ring from a seed; returns the grid and the round count."""
     grid = _Grid()
@@ -1325,7 +2199,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         # Prediction uncertainty: twice the recent moves, and at least 3 % of a cell.
         uncertainty = np.maximum(2.0 * float(np.sqrt(np.mean(np.square(moves)))), 0.03 * _cell_px(J[inside]))
         ref = _refine_fine(feat, H, x0, uncertainty_px=uncertainty,
-                           final_level=max(settings.growth_level, feat.base if feat.kind == "orientation" else 0))
+                           final_level=max(settings.growth_level, _final_level(feat)))
         # Look like the corners found so far: as symmetric (within a factor), as
         # contrasted (within a factor), as alike the template (within a margin).
         local = replace(settings, max_asymmetry=float(np.clip(
@@ -1333,16 +2207,24 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             settings.max_asymmetry)), max_shift_cells=settings.max_growth_shift_cells)
         ok = _local_tests(ref, x0, local)
         ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
-        patches, mask = _patches(feat, H, ref.x)
         parity = front.sum(axis=1) % 2
-        corr = _correlate(patches, mask, templates.get(parity))
-        med = float(np.median(correlations))
-        ok &= corr >= max(settings.min_correlation, med - margin)
+        corr, med = np.ones(len(front)), 1.0
+        if feat.model == "point":
+            # Like the corners found so far. (Crossings of grout lines, seen on their
+            # arms, vary too much for a template: a T junction, a tile's texture.)
+            patches, mask = _patches(feat, H, ref.x)
+            corr = _correlate(patches, mask, templates.get(parity))
+            med = float(np.median(correlations))
+            ok &= corr >= max(settings.min_correlation, med - margin)
         if x_corners and ok.any():
             ok[ok] = _x_corners(feat.pyr, H, ref.x[ok])
+        if _DEBUG is not None:
+            _DEBUG.append(dict(front=front, ref=ref, x0=x0, corr=corr, med=med, margin=margin, local=local,
+                               contrast_min=settings.min_contrast_ratio * float(np.median(contrasts)), ok=ok.copy(), H=H))
         grid.set(front[ok], _ACCEPTED, ref.pq[ok])
         grid.set(front[~ok], _REJECTED)
-        templates.add(patches[ok], parity[ok])
+        if feat.model == "point":
+            templates.add(patches[ok], parity[ok])
         contrasts.extend(ref.contrast[ok][:100])
         correlations.extend(corr[ok][:100])
         asymmetries.extend(ref.asymmetry[ok][:100])
@@ -1363,62 +2245,328 @@ class _Lattice:
     x_corners: bool = False
 
 
-def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> tuple[_Pyramid, _Lattice | None]:
-    from scipy.spatial import cKDTree
+def _orientation_image(pyr: _Pyramid, level: int) -> np.ndarray:
+    """The grain orientation at `level`, projected on its principal axis over the image:
+    the two kinds of parquet block come out light and dark, like a checkerboard."""
+    import cv2
 
-    pyr = _Pyramid(gray, _noise_sigma(gray))
-    first = max(0, int(np.ceil(np.log2(max(gray.shape) / 1024.0))))
-    t = time.perf_counter()
-    cand = _candidates(pyr, first, first + 4, per_level=200)
-    diagnostics["candidates"] = int(len(cand.pq))
-    diagnostics["time_candidates_s"] = time.perf_counter() - t
-    trees = {}
-    for l in np.unique(cand.level):
-        sel = np.flatnonzero(cand.level == l)
-        trees[l] = (cKDTree(cand.pq[sel]), sel)
-    best: _Lattice | None = None
-    tried = grown = 0
-    t = time.perf_counter()
-    # The grain is measured at the candidates' finest level: finer levels of a 12 MP photo
-    # would cost more than they show.
-    features = [_Feature(pyr, "gray"), _Feature(pyr, "orientation", base=first)]
-    # The strongest candidates of each level first, coarse levels first, the two
-    # features taking turns.
-    queues = []
-    ranked = np.lexsort((-cand.level, cand.rank))
-    for feat in features:
-        queues.append([(feat, int(k)) for k in ranked])
-    attempts = [item for pair in zip(*queues) for item in pair]
-    for feat, c in attempts:
-        if tried >= settings.max_seed_attempts:
-            break
-        if best is not None:
-            u = np.round(_to_lattice(best.H, cand.pq[c][None])).astype(int)
-            if (np.abs(u - best.ij).sum(axis=1) <= 1).any():
-                continue
-        if np.isnan(_cached_directions(feat, cand, c)).any():
-            continue  # no two line directions around it: not a corner
-        tried += 1
-        seed = _seed_rays(feat, cand, trees, c, settings)
-        if seed is None:
-            continue
+    F = pyr.level(level)
+    o1, o2 = _orientation_field(F, pyr.level_noise(level))
+    o1, o2 = cv2.pyrDown(o1), cv2.pyrDown(o2)
+    v = np.stack([o1.ravel(), o2.ravel()], axis=1).astype(float)
+    axis = np.linalg.eigh(v.T @ v)[1][:, -1]
+    return (o1 * axis[0] + o2 * axis[1]).astype(np.float32)
+
+
+def _hypotheses(pyr: _Pyramid, first: int, kind: str, rng) -> list:
+    """Lattice hypotheses from the segments of the gray image at level `first`
+    (kind "gray") or of the orientation image one level coarser ("orientation": the
+    grain is resolved at `first`, the blocks' edges are smoother one level up)."""
+    if kind == "gray":
+        seg = _segments(pyr.level(first), 2.0**first)
+    else:
+        seg = _segments(_orientation_image(pyr, first), 2.0 ** (first + 1))
+    return _line_hypotheses(seg, pyr.shape(0), kind, rng)
+
+
+def _translated(H: np.ndarray, node) -> np.ndarray:
+    """H with its lattice origin moved to `node`."""
+    T = np.eye(3)
+    T[:2, 2] = node
+    return H @ T
+
+
+class _Search:
+    """The lattices grown so far, and the best."""
+
+    def __init__(self, pyr, shape, settings):
+        self.pyr, self.shape, self.settings = pyr, shape, settings
+        self.best: _Lattice | None = None
+        self.grown = 0
+        self.tried = 0
+
+    def covered(self, pq: np.ndarray) -> bool:
+        """Whether image point pq (2,) is within a node of the best lattice's corners."""
+        if self.best is None:
+            return False
+        u = np.round(_to_lattice(self.best.H, np.asarray(pq, float)[None])).astype(int)
+        return bool((np.abs(u - self.best.ij).sum(axis=1) <= 1).any())
+
+    def grow(self, feat: _Feature, seed: _Seed) -> None:
         growing = feat.with_lattice(seed.H)
         if growing is not feat:
             # Re-measure the seed in the lattice frame it defines.
             patches, _ = _patches(growing, seed.H, seed.ij.astype(float))
             seed.templates = _Templates()
             seed.templates.add(patches, seed.ij.sum(axis=1) % 2)
-        grid, rounds = _grow(growing, gray.shape, seed, settings)
-        grown += 1
+        grid, rounds = _grow(growing, self.shape, seed, self.settings)
+        self.grown += 1
         ij, pq = grid.accepted()
-        if best is None or len(ij) > len(best.ij):
-            best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates, grid.x_corners)
-        if len(best.ij) >= MIN_CORNERS or grown >= 3:
+        if self.best is None or len(ij) > len(self.best.ij):
+            self.best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates,
+                                 grid.x_corners)
+
+    def done(self) -> bool:
+        return (self.best is not None and len(self.best.ij) >= MIN_CORNERS) or self.grown >= 3
+
+
+# Line hypotheses tried, and the uncertainty of their nodes (cells) when refined as seeds.
+_MAX_HYPOTHESES = 4
+_HYPOTHESIS_UNCERTAINTY_CELLS = 0.04
+
+
+def _is_board(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> bool:
+    """Whether the nodes are a printed board's X-corners (in the plain gray image)."""
+    passing, step = _x_corners(pyr, H, np.asarray(ij, float), with_step=True)
+    return bool(passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP)
+
+
+# Printed boards are sought first among this many of the strongest saddles of the gray
+# image (their X-corners are the strongest there); a board among other lines (a floor's
+# own) seldom makes line hypotheses of its own.
+_BOARD_CANDIDATES = 30
+
+
+def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> tuple[_Pyramid, _Lattice | None]:
+    """Seeds, and the lattice grown from the best. In turn, until a lattice of
+    MIN_CORNERS is grown: a printed board among the strongest saddles; the line
+    hypotheses of the gray image (tiles, boards); those of the orientation image
+    (parquet); seeds around the other corner candidates."""
+    from scipy.spatial import cKDTree
+
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    first = _first_level(pyr)
+    # The grain is measured at the candidates' finest level: finer levels of a 12 MP photo
+    # would cost more than they show.
+    features = {"gray": _Feature(pyr, "gray"), "orientation": _Feature(pyr, "orientation", base=first)}
+    search = _Search(pyr, gray.shape, settings)
+    rng = np.random.default_rng(0)
+    diagnostics["hypotheses"] = 0
+    diagnostics["candidates"] = 0
+
+    t = time.perf_counter()
+
+    def candidates(kinds):
+        cand = _candidates(pyr, first, first + 4, per_level=200, kinds=kinds)
+        trees = {}
+        for l in np.unique(cand.level):
+            sel = np.flatnonzero(cand.level == l)
+            trees[l] = (cKDTree(cand.pq[sel]), sel)
+        return cand, trees, np.lexsort((-cand.level, cand.rank))
+
+    cand, trees, ranked = candidates((0,))
+    tried_candidates = set()
+    for c in [int(k) for k in ranked][:_BOARD_CANDIDATES]:
+        if search.done():
             break
-    diagnostics["seeds_tried"] = tried
-    diagnostics["lattices_grown"] = grown
-    diagnostics["time_growth_s"] = time.perf_counter() - t
-    return pyr, best
+        tried_candidates.add(("gray", int(cand.level[c]), *np.round(cand.pq[c]).astype(int)))
+        if search.covered(cand.pq[c]) or np.isnan(_cached_directions(features["gray"], cand, c)).any():
+            continue
+        search.tried += 1
+        seed = _seed_rays(features["gray"], cand, trees, c, settings, board_only=True)
+        if seed is not None and _is_board(pyr, seed.H, seed.ij):
+            search.grow(features["gray"], seed)
+    diagnostics["time_board_seeds_s"] = time.perf_counter() - t
+
+    for kind in ("gray", "orientation"):
+        if search.done():
+            break
+        t = time.perf_counter()
+        hypotheses = _hypotheses(pyr, first, kind, rng)
+        diagnostics["hypotheses"] += len(hypotheses)
+        for hyp in hypotheses[:_MAX_HYPOTHESES]:
+            for node in hyp.nodes[:_SEED_CENTRES]:
+                if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
+                    continue
+                search.tried += 1
+                H = _translated(hyp.H, node)
+                feat = features[hyp.kind]
+                if feat.kind == "gray":
+                    # X-corners (a printed board) are located by point symmetry;
+                    # crossing lines (grout), each on its own arms.
+                    feat = feat.with_model("point" if _is_board(pyr, H, _SEED_IJ) else "ridge")
+                seed = _verify_seed(feat, H, settings,
+                                    first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
+                if seed is not None:
+                    search.grow(feat, seed)
+                    break
+            if search.done():
+                break
+        diagnostics[f"time_{kind}_lines_s"] = time.perf_counter() - t
+
+    if not search.done():
+        # Seeds around the other corner candidates: a floor whose lines LSD does not
+        # find. The strongest of each level first, coarse levels first, the two
+        # features taking turns.
+        t = time.perf_counter()
+        cand, trees, ranked = candidates((0, 1))
+        diagnostics["candidates"] = int(len(cand.pq))
+        queues = [[(feat, int(k)) for k in ranked] for feat in features.values()]
+        attempts = [item for pair in zip(*queues) for item in pair]
+        budget = search.tried + settings.max_seed_attempts
+        for feat, c in attempts:
+            if search.tried >= budget or search.done():
+                break
+            key = (feat.kind, int(cand.level[c]), *np.round(cand.pq[c]).astype(int))
+            if key in tried_candidates or search.covered(cand.pq[c]):
+                continue
+            if np.isnan(_cached_directions(feat, cand, c)).any():
+                continue  # no two line directions around it: not a corner
+            search.tried += 1
+            seed = _seed_rays(feat, cand, trees, c, settings)
+            if seed is not None and feat.kind == "gray" and not _is_board(pyr, seed.H, seed.ij):
+                # Not a printed board: crossing lines are located on their arms (a
+                # parquet's block corners, by their symmetry, if they are not lines).
+                ridge = _verify_seed(feat.with_model("ridge"), seed.H, settings,
+                                     first_uncertainty_cells=0.02)
+                if ridge is not None:
+                    feat, seed = feat.with_model("ridge"), ridge
+            if seed is not None:
+                search.grow(feat, seed)
+        diagnostics["time_candidate_seeds_s"] = time.perf_counter() - t
+    diagnostics["seeds_tried"] = search.tried
+    diagnostics["lattices_grown"] = search.grown
+    return pyr, search.best
+
+
+# -- consistency ------------------------------------------------------------------
+#
+# A corner with a wrong index (a grout corner slid to a neighbouring crossing, a corner
+# found on a wall's foot instead of the row hidden under it) bends a calibration
+# silently. Before they are returned, every corner is checked against the homography of
+# its neighbours on the lattice (fitted without it, so that a lens's distortion, smooth
+# over a few cells, stays in the model), and against the homography of the whole
+# lattice (a region whose indices slipped by a cell is locally consistent, but not
+# globally). A doubtful corner is dropped rather than kept.
+
+# Neighbours: the corners within this many cells (Chebyshev distance), at least
+# _CHECK_MIN_NEIGHBOURS of them (else the window widens once, else the corner goes).
+_CHECK_RADIUS = 2
+_CHECK_MIN_NEIGHBOURS = 8
+# A corner goes when its squared Mahalanobis distance from its neighbours' prediction
+# exceeds this (chi-square with 2 dof: p = 3e-4), in units of the median over the
+# lattice when the stated covariances turn out too small (JPEG's correlated noise).
+_CHECK_CHI2 = 16.0
+# ... or when it is too far from the whole lattice's homography: beyond 5 robust
+# standard deviations of the corners' distances from it (chi-square, 2 dof: p = 4e-6)
+# and beyond 3 % of a cell and 1 px (a slipped index is a cell off, a row slid onto a
+# wall's foot a fifth of one).
+_CHECK_GLOBAL_SIGMAS = 5.0
+_CHECK_GLOBAL_CELLS = 0.03
+_CHECK_GLOBAL_MIN_PX = 1.0
+
+
+def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, alive: np.ndarray,
+                           radius: int):
+    """Each corner's position (N, 2) predicted by the homography of its alive neighbours
+    within `radius` cells (weighted least squares on their pixel errors: a DLT, then two
+    Gauss-Newton steps), and the prediction's covariance (N, 2, 2) from that fit; NaN
+    where there are fewer than _CHECK_MIN_NEIGHBOURS."""
+    n = len(ij)
+    pred = np.full((n, 2), np.nan)
+    pcov = np.full((n, 2, 2), np.nan)
+    lo = ij.min(axis=0) - radius
+    size = ij.max(axis=0) - lo + radius + 1
+    table = np.full(tuple(size), -1)
+    table[tuple((ij[alive] - lo).T)] = np.flatnonzero(alive)
+    d = np.array([(a, b) for a in range(-radius, radius + 1) for b in range(-radius, radius + 1)
+                  if (a, b) != (0, 0)], float)
+    k = ij[:, None, :] - lo + d[None].astype(int)
+    nb = table[k[..., 0], k[..., 1]]  # (n, K) neighbour index or -1
+    have = nb >= 0
+    sel = np.flatnonzero(have.sum(axis=1) >= _CHECK_MIN_NEIGHBOURS)
+    if len(sel) == 0:
+        return pred, pcov
+    have, nb = have[sel], np.where(have[sel], nb[sel], 0)
+    m, K = have.shape
+    var = np.trace(cov, axis1=1, axis2=2) / 2.0  # isotropic weights, px^2
+    P = pq[nb]  # (m, K, 2)
+    w = np.where(have, 1.0 / np.maximum(var[nb], 1e-12), 0.0)
+    # Pixels relative to the neighbours' centroid, over their spread: well conditioned.
+    wsum = w.sum(axis=1, keepdims=True)
+    c = (w[..., None] * P).sum(axis=1) / wsum
+    s = np.sqrt((w * ((P - c[:, None]) ** 2).sum(axis=2)).sum(axis=1) / wsum[:, 0]) + 1e-12
+    b = (P - c[:, None]) / s[:, None, None]
+    wn = w * s[:, None] ** 2  # weights in those units
+    a = np.broadcast_to(d, b.shape)
+    sw = np.sqrt(wn)
+    A = np.zeros((m, 2 * K, 9))
+    A[:, 0::2, 0:2], A[:, 0::2, 2] = a, 1.0
+    A[:, 0::2, 6:8], A[:, 0::2, 8] = -b[..., :1] * a, -b[..., 0]
+    A[:, 1::2, 3:5], A[:, 1::2, 5] = a, 1.0
+    A[:, 1::2, 6:8], A[:, 1::2, 8] = -b[..., 1:] * a, -b[..., 1]
+    A *= np.repeat(sw, 2, axis=1)[..., None]
+    h = np.linalg.svd(A, full_matrices=False)[2][:, -1]
+    h = h / np.where(np.abs(h[:, 8:]) > 1e-12, h[:, 8:], 1e-12)
+    theta = h[:, :8]
+    for it in range(3):
+        u = theta[:, None, 0] * a[..., 0] + theta[:, None, 1] * a[..., 1] + theta[:, None, 2]
+        v = theta[:, None, 3] * a[..., 0] + theta[:, None, 4] * a[..., 1] + theta[:, None, 5]
+        q = theta[:, None, 6] * a[..., 0] + theta[:, None, 7] * a[..., 1] + 1.0
+        q = np.where(np.abs(q) > 1e-9, q, 1e-9)
+        pu, pv = u / q, v / q
+        J = np.zeros((m, K, 2, 8))
+        J[..., 0, 0], J[..., 0, 1], J[..., 0, 2] = a[..., 0] / q, a[..., 1] / q, 1.0 / q
+        J[..., 1, 3], J[..., 1, 4], J[..., 1, 5] = a[..., 0] / q, a[..., 1] / q, 1.0 / q
+        J[..., 0, 6], J[..., 0, 7] = -pu * a[..., 0] / q, -pu * a[..., 1] / q
+        J[..., 1, 6], J[..., 1, 7] = -pv * a[..., 0] / q, -pv * a[..., 1] / q
+        Jw = (J * sw[..., None, None]).reshape(m, 2 * K, 8)
+        N = np.matmul(Jw.transpose(0, 2, 1), Jw) + 1e-12 * np.eye(8)
+        if it == 2:
+            break
+        e = (np.stack([pu, pv], axis=-1) - b) * sw[..., None]
+        theta = theta - np.linalg.solve(N, np.matmul(Jw.transpose(0, 2, 1), e.reshape(m, -1, 1)))[..., 0]
+    # At lattice offset (0, 0): (theta2, theta5); its Jacobian picks those parameters.
+    g = np.zeros((m, 2, 8))
+    g[:, 0, 2] = g[:, 1, 5] = 1.0
+    C = np.matmul(np.matmul(g, _inverse(N)), g.transpose(0, 2, 1))
+    pred[sel] = c + theta[:, [2, 5]] * s[:, None]
+    pcov[sel] = C * s[:, None, None] ** 2
+    return pred, pcov
+
+
+def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """(N,) which corners agree with their neighbours and with the whole lattice."""
+    n = len(ij)
+    alive = np.ones(n, bool)
+    if n == 0:
+        return alive
+    while alive.sum() > 0:
+        pred, pcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS)
+        missing = alive & ~np.isfinite(pred).all(axis=1)
+        if missing.any():
+            wide, wcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS + 1)
+            pred[missing], pcov[missing] = wide[missing], wcov[missing]
+        alone = alive & ~np.isfinite(pred).all(axis=1)
+        checked = alive & ~alone
+        r = np.where(checked[:, None], pq - pred, 0.0)
+        total = np.where(checked[:, None, None], cov + pcov, np.eye(2))
+        z2 = np.einsum("na,nab,nb->n", r, _inverse(total), r)
+        scale = max(1.0, float(np.median(z2[checked])) / 1.386) if checked.any() else 1.0
+        bad = checked & (z2 > _CHECK_CHI2 * scale)
+        drop = alone | (bad & (z2 > 4.0 * _CHECK_CHI2 * scale))
+        if bad.any():
+            drop[np.argmax(np.where(bad, z2, -np.inf))] = True
+        if not drop.any():
+            break
+        alive &= ~drop
+    # The whole lattice: the worst corner too far from the homography of all goes,
+    # until none is (a slipped edge row, or a corner at the lattice's rim, bends a
+    # homography of its own few neighbours, not that of all). Too far: beyond
+    # _CHECK_GLOBAL_SIGMAS robust standard deviations of all the corners' distances
+    # (lens distortion makes them a pixel or more on real photos), and beyond
+    # _CHECK_GLOBAL_CELLS of a cell and _CHECK_GLOBAL_MIN_PX.
+    while alive.sum() > 4:
+        sel = np.flatnonzero(alive)
+        H = _fit_lattice(ij[sel], pq[sel])
+        cell = _cell_px(_jacobian(H, ij[sel].astype(float)))
+        off = np.linalg.norm(_apply(H, ij[sel]) - pq[sel], axis=1)
+        sigma = np.sqrt(np.median(off**2) / 1.386)
+        bound = np.maximum(np.maximum(_CHECK_GLOBAL_SIGMAS * sigma, _CHECK_GLOBAL_CELLS * cell), _CHECK_GLOBAL_MIN_PX)
+        if (off <= bound).all():
+            break
+        alive[sel[np.argmax(off / bound)]] = False
+    return alive
 
 
 # -- the floor frame -----------------------------------------------------------------
@@ -1591,10 +2739,22 @@ def _grain_alternation(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> float:
 _PARQUET_ALTERNATION = 0.3
 
 
-def _kind(pyr, feat, templates, H, ij) -> str:
-    if feat.kind == "orientation" or _grain_alternation(pyr, H, ij) > _PARQUET_ALTERNATION:
+def _kind(pyr, lattice: _Lattice, H, ij) -> str:
+    """"checkerboard" for a printed board's X-corners, "parquet" where the grain turns
+    from cell to cell, "tiles" otherwise."""
+    if lattice.x_corners:
+        return "checkerboard"
+    if lattice.feature.kind == "orientation" or _grain_alternation(pyr, H, ij) > _PARQUET_ALTERNATION:
         return "parquet"
-    return "checkerboard" if templates.alternating() else "tiles"
+    if lattice.feature.model == "ridge":
+        return "tiles"
+    return "checkerboard" if lattice.templates.alternating() else "tiles"
+
+
+# Refinement windows reach at most this far (level px) at each level.
+_WINDOW_RADIUS_PX = 8.0
+# Corners nearer the frame's edge than this (px) are left out.
+_EDGE_PX = 1.5
 
 
 def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
@@ -1642,7 +2802,8 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
             f"no floor grid found in the {shape[1]} x {shape[0]} px image: "
             + ("no 3 x 3 patch of lattice corners anywhere" if best is None else
                f"the best lattice has only {found} corners")
-            + f" ({diagnostics.get('candidates', 0)} candidate corners examined; "
+            + f" ({diagnostics.get('hypotheses', 0)} line-family hypotheses and "
+            f"{diagnostics.get('candidates', 0)} candidate corners examined; "
             f"at least {MIN_CORNERS} corners in a lattice of {MIN_LINES} x {MIN_LINES} lines are needed)",
             found=found, expected=MIN_CORNERS,
         )
@@ -1651,12 +2812,26 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     x0 = _to_lattice(best.H, best.pq)
     # The orientation field exists from its base level up (finer levels of a large
     # photo would cost seconds for a grain the base level already resolves).
-    ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0,
-                       final_level=max(feat.base - 1, 0) if feat.kind == "orientation" else 0)
+    final = _final_level(feat)
+    if feat.kind == "orientation" and feat.base > 0:
+        # A large photo's grain was measured on a coarser level; the corners are
+        # finished one level finer, that level's field computed around them only.
+        final = feat.base - 1
+        feat = feat.with_windows(final, best.pq, radius=_WINDOW_RADIUS_PX + 2.0)
+    ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX)
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
+    # A corner at the frame's edge has its window cut in half, and may be one whose true
+    # place is just outside.
+    height, width = shape[:2]
+    keep &= ((ref.pq[:, 0] >= _EDGE_PX) & (ref.pq[:, 0] <= width - 1 - _EDGE_PX)
+             & (ref.pq[:, 1] >= _EDGE_PX) & (ref.pq[:, 1] <= height - 1 - _EDGE_PX))
     ij, pq, cov = best.ij[keep], ref.pq[keep], ref.cov[keep]
+    cov = cov * _COVARIANCE_SCALE[feat.kind] + _COVARIANCE_FLOOR_PX2 * np.eye(2)
+    consistent = _consistent(ij, pq, cov)
+    diagnostics["dropped_inconsistent"] = int((~consistent).sum())
+    ij, pq, cov = ij[consistent], pq[consistent], cov[consistent]
     diagnostics["time_refine_s"] = time.perf_counter() - t
     lines = min(len(np.unique(ij[:, 0])), len(np.unique(ij[:, 1]))) if len(ij) else 0
     if len(ij) < MIN_CORNERS or lines < MIN_LINES:
@@ -1670,8 +2845,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     residual = float(np.sqrt(np.mean(np.sum((_apply(H, ij) - pq) ** 2, axis=1))))
     grid_ij, H_grid = _floor_frame(ij, pq, H, shape)
     order = np.lexsort((grid_ij[:, 1], grid_ij[:, 0]))
-    cov = cov * _COVARIANCE_SCALE[feat.kind] + _COVARIANCE_FLOOR_PX2 * np.eye(2)
-    kind = _kind(pyr, feat, best.templates, H, ij)
+    kind = _kind(pyr, best, H, ij)
     diagnostics.update({"corners": int(len(ij)), "feature": feat.kind, "rounds": int(best.rounds),
                         "x_corners": bool(best.x_corners),
                         "time_total_s": time.perf_counter() - start})
