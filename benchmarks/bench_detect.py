@@ -7,9 +7,13 @@ cv2.findChessboardCorners followed by cv2.cornerSubPix. For every image and meth
 - found: the fraction of the visible corners (Render.visible: on the floor, not
   occluded, grid lines at least 3 px apart) that a detection matches with the right
   index;
-- wrong: detections whose index, under the single best alignment of the detector's
+- wrong: detections that are not, under the single best alignment of the detector's
   lattice to the truth's (one of the 8 axis permutations / sign flips, plus a
-  translation, fitted once per image), is not a true corner within MATCH_PX of it;
+  translation, fitted once per image), within MATCH_PX of the exact image of the lattice
+  point their index names (any lattice point: a board's border corner found with its
+  right index is a right correspondence, though the truth lists inner corners only);
+  of them, wrong_index counts those nearer the image of another lattice point (a wrong
+  index), the rest are right indices located more than MATCH_PX off;
 - rms: the RMS pixel error of the correct detections;
 - time per image (median of --repeats runs for floorcal; one run for OpenCV).
 
@@ -43,9 +47,16 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 RESULTS = Path(__file__).with_name("results") / "bench_detect.json"
-# A detected corner matches a true one within this distance (px): far beyond the
-# localization error of a right match, far below the spacing of resolvable corners.
+# A detected corner matches a true one within this distance (px at 640 px width, scaled
+# with the image's width): far beyond the localization error of a right match, far below
+# the spacing of resolvable corners.
 MATCH_PX = 3.0
+MATCH_WIDTH_PX = 640.0
+
+
+def match_px(render) -> float:
+    """MATCH_PX scaled to the render's width (a 12 MP render's cells are 6x larger)."""
+    return MATCH_PX * max(1.0, render.camera.size[0] / MATCH_WIDTH_PX)
 # The 8 symmetries of the square lattice: axis permutations and sign flips.
 SYMMETRIES = [np.array(m) for m in (
     [[1, 0], [0, 1]], [[0, 1], [1, 0]], [[-1, 0], [0, 1]], [[0, -1], [1, 0]],
@@ -53,13 +64,13 @@ SYMMETRIES = [np.array(m) for m in (
 )]
 
 
-def align(det_ij, det_pq, true_ij, true_pq):
+def align(det_ij, det_pq, true_ij, true_pq, tol_px=MATCH_PX):
     """The best alignment truth_ij = S @ det_ij + t, and the detections it makes right.
 
     Detections are first paired with the true corner nearest in the image (within
-    MATCH_PX); each pair votes for a (S, t); the (S, t) with most votes is the one
+    tol_px); each pair votes for a (S, t); the (S, t) with most votes is the one
     alignment for the whole image. A detection is correct when the true corner at
-    S @ ij + t exists and lies within MATCH_PX of it.
+    S @ ij + t exists and lies within tol_px of it.
 
     Returns (S, t, correct (N,) bool, truth index (N,) int, -1 where none).
     """
@@ -70,7 +81,7 @@ def align(det_ij, det_pq, true_ij, true_pq):
     if n == 0 or len(true_ij) == 0:
         return np.eye(2, dtype=int), np.zeros(2, int), np.zeros(n, bool), np.full(n, -1)
     dist, near = cKDTree(true_pq).query(det_pq)
-    paired = dist < MATCH_PX
+    paired = dist < tol_px
     best = (-1, np.eye(2, dtype=int), np.zeros(2, int))
     for S in SYMMETRIES:
         if not paired.any():
@@ -84,22 +95,40 @@ def align(det_ij, det_pq, true_ij, true_pq):
     lookup = {tuple(v): k for k, v in enumerate(np.asarray(true_ij, int))}
     index = np.array([lookup.get(tuple(v), -1) for v in det_ij @ S.T + t])
     correct = index >= 0
-    correct[correct] = np.linalg.norm(det_pq[correct] - true_pq[index[correct]], axis=1) < MATCH_PX
+    correct[correct] = np.linalg.norm(det_pq[correct] - true_pq[index[correct]], axis=1) < tol_px
     index[~correct] = -1
     return S, t, correct, index
 
 
-def score(det_ij, det_pq, render):
-    """found, wrong, rms (px) and the alignment's symmetry of one detection."""
-    visible = np.flatnonzero(render.visible)
-    S, t, correct, index = align(det_ij, det_pq, render.corners_ij, render.corners_pq)
-    hit = set(index[correct].tolist())
+def score(det_ij, det_pq, render, visible=None):
+    """found, wrong, wrong_index, rms (px) and the alignment's symmetry of one detection.
+
+    Each detection is compared with the exact image of the lattice point its aligned
+    index names (render.floor_map), listed in the truth or not; `found` is the share of
+    the truth's `visible` corners (default render.visible) that right detections hit."""
+    tol = match_px(render)
+    visible = np.flatnonzero(render.visible if visible is None else visible)
+    det_ij, det_pq = np.asarray(det_ij, int), np.asarray(det_pq, float)
+    S, t, _, _ = align(det_ij, det_pq, render.corners_ij, render.corners_pq, tol)
+    named = det_ij @ S.T + t
+    exact = render.floor_map.to_image(named * render.spacing) if len(named) else np.zeros((0, 2))
+    err_all = np.linalg.norm(det_pq - exact, axis=1)
+    correct = err_all < tol
+    # The lattice point nearest each detection on the floor: another than the named one
+    # is a wrong index.
+    nearest = np.round(render.floor_map.to_floor(det_pq) / render.spacing).astype(int) if len(det_pq) else named
+    wrong_index = ~correct & (nearest != named).any(axis=1)
+    lookup = {tuple(v): k for k, v in enumerate(np.asarray(render.corners_ij, int))}
+    hit = {lookup.get(tuple(v), -1) for v in named[correct]}
     found = float(np.mean([k in hit for k in visible])) if len(visible) else float("nan")
-    err = np.linalg.norm(np.asarray(det_pq)[correct] - render.corners_pq[index[correct]], axis=1)
+    listed = np.array([tuple(v) in lookup for v in named], bool) if len(named) else np.zeros(0, bool)
+    err = err_all[correct]
     return {
         "found": found,
         "detected": int(len(det_ij)),
         "wrong": int((~correct).sum()),
+        "wrong_index": int(wrong_index.sum()),
+        "unlisted_right": int((correct & ~listed).sum()),
         "rms_px": float(np.sqrt(np.mean(err**2))) if len(err) else None,
         "errors_px": err,
         "symmetry": S.tolist(),
@@ -193,7 +222,7 @@ def summarize(rows, key):
 def main(argv=None) -> int:
     import cv2
 
-    from floorcal.synthetic import render, scene_suite
+    from floorcal.synthetic import ground_truth, render, scene_suite
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", type=int, default=60)
@@ -207,15 +236,22 @@ def main(argv=None) -> int:
     for name, kwargs in scene_suite(args.scenes, seed=0):
         r = render(**kwargs)
         gray = cv2.cvtColor(r.image, cv2.COLOR_RGB2GRAY) if r.image.ndim == 3 else r.image
+        # The geometric visibility (on the floor, unoccluded, lines 3 px apart), beside
+        # Render.visible's "resolved by the photo".
+        geometric = ground_truth(**kwargs)["visible_geometric"] if r.has_lattice else r.visible
         row = {"scene": name, "pattern": r.pattern, "difficulty": r.difficulty,
-               "visible": int(r.visible.sum()), "size": list(r.camera.size)}
+               "visible": int(r.visible.sum()), "visible_geometric": int(geometric.sum()),
+               "size": list(r.camera.size)}
         result, error, seconds = run_floorcal(r.image, args.repeats)
         if result is None:
-            fc = {"found": 0.0 if r.has_lattice else None, "detected": 0, "wrong": 0, "rms_px": None,
-                  "refused": True, "message": error}
+            fc = {"found": 0.0 if r.has_lattice else None, "detected": 0, "wrong": 0, "wrong_index": 0,
+                  "rms_px": None, "refused": True, "message": error,
+                  "found_geometric": 0.0 if r.has_lattice else None}
         else:
             fc = score(result.grid_ij, result.image_pq, r) if r.has_lattice else {
                 "found": None, "detected": len(result), "wrong": len(result), "rms_px": None}
+            if r.has_lattice:
+                fc["found_geometric"] = score(result.grid_ij, result.image_pq, r, geometric)["found"]
             fc["refused"] = False
             fc["kind"] = result.kind
             fc["residual_rms_px"] = result.residual_rms_px
@@ -259,7 +295,12 @@ def main(argv=None) -> int:
                     "found_total": (float(sum(x[method]["found"] * x["visible"] for x in g if x[method]["found"] is not None)
                                           / max(sum(x["visible"] for x in g), 1)) if found else None),
                     "wrong_total": int(sum(x[method]["wrong"] for x in g)),
+                    "wrong_index_total": int(sum(x[method].get("wrong_index", 0) for x in g)),
                     "refused": int(sum(bool(x[method].get("refused")) for x in g)),
+                    "found_total_geometric": (float(sum(x[method]["found_geometric"] * x["visible_geometric"] for x in g
+                                                        if x[method].get("found_geometric") is not None)
+                                                    / max(sum(x["visible_geometric"] for x in g), 1))
+                                              if method == "floorcal" and found else None),
                     "rms_px": float(np.sqrt(np.mean(errs**2))) if len(errs) else None,
                     "median_time_s": float(np.median([x[method]["time_s"] for x in g])),
                 }
@@ -277,7 +318,8 @@ def main(argv=None) -> int:
                 rms = "-" if v["rms_px"] is None else f"{v['rms_px']:.3f}"
                 parts.append(f"{d}: {100 * (v['found_total'] or 0):5.1f}% w{v['wrong_total']} rms {rms}")
             line = " ".join(parts)
-            print(f"{pattern:12s} {method:10s} all {100 * (a['found_total'] or 0):5.1f}% wrong {a['wrong_total']:3d} "
+            geo = "" if a.get("found_total_geometric") is None else f" (geometric {100 * a['found_total_geometric']:5.1f}%)"
+            print(f"{pattern:12s} {method:10s} all {100 * (a['found_total'] or 0):5.1f}%{geo} wrong {a['wrong_total']:3d} (index {a['wrong_index_total']}) "
                   f"refused {a['refused']:2d}/{a['images']} median {a['median_time_s']:.3f}s | {line}")
 
     big = []
@@ -290,10 +332,12 @@ def main(argv=None) -> int:
                      "corners": 0 if result is None else len(result), "refused": result is None}
             if result is not None and r.has_lattice:
                 s = score(result.grid_ij, result.image_pq, r)
-                entry.update({"found": s["found"], "wrong": s["wrong"], "rms_px": s["rms_px"]})
+                entry.update({"found": s["found"], "wrong": s["wrong"], "wrong_index": s["wrong_index"],
+                              "rms_px": s["rms_px"], "match_px": match_px(r)})
             big.append(entry)
             print(f"12 MP {name:28s} {entry['corners']:5d} corners, median {seconds:.2f} s"
-                  + ("" if "found" not in entry else f", found {100 * entry['found']:.1f}%, wrong {entry['wrong']}"))
+                  + ("" if "found" not in entry else f", found {100 * entry['found']:.1f}%, wrong {entry['wrong']} "
+                     f"(index {entry['wrong_index']}), rms {entry['rms_px']:.3f} px"))
     small_times = [row["floorcal"]["time_s"] for row in rows]
     out = {
         "description": __doc__.split("\n\n")[0],

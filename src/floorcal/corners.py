@@ -1654,7 +1654,7 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
 
 
 def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
-                 first_uncertainty_cells: float) -> _Seed | None:
+                 first_uncertainty_cells: float, one_may_fail: bool = False) -> _Seed | None:
     """The 3 x 3 patch of lattice nodes around node (0, 0) of the lattice H (lattice ->
     level-0 px), refined and tested, or None.
 
@@ -1664,6 +1664,9 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     homography to 8 % of a cell, have the pattern on their lattice lines rather than half
     a cell away, look alike, and, for a printed board, are X-corners throughout (the
     last three for the point model; the arms models test each line at each corner).
+    With `one_may_fail` (a lattice that line families already support), the ninth may
+    also be a faint corner: every test passed but the contrast over the noise, which
+    reaches _FAINT_SNR of settings.min_snr.
     """
     x1 = _SEED_IJ.copy()
     cell = _cell_px(_jacobian(H, x1))
@@ -1674,8 +1677,10 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     H = _fit_homography(_SEED_IJ, ref2.pq)
     ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell, final_level=final)
     ok2 = _local_tests(ref2, x1, settings)
-    # All nine, or eight when the ninth is out of the frame.
-    if ok2.sum() < 8 or (not ok2.all() and ref2.valid[~ok2].max() >= settings.min_valid):
+    # All nine, or eight when the ninth is out of the frame (or faint, if it may fail).
+    faint = one_may_fail & _local_tests(ref2, x1, replace(settings, min_snr=_FAINT_SNR * settings.min_snr))
+    if ok2.sum() < 8 or (not ok2.all() and not (ref2.valid[~ok2] < settings.min_valid).all()
+                         and not faint[~ok2].all()):
         return None
     ij9, pq9 = _SEED_IJ[ok2], ref2.pq[ok2]
     H = _fit_homography(ij9, pq9)
@@ -1700,6 +1705,10 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
         if float(np.max(step)) >= _BOARD_STEP and not passing.all():
             return None
     return _Seed(ij9.astype(int), pq9, H, templates)
+
+
+# A seed's ninth corner on a line hypothesis may be this faint (fraction of min_snr).
+_FAINT_SNR = 0.75
 
 
 # -- seeds from line families --------------------------------------------------------
@@ -1833,9 +1842,7 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
     out = []
     for ka in range(len(points)):
         for kb in range(ka + 1, len(points)):
-            hyp = _lattice_from_families(points[ka], points[kb], mid, length_px, f, centre, shape, kind)
-            if hyp is not None:
-                out.append(hyp)
+            out.extend(_lattice_from_families(points[ka], points[kb], mid, length_px, f, centre, shape, kind))
     out.sort(key=lambda h: -h.score)
     return out
 
@@ -1845,32 +1852,32 @@ def _family_direction(v: np.ndarray) -> np.ndarray:
     return v[:2] if abs(v[2]) < 1e-12 else v[:2] * np.sign(v[2])
 
 
-def _lattice_from_families(fa, fb, mid, length_px, f, centre, shape, kind) -> _Hypothesis | None:
-    """The lattice hypothesis of two families of segments (vanishing point, inlier mask)."""
+def _lattice_from_families(fa, fb, mid, length_px, f, centre, shape, kind) -> list:
+    """The lattice hypotheses of two families of segments (vanishing point, inlier
+    mask): one per pair of the families' periodic fits (the best two periods of each)."""
     (va, ia), (vb, ib) = fa, fb
     da, db = _family_direction(va), _family_direction(vb)
     cos = abs(da @ db) / max(np.linalg.norm(da) * np.linalg.norm(db), 1e-300)
     if cos > np.cos(np.radians(_MIN_FAMILY_ANGLE_DEG)):
-        return None
+        return []
     h = np.cross(va, vb)
     # The floor is on the side of the horizon where its segments are.
     side = np.sign(((mid @ h[:2] + h[2]) * length_px).sum())
     h = h * side / np.linalg.norm(h)
-    fits = []
-    for v, inl in ((va, ia), (vb, ib)):
-        fit = _family_fit(v, h, mid[inl], length_px[inl], f)
-        if fit is None:
-            return None
-        fits.append(fit)
-    H, nodes = _lattice_homography(h, fits, f, centre, shape)
-    if H is None:
-        return None
-    return _Hypothesis(H, min(fits[0][3], fits[1][3]), kind, nodes)
+    fits = [_family_fit(v, h, mid[inl], length_px[inl], f) for v, inl in ((va, ia), (vb, ib))]
+    out = []
+    for a in fits[0]:
+        for b in fits[1]:
+            H, nodes = _lattice_homography(h, (a, b), f, centre, shape)
+            if H is not None:
+                out.append(_Hypothesis(H, min(a[3], b[3]), kind, nodes))
+    return out
 
 
-def _family_fit(v, h, mid, length_px, f):
-    """Spacing of one family in the affine view: (line map (a1, c1, a), normal (2,),
-    inlier lines as (index k, u, coverage) rows, score), or None.
+def _family_fit(v, h, mid, length_px, f) -> list:
+    """Spacings of one family in the affine view, best first: a list of (line map
+    (a1, c1, a), normal (2,), inlier lines as (index k, u) rows, score), one per period of
+    _periodic_fit that gives a line map (none, if none does).
 
     The family's lines through v map to parallel lines u = n . x' = const in the affine
     view x' = x / (h . x); their positions are u_k = (a1 k + c1) / (a k + 1).
@@ -1878,6 +1885,10 @@ def _family_fit(v, h, mid, length_px, f):
     n = np.array([-v[1], v[0]])
     n /= max(np.linalg.norm(n), 1e-300)
     w = mid @ h[:2] + h[2]
+    # Segments beyond the horizon (a ceiling's lights and beams, which share the floor's
+    # vanishing points) are not on the floor.
+    floor = w > 0
+    mid, length_px, w = mid[floor], length_px[floor], w[floor]
     nm = mid @ n
     u = nm / w
     # u per px at each segment: the gradient of u over the normalized coordinates, / f.
@@ -1896,22 +1907,28 @@ def _family_fit(v, h, mid, length_px, f):
             W.append([length_px[k]])
             S.append(per_px[k])
     if len(U) < MIN_LINES:
-        return None
+        return []
     U = np.array([np.average(x, weights=y) for x, y in zip(U, W)])
     W = np.array([np.sum(y) for y in W])
     S = np.array(S)
-    period = _periodic_fit(U, W, S)
-    if period is None:
-        return None
-    T, phase, score = period
-    fit = _line_map_fit(U, W, S, T, phase)
-    if fit is None:
-        return None
-    return fit[0], n, fit[1], score
+    out = []
+    for T, phase, score in _periodic_fit(U, W, S):
+        fit = _line_map_fit(U, W, S, T, phase)
+        if fit is not None:
+            out.append((fit[0], n, fit[1], score))
+    return out
 
 
-def _periodic_fit(U, W, S):
-    """(period, phase, score) of line positions U (L,) with weights W and u-per-px S, or None.
+# The periodic fits kept per family: the best, and the best whose period differs from it
+# by more than _PERIOD_DISTINCT (a parquet's plank seams, or lines inside its blocks, can
+# make a wrong period score best).
+_PERIODS = 2
+_PERIOD_DISTINCT = 0.1
+
+
+def _periodic_fit(U, W, S) -> list:
+    """The best _PERIODS (period, phase, score) of line positions U (L,) with weights W
+    and u-per-px S, with periods _PERIOD_DISTINCT apart, best first (maybe none).
 
     A line is on (T, phase) when within _PERIOD_TOL_PX (+ _PERIOD_SLACK of T) of a
     multiple and the cells there are at least _MIN_SUPPORT_CELL_PX wide. The score is the
@@ -1925,7 +1942,7 @@ def _periodic_fit(U, W, S):
     T = np.concatenate([diff / k for k in range(1, _PERIOD_MAX_CELLS + 1)])
     T = T[T > 0]
     if len(T) == 0:
-        return None
+        return []
     phases = top[:_PERIOD_PHASES]
     Tc = T[:, None, None]
     z = (U[None, None, :] - phases[None, :, None]) / Tc
@@ -1938,10 +1955,15 @@ def _periodic_fit(U, W, S):
     distinct = ((np.diff(ks, axis=2) != 0) & (ks[..., 1:] < big)).sum(axis=2) + (ks[..., 0] < big)
     span = np.max(np.where(on, k, -big), axis=2) - ks[..., 0] + 1
     score = np.where(distinct >= MIN_LINES, total * (distinct / np.maximum(span, 1)) ** 2, 0.0)
-    a, b = np.unravel_index(np.argmax(score), score.shape)
-    if score[a, b] <= 0:
-        return None
-    return float(T[a]), float(phases[b]), float(score[a, b])
+    best = score.max(axis=1)
+    phase = phases[np.argmax(score, axis=1)]
+    out = []
+    for a in np.argsort(-best):
+        if best[a] <= 0 or len(out) == _PERIODS:
+            break
+        if all(abs(T[a] - t) > _PERIOD_DISTINCT * t for t, _, _ in out):
+            out.append((float(T[a]), float(phase[a]), float(best[a])))
+    return out
 
 
 def _line_map_fit(U, W, S, T, phase):
@@ -1953,7 +1975,10 @@ def _line_map_fit(U, W, S, T, phase):
     plus _LINE_MAP_SLACK of a period."""
     a1, c1, a = T, phase, 0.0
     k = np.round((U - phase) / T)
-    on = np.abs(U - phase - k * T) < _PERIOD_TOL_PX * S + _PERIOD_SLACK * T
+    # Lines where the cells are narrower than _MIN_SUPPORT_CELL_PX (near the horizon,
+    # where a small error of u is many cells) do not count, as in _periodic_fit.
+    support = T / S >= _MIN_SUPPORT_CELL_PX
+    on = (np.abs(U - phase - k * T) < _PERIOD_TOL_PX * S + _PERIOD_SLACK * T) & support
     rows = None
     for _ in range(4):
         ks = np.unique(k[on])
@@ -1973,7 +1998,7 @@ def _line_map_fit(U, W, S, T, phase):
         with np.errstate(divide="ignore", invalid="ignore"):
             k = np.round((U - c1) / (a1 - a * U))
             pred = (a1 * k + c1) / (a * k + 1.0)
-            on = (np.isfinite(pred) & (a * k + 1.0 > 0.2)
+            on = (np.isfinite(pred) & (a * k + 1.0 > 0.2) & support
                   & (np.abs(pred - U) < _PERIOD_TOL_PX * S + _LINE_MAP_SLACK * abs(a1)))
     if rows is None or len(rows) < MIN_LINES or np.ptp(rows[:, 0]) > 400:
         return None
@@ -2385,7 +2410,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                     # X-corners (a printed board) are located by point symmetry;
                     # crossing lines (grout), each on its own arms.
                     feat = feat.with_model("point" if _is_board(pyr, H, _SEED_IJ) else "ridge")
-                seed = _verify_seed(feat, H, settings,
+                seed = _verify_seed(feat, H, settings, one_may_fail=True,
                                     first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
                 if seed is not None:
                     search.grow(feat, seed)
