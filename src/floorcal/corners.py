@@ -1145,8 +1145,10 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
         response = np.abs(response)  # (m, family, arm, scale, G)
         c = len(offsets) // 2
         at = response[..., c - 1:c + 2].max(axis=4)  # (m, family, arm, scale)
-        away = np.abs(offsets)[None, None, None, None, :] >= np.maximum(
-            _PRESENCE_AWAY_CELLS * across[:, :, None, None, None], 3.0)
+        # Away: beyond the line's own flanks at each scale, too (3 sigmas).
+        sig = np.asarray(_SEARCH_SIGMAS_PX[:response.shape[3]])[None, None, None, :, None]
+        away = np.abs(offsets)[None, None, None, None, :] >= np.maximum(np.maximum(
+            _PRESENCE_AWAY_CELLS * across[:, :, None, None, None], 3.0), _PRESENCE_AWAY_SIGMAS * sig)
         away = np.broadcast_to(away, response.shape)
         # The median of all structure away from the line (ridges, edges), and at least
         # the noise's.
@@ -1169,6 +1171,7 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
 # renders, 95 % of the true corners reach 2 and their median is 17; nodes midway along
 # a line (one line only) stay under 6 but for the edges of rugs.
 _PRESENCE_AWAY_CELLS = 0.08
+_PRESENCE_AWAY_SIGMAS = 3.0
 _PRESENCE_REACH_CELLS = 0.3
 _PRESENCE_REACH_MAX_PX = 16.0
 _MIN_PRESENCE = 3.0
@@ -1764,6 +1767,7 @@ class _Hypothesis:
     score: float  # weight (segment px) of the lines on it, penalized for gaps
     kind: str  # the feature whose segments made it ("gray" or "orientation")
     nodes: np.ndarray  # (K, 2) lattice nodes ranked as seed centres, best first
+    alternative: bool = False  # made with a family's second-best period
 
 
 def _segments(image: np.ndarray, scale: float) -> np.ndarray:
@@ -1843,7 +1847,8 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
     for ka in range(len(points)):
         for kb in range(ka + 1, len(points)):
             out.extend(_lattice_from_families(points[ka], points[kb], mid, length_px, f, centre, shape, kind))
-    out.sort(key=lambda h: -h.score)
+    # The best periods first: the alternatives only where those fail.
+    out.sort(key=lambda h: (h.alternative, -h.score))
     return out
 
 
@@ -1866,11 +1871,11 @@ def _lattice_from_families(fa, fb, mid, length_px, f, centre, shape, kind) -> li
     h = h * side / np.linalg.norm(h)
     fits = [_family_fit(v, h, mid[inl], length_px[inl], f) for v, inl in ((va, ia), (vb, ib))]
     out = []
-    for a in fits[0]:
-        for b in fits[1]:
+    for ka, a in enumerate(fits[0]):
+        for kb, b in enumerate(fits[1]):
             H, nodes = _lattice_homography(h, (a, b), f, centre, shape)
             if H is not None:
-                out.append(_Hypothesis(H, min(a[3], b[3]), kind, nodes))
+                out.append(_Hypothesis(H, min(a[3], b[3]), kind, nodes, alternative=ka + kb > 0))
     return out
 
 
@@ -2391,6 +2396,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         seed = _seed_rays(features["gray"], cand, trees, c, settings, board_only=True)
         if seed is not None and _is_board(pyr, seed.H, seed.ij):
             search.grow(features["gray"], seed)
+            diagnostics.setdefault("seeds", []).append("board among the strongest saddles")
     diagnostics["time_board_seeds_s"] = time.perf_counter() - t
 
     for kind in ("gray", "orientation"):
@@ -2399,8 +2405,8 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         t = time.perf_counter()
         hypotheses = _hypotheses(pyr, first, kind, rng)
         diagnostics["hypotheses"] += len(hypotheses)
-        for hyp in hypotheses[:_MAX_HYPOTHESES]:
-            for node in hyp.nodes[:_SEED_CENTRES]:
+        for rank, hyp in enumerate(hypotheses[:_MAX_HYPOTHESES]):
+            for node_rank, node in enumerate(hyp.nodes[:_SEED_CENTRES]):
                 if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
                     continue
                 search.tried += 1
@@ -2414,6 +2420,9 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                                     first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
                 if seed is not None:
                     search.grow(feat, seed)
+                    diagnostics.setdefault("seeds", []).append(
+                        f"{kind} lines: hypothesis {rank}{' (alternative period)' if hyp.alternative else ''}, "
+                        f"node {node_rank}, {feat.kind} {feat.model}")
                     break
             if search.done():
                 break
@@ -2448,6 +2457,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                     feat, seed = feat.with_model("ridge"), ridge
             if seed is not None:
                 search.grow(feat, seed)
+                diagnostics.setdefault("seeds", []).append(f"candidate corner, {feat.kind} {feat.model}")
         diagnostics["time_candidate_seeds_s"] = time.perf_counter() - t
     diagnostics["seeds_tried"] = search.tried
     diagnostics["lattices_grown"] = search.grown
