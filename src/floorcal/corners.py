@@ -1174,7 +1174,7 @@ _PRESENCE_AWAY_CELLS = 0.08
 _PRESENCE_AWAY_SIGMAS = 3.0
 _PRESENCE_REACH_CELLS = 0.3
 _PRESENCE_REACH_MAX_PX = 16.0
-_MIN_PRESENCE = 3.0
+_MIN_PRESENCE = 2.5
 
 
 # Line searches reach at most this far (level px) at the level they run, with cells of
@@ -2560,6 +2560,18 @@ def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, aliv
     return pred, pcov
 
 
+def _worst_nearby(ij: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(N,) whether each corner's z is the largest within _CHECK_RADIUS cells."""
+    import cv2
+
+    lo = ij.min(axis=0)
+    table = np.zeros(tuple(ij.max(axis=0) - lo + 1), np.float32)
+    table[tuple((ij - lo).T)] = z
+    side = 2 * _CHECK_RADIUS + 1
+    top = cv2.dilate(table, np.ones((side, side), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return z >= top[tuple((ij - lo).T)]
+
+
 def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """(N,) which corners agree with their neighbours and with the whole lattice."""
     n = len(ij)
@@ -2579,7 +2591,10 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
         z2 = np.einsum("na,nab,nb->n", r, _inverse(total), r)
         scale = max(1.0, float(np.median(z2[checked])) / 1.386) if checked.any() else 1.0
         bad = checked & (z2 > _CHECK_CHI2 * scale)
-        drop = alone | (bad & (z2 > 4.0 * _CHECK_CHI2 * scale))
+        # Far beyond the bound, several go at once, but only each the worst among its
+        # neighbours: a good corner beside bad ones is predicted from them, and is judged
+        # again once they are gone.
+        drop = alone | (bad & (z2 > 4.0 * _CHECK_CHI2 * scale) & _worst_nearby(ij, np.where(checked, z2, 0.0)))
         if bad.any():
             drop[np.argmax(np.where(bad, z2, -np.inf))] = True
         if not drop.any():
