@@ -1755,8 +1755,10 @@ _PERIOD_PHASES = 8
 _PERIOD_MAX_CELLS = 3
 # Cells narrower than this (px) do not count as support: seeds need room.
 _MIN_SUPPORT_CELL_PX = 8.0
-# Nodes tried as the centre of a seed, per hypothesis.
+# Nodes tried as the centre of a seed, per hypothesis (of the best periods, of an
+# alternative period).
 _SEED_CENTRES = 4
+_SEED_CENTRES_ALTERNATIVE = 2
 # The smallest cell of a seed, level-0 px.
 _MIN_SEED_CELL_PX = 12.0
 
@@ -2351,6 +2353,18 @@ def _is_board(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> bool:
     return bool(passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP)
 
 
+def _x_corner_candidate(pyr: _Pyramid, cand: _Candidates, c: int, dirs: np.ndarray) -> bool:
+    """Whether candidate c is an X-corner of a printed board in the plain gray image
+    (_x_corners, on a cell of _BOARD_PROBE_PX level px along its two line directions)."""
+    H = np.eye(3)
+    size = _BOARD_PROBE_PX * 2.0 ** cand.level[c]
+    H[:2, 0], H[:2, 1], H[:2, 2] = dirs[0] * size, dirs[1] * size, cand.pq[c]
+    passing, step = _x_corners(pyr, H, np.zeros((1, 2)), with_step=True)
+    return bool(passing[0] and step[0] >= _BOARD_STEP)
+
+
+# A candidate is probed for a board's X-corner over cells of this size (px of its level).
+_BOARD_PROBE_PX = 12.0
 # Printed boards are sought first among this many of the strongest saddles of the gray
 # image (their X-corners are the strongest there); a board among other lines (a floor's
 # own) seldom makes line hypotheses of its own.
@@ -2392,6 +2406,8 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         tried_candidates.add(("gray", int(cand.level[c]), *np.round(cand.pq[c]).astype(int)))
         if search.covered(cand.pq[c]) or np.isnan(_cached_directions(features["gray"], cand, c)).any():
             continue
+        if not _x_corner_candidate(pyr, cand, c, _cached_directions(features["gray"], cand, c)):
+            continue  # not a board's X-corner itself: no board seed around it
         search.tried += 1
         seed = _seed_rays(features["gray"], cand, trees, c, settings, board_only=True)
         if seed is not None and _is_board(pyr, seed.H, seed.ij):
@@ -2406,7 +2422,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         hypotheses = _hypotheses(pyr, first, kind, rng)
         diagnostics["hypotheses"] += len(hypotheses)
         for rank, hyp in enumerate(hypotheses[:_MAX_HYPOTHESES]):
-            for node_rank, node in enumerate(hyp.nodes[:_SEED_CENTRES]):
+            for node_rank, node in enumerate(hyp.nodes[:_SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES]):
                 if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
                     continue
                 search.tried += 1
