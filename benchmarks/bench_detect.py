@@ -14,6 +14,10 @@ cv2.findChessboardCorners followed by cv2.cornerSubPix. For every image and meth
   right index is a right correspondence, though the truth lists inner corners only);
   of them, wrong_index counts those nearer the image of another lattice point (a wrong
   index), the rest are right indices located more than MATCH_PX off;
+- found_geometric: the same share of the corners that pass the geometric test only
+  (synthetic.ground_truth(...)["visible_geometric"]: on the floor, unoccluded, grid
+  lines 3 px apart, whether or not the photo resolves them); right_not_visible: right
+  detections of listed corners that Render.visible calls unresolved;
 - rms: the RMS pixel error of the correct detections;
 - time per image (median of --repeats runs for floorcal; one run for OpenCV).
 
@@ -122,6 +126,9 @@ def score(det_ij, det_pq, render, visible=None):
     hit = {lookup.get(tuple(v), -1) for v in named[correct]}
     found = float(np.mean([k in hit for k in visible])) if len(visible) else float("nan")
     listed = np.array([tuple(v) in lookup for v in named], bool) if len(named) else np.zeros(0, bool)
+    shown = np.zeros(len(render.corners_ij), bool)
+    shown[visible] = True
+    hidden = np.array([k >= 0 and not shown[k] for k in (lookup.get(tuple(v), -1) for v in named)], bool)
     err = err_all[correct]
     return {
         "found": found,
@@ -129,6 +136,7 @@ def score(det_ij, det_pq, render, visible=None):
         "wrong": int((~correct).sum()),
         "wrong_index": int(wrong_index.sum()),
         "unlisted_right": int((correct & ~listed).sum()),
+        "right_not_visible": int((correct & hidden).sum()),
         "rms_px": float(np.sqrt(np.mean(err**2))) if len(err) else None,
         "errors_px": err,
         "symmetry": S.tolist(),
@@ -296,6 +304,7 @@ def main(argv=None) -> int:
                                           / max(sum(x["visible"] for x in g), 1)) if found else None),
                     "wrong_total": int(sum(x[method]["wrong"] for x in g)),
                     "wrong_index_total": int(sum(x[method].get("wrong_index", 0) for x in g)),
+                    "right_not_visible_total": int(sum(x[method].get("right_not_visible", 0) for x in g)),
                     "refused": int(sum(bool(x[method].get("refused")) for x in g)),
                     "found_total_geometric": (float(sum(x[method]["found_geometric"] * x["visible_geometric"] for x in g
                                                         if x[method].get("found_geometric") is not None)
