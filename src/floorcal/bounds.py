@@ -748,11 +748,10 @@ def _vertex_scan(N0, Nk, p, q):
                 np.add(w0_32, ew, out=wk)
                 if crossing[k]:
                     np.less_equal(wk, 0, out=beyond)
-                np.divide(1, wk, out=wk)
                 np.add(Ep[k, :2, None, :], Eq[k, :2, :, None], out=euv)
                 np.multiply(xy0_32, ew, out=t)
                 np.subtract(euv, t, out=t)
-                np.multiply(t, wk, out=t)
+                np.divide(t, wk, out=t)
                 if crossing[k]:
                     np.copyto(t, np.inf, where=beyond[None])
                 # |t| and the map's number in one int32 key (see _KEY_BITS).
