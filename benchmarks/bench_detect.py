@@ -295,19 +295,22 @@ def main(argv=None) -> int:
         for method in ("floorcal", "cv2_sb", "cv2_subpix"):
             per = {}
             for difficulty, g in [("all", group)] + sorted(summarize(group, "difficulty").items()):
-                found = [x[method]["found"] for x in g if x[method]["found"] is not None]
+                # (A scene with no visible corner has found NaN: it weighs nothing.)
+                found = [x[method]["found"] for x in g if x[method]["found"] is not None and x["visible"]]
                 errs = np.concatenate([x[method]["errors_px"] for x in g if "errors_px" in x[method]] or [np.zeros(0)])
                 per[difficulty] = {
                     "images": len(g),
                     "found_mean": float(np.mean(found)) if found else None,
-                    "found_total": (float(sum(x[method]["found"] * x["visible"] for x in g if x[method]["found"] is not None)
+                    "found_total": (float(sum(x[method]["found"] * x["visible"] for x in g
+                                              if x[method]["found"] is not None and x["visible"])
                                           / max(sum(x["visible"] for x in g), 1)) if found else None),
                     "wrong_total": int(sum(x[method]["wrong"] for x in g)),
                     "wrong_index_total": int(sum(x[method].get("wrong_index", 0) for x in g)),
                     "right_not_visible_total": int(sum(x[method].get("right_not_visible", 0) for x in g)),
                     "refused": int(sum(bool(x[method].get("refused")) for x in g)),
                     "found_total_geometric": (float(sum(x[method]["found_geometric"] * x["visible_geometric"] for x in g
-                                                        if x[method].get("found_geometric") is not None)
+                                                        if x[method].get("found_geometric") is not None
+                                                        and x["visible_geometric"])
                                                     / max(sum(x["visible_geometric"] for x in g), 1))
                                               if method == "floorcal" and found else None),
                     "rms_px": float(np.sqrt(np.mean(errs**2))) if len(errs) else None,
