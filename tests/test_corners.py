@@ -179,3 +179,57 @@ def test_missing_file(tmp_path):
 def test_bad_arrays(array, message):
     with pytest.raises(InputError, match=message):
         detect_grid(array)
+
+
+@pytest.fixture(scope="module")
+def suite():
+    from floorcal.synthetic import scene_suite
+
+    return dict(scene_suite(60, seed=0))
+
+
+@pytest.mark.parametrize("scene, min_found", [
+    # A hall whose ceiling lights share the floor's vanishing points: their segments,
+    # beyond the horizon, once broke the line family of the receding grout lines.
+    ("44-tiles-hard", 0.5),
+    # Parquet whose plank seams make a wrong period of the block lines score best: the
+    # second-best period gives the lattice.
+    ("13-parquet-easy", 0.9),
+])
+def test_suite_scenes_once_refused(suite, scene, min_found):
+    r = render(**suite[scene])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0
+    assert s["found"] >= min_found
+
+
+def test_board_border_corner_is_a_right_correspondence(suite):
+    # A table leg beside the board's border makes its outer corner an X-corner: it is
+    # the image of its lattice point (the truth lists inner corners only).
+    r = render(**suite["10-checkerboard-hard"])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0 and s["wrong_index"] == 0
+    assert s["unlisted_right"] >= 1
+
+
+def test_consistency_drops_bad_corners_and_keeps_their_neighbours():
+    from floorcal.corners import _consistent
+
+    H = np.array([[30.0, 4.0, 100.0], [2.0, 25.0, 80.0], [0.002, 0.004, 1.0]])
+    ii, jj = np.meshgrid(np.arange(10), np.arange(10), indexing="ij")
+    ij = np.column_stack([ii.ravel(), jj.ravel()])
+    hom = np.column_stack([ij, np.ones(len(ij))]) @ H.T
+    pq = hom[:, :2] / hom[:, 2:]
+    rng = np.random.default_rng(1)
+    sigma_px = 0.03
+    pq = pq + rng.normal(0.0, sigma_px, pq.shape)
+    # A cluster of corners 3 px off (slid along a line, pulled by a chair leg): each
+    # predicts its neighbours badly, and only they must go.
+    bad = np.isin(ij[:, 0], (4, 5)) & np.isin(ij[:, 1], (4, 5))
+    pq[bad] += [3.0, -1.0]
+    cov = np.broadcast_to(sigma_px**2 * np.eye(2), (len(ij), 2, 2)).copy()
+    alive = _consistent(ij, pq, cov)
+    assert not alive[bad].any()
+    assert alive[~bad].all()

@@ -1,31 +1,30 @@
 """Floor-grid corners in one photo: ``detect_grid(image) -> GridCorners``.
 
 The floor is a plane and its pattern a square lattice, so the whole grid is one
-projective map of the lattice; floorcal finds it in four steps (docs/detection.md says
+projective map of the lattice; floorcal finds it in five steps (docs/detection.md says
 why these, what else was tried, and what was measured):
 
-1. **Candidates.** Saddles of the gray image (a checkerboard's X-corners) and of its
-   orientation field (the double angle of the gradients: grout lines, edges and a
-   parquet's grain all change direction at a lattice corner), as local maxima of
-   ``-det`` of the Hessian on a small image pyramid.
-2. **Seed.** Around a candidate, the two line directions (from the gradients around
-   it); along each line, in both directions, the nearest candidate corner of the same
-   two lines is refined as a corner; a homography through the five points predicts the
-   diagonal corners; the 3 x 3 patch is kept if its corners pass the local tests below,
-   look alike, and have the pattern on their lattice lines rather than half a cell away.
+1. **Seeds**, in turn, until a lattice of MIN_CORNERS has grown: a printed board around
+   the strongest saddles of the gray image that are X-corners themselves; lattice
+   hypotheses from line families (LSD segments vote for two vanishing points; in the
+   affine view they leave, a periodic fit of each family's lines, its two best periods,
+   and a one-dimensional projective line map), in the gray image and in the grain's
+   orientation image; seeds around other corner candidates (saddles of the gray image
+   and of its orientation field). A seed is a 3 x 3 patch whose corners pass the local
+   tests and lie on one homography.
+2. **Corner models.** X-corners and parquet blocks are centres of symmetry: the
+   pattern at x + d equals the pattern at x - d, with the pairs placed by the
+   lattice's homography (Gauss-Newton, robust weights, coarse to fine). Grout crossings
+   are located on their arms: each line is fitted to the profile across it on both
+   arms (an arm that fits far worse, at a wall's foot, is dropped), and both lines must
+   show against the structure beside them.
 3. **Growth.** A homography fitted to the lattice found so far, corrected by the
-   residuals of the nearest corners, predicts the next ring of lattice nodes; each is
-   refined from there and accepted only if it is a centre of symmetry, of two crossing
-   lines, with contrast above the noise, near its prediction, and like the corners
-   already found. Growth stops at the frame's edges, behind occluders and where the
-   grid lines come closer than 3 px.
-4. **Refinement.** A lattice corner is a centre of symmetry of the floor pattern: the
-   pattern at x + d equals the pattern at x - d. Pairs of points placed so about the
-   corner and mapped by the lattice's homography give residuals (less two brightness
-   offsets between opposite cells and a linear lighting gradient) whose Gauss-Newton
-   zero is the corner, coarse to fine on the image pyramid, with robust weights; their
-   spread gives each corner its 2 x 2 covariance. Tiles and checkerboards are refined on
-   the gray image, high-passed; parquet on its grain orientation in the lattice frame.
+   residuals of the nearest corners, predicts the next ring of nodes; each is refined
+   from there and accepted only if it passes the local tests, near its prediction.
+4. **Refinement** of every corner from the final lattice, at full resolution (12 MP
+   photos: on level 1, the grain's field computed in windows around the corners).
+5. **Consistency.** Each corner is checked against the homography of its neighbours
+   (fitted without it) and of the whole lattice; a doubtful one is dropped, never kept.
 
 Pixels follow OpenCV: integer coordinates are pixel centres, p to the right, q down.
 """
@@ -2525,7 +2524,11 @@ def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, aliv
     k = ij[:, None, :] - lo + d[None].astype(int)
     nb = table[k[..., 0], k[..., 1]]  # (n, K) neighbour index or -1
     have = nb >= 0
-    sel = np.flatnonzero(have.sum(axis=1) >= _CHECK_MIN_NEIGHBOURS)
+    # At least _CHECK_MIN_NEIGHBOURS, on three lines of each family at least (two rows
+    # of points do not fix a homography).
+    spans = [np.stack([(have & (d[None, :, axis] == v)).any(axis=1) for v in range(-radius, radius + 1)],
+                      axis=1).sum(axis=1) for axis in (0, 1)]
+    sel = np.flatnonzero((have.sum(axis=1) >= _CHECK_MIN_NEIGHBOURS) & (spans[0] >= 3) & (spans[1] >= 3))
     if len(sel) == 0:
         return pred, pcov
     have, nb = have[sel], np.where(have[sel], nb[sel], 0)
@@ -2566,7 +2569,7 @@ def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, aliv
         if it == 2:
             break
         e = (np.stack([pu, pv], axis=-1) - b) * sw[..., None]
-        theta = theta - np.linalg.solve(N, np.matmul(Jw.transpose(0, 2, 1), e.reshape(m, -1, 1)))[..., 0]
+        theta = theta - np.matmul(_inverse(N), np.matmul(Jw.transpose(0, 2, 1), e.reshape(m, -1, 1)))[..., 0]
     # At lattice offset (0, 0): (theta2, theta5); its Jacobian picks those parameters.
     g = np.zeros((m, 2, 8))
     g[:, 0, 2] = g[:, 1, 5] = 1.0
@@ -2594,17 +2597,41 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
     alive = np.ones(n, bool)
     if n == 0:
         return alive
-    while alive.sum() > 0:
-        pred, pcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS)
+    def whole_lattice():
+        # The whole lattice: the worst corner too far from the homography of all goes,
+        # until none is (a slipped edge row, or a corner at the lattice's rim, bends a
+        # homography of its own few neighbours, not that of all). Too far: beyond
+        # _CHECK_GLOBAL_SIGMAS robust standard deviations of all the corners' distances
+        # (lens distortion makes them a pixel or more on real photos), and beyond
+        # _CHECK_GLOBAL_CELLS of a cell and _CHECK_GLOBAL_MIN_PX.
+        while alive.sum() > 4:
+            sel = np.flatnonzero(alive)
+            H = _fit_lattice(ij[sel], pq[sel])
+            cell = _cell_px(_jacobian(H, ij[sel].astype(float)))
+            off = np.linalg.norm(_apply(H, ij[sel]) - pq[sel], axis=1)
+            sigma = np.sqrt(np.median(off**2) / 1.386)
+            bound = np.maximum(np.maximum(_CHECK_GLOBAL_SIGMAS * sigma, _CHECK_GLOBAL_CELLS * cell),
+                               _CHECK_GLOBAL_MIN_PX)
+            if (off <= bound).all():
+                break
+            alive[sel[np.argmax(off / bound)]] = False
+
+    def judged(source):
+        """z2 (N,) of every alive corner against the neighbours in `source`, and which
+        corners had enough of them (the window widens once where they are too few)."""
+        pred, pcov = _neighbour_predictions(ij, pq, cov, source, _CHECK_RADIUS)
         missing = alive & ~np.isfinite(pred).all(axis=1)
         if missing.any():
-            wide, wcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS + 1)
+            wide, wcov = _neighbour_predictions(ij, pq, cov, source, _CHECK_RADIUS + 1)
             pred[missing], pcov[missing] = wide[missing], wcov[missing]
-        alone = alive & ~np.isfinite(pred).all(axis=1)
-        checked = alive & ~alone
+        checked = alive & np.isfinite(pred).all(axis=1)
         r = np.where(checked[:, None], pq - pred, 0.0)
         total = np.where(checked[:, None, None], cov + pcov, np.eye(2))
-        z2 = np.einsum("na,nab,nb->n", r, _inverse(total), r)
+        return np.einsum("na,nab,nb->n", r, _inverse(total), r), checked
+
+    while alive.sum() > 0:
+        z2, checked = judged(alive)
+        alone = alive & ~checked
         scale = max(1.0, float(np.median(z2[checked])) / 1.386) if checked.any() else 1.0
         bad = checked & (z2 > _CHECK_CHI2 * scale)
         # Far beyond the bound, several go at once, but only each the worst among its
@@ -2616,22 +2643,7 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
         if not drop.any():
             break
         alive &= ~drop
-    # The whole lattice: the worst corner too far from the homography of all goes,
-    # until none is (a slipped edge row, or a corner at the lattice's rim, bends a
-    # homography of its own few neighbours, not that of all). Too far: beyond
-    # _CHECK_GLOBAL_SIGMAS robust standard deviations of all the corners' distances
-    # (lens distortion makes them a pixel or more on real photos), and beyond
-    # _CHECK_GLOBAL_CELLS of a cell and _CHECK_GLOBAL_MIN_PX.
-    while alive.sum() > 4:
-        sel = np.flatnonzero(alive)
-        H = _fit_lattice(ij[sel], pq[sel])
-        cell = _cell_px(_jacobian(H, ij[sel].astype(float)))
-        off = np.linalg.norm(_apply(H, ij[sel]) - pq[sel], axis=1)
-        sigma = np.sqrt(np.median(off**2) / 1.386)
-        bound = np.maximum(np.maximum(_CHECK_GLOBAL_SIGMAS * sigma, _CHECK_GLOBAL_CELLS * cell), _CHECK_GLOBAL_MIN_PX)
-        if (off <= bound).all():
-            break
-        alive[sel[np.argmax(off / bound)]] = False
+    whole_lattice()
     return alive
 
 
