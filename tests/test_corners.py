@@ -233,3 +233,21 @@ def test_consistency_drops_bad_corners_and_keeps_their_neighbours():
     alive = _consistent(ij, pq, cov)
     assert not alive[bad].any()
     assert alive[~bad].all()
+
+
+def test_a_lattice_of_every_other_grout_line_is_no_seed(tiles):
+    # Every node of the lattice of every other line is a true grout crossing: the
+    # arms' tests pass at each, and its indices would be half the floor's.
+    from floorcal import corners as C
+
+    gray, _, _ = C._load_gray(tiles.image)
+    pyr = C._Pyramid(gray, C._noise_sigma(gray))
+    feat = C._Feature(pyr, "gray").with_model("ridge")
+    Ht = tiles.floor_map.as_matrix() @ np.diag([tiles.spacing, tiles.spacing, 1.0])
+    centre = np.array([320.0, 300.0])
+    node = tiles.corners_ij[np.argmin(np.linalg.norm(tiles.corners_pq - centre, axis=1))]
+    H1 = C._translated(Ht, node)
+    H2 = H1 @ np.diag([2.0, 2.0, 1.0])
+    settings = C._Settings()
+    assert C._verify_seed(feat, H1, settings, first_uncertainty_cells=0.04) is not None
+    assert C._verify_seed(feat, H2, settings, first_uncertainty_cells=0.04) is None

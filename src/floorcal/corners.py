@@ -1693,6 +1693,14 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     templates = _Templates()
     parity = (ij9.sum(axis=1) % 2).astype(int)
     templates.add(patches, parity)
+    if feat.model != "point":
+        # Lines of the pattern midway between the lattice's (grout as strong as at the
+        # corners): a lattice of every other line, whose nodes are all corners and
+        # pass every test of the arms.
+        n9 = len(ij9)
+        mid = _line_presence(feat, H, np.vstack([ij9 + [0.5, 0.0], ij9 + [0.0, 0.5]]))
+        if max(np.median(mid[:n9, 0]), np.median(mid[n9:, 1])) >= _MIN_PRESENCE:
+            return None
     if feat.model == "point":
         # (The arms models have tested each line at each corner already.)
         e = _line_energy(feat, H, ij9).sum(axis=0)
