@@ -1134,7 +1134,7 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
     _, J = _map(H, x[:, None, :])
     # At the finest level the feature has (a thin line is faint at coarse ones), in
     # groups of similar reach.
-    finest = feat.base if feat.kind == "orientation" else 0
+    finest = _final_level(feat)
     spacing = _line_spacing_px(J[:, 0])
     levels = np.full(n, finest) + 100 * np.floor(np.log2(np.maximum(spacing, 1.0))).astype(int)
     for l in np.unique(levels):
@@ -1698,9 +1698,12 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
         # corners): a lattice of every other line, whose nodes are all corners and
         # pass every test of the arms.
         n9 = len(ij9)
-        mid = _line_presence(feat, H, np.vstack([ij9 + [0.5, 0.0], ij9 + [0.0, 0.5]]))
-        if max(np.median(mid[:n9, 0]), np.median(mid[n9:, 1])) >= _MIN_PRESENCE:
-            return None
+        shown = _line_presence(feat, H, np.vstack([ij9, ij9 + [0.5, 0.0], ij9 + [0.0, 0.5]]))
+        for family in (0, 1):
+            at = np.median(shown[:n9, family])
+            mid = np.median(shown[(1 + family) * n9:(2 + family) * n9, family])
+            if mid >= max(_MIN_PRESENCE, _MIDLINE_RATIO * at):
+                return None
     if feat.model == "point":
         # (The arms models have tested each line at each corner already.)
         e = _line_energy(feat, H, ij9).sum(axis=0)
@@ -1719,6 +1722,9 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
 
 # A seed's ninth corner on a line hypothesis may be this faint (fraction of min_snr).
 _FAINT_SNR = 0.75
+# Lines midway between a seed's show at most this fraction of its own lines' presence
+# (a tile's own pattern may show there, faintly; another grout line shows as strongly).
+_MIDLINE_RATIO = 0.3
 
 
 # -- seeds from line families --------------------------------------------------------
