@@ -35,7 +35,7 @@ def four():
 
 def solver_only(monkeypatch):
     """Make fit_map take the solver's path for four points too."""
-    monkeypatch.setattr(fit_module, "_exact_fit", lambda problem, factor: None)
+    monkeypatch.setattr(fit_module, "_fit_four", lambda corr, loss, estimate: None)
 
 
 NOISES = [

@@ -122,11 +122,57 @@ def _check_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
     """Raise if two floor points or two pixels coincide, or all of either lie (nearly)
     on one line.
 
-    Returns, for each plane, the centroid, the centred points and their scatter
-    (s00, s01, s11), which the fit's normalization reuses. The planes are checked side
-    by side, as the columns of one (N, 4) array: half the numpy calls (each costs about
-    as much as a small fit's arithmetic).
+    Returns, for each plane, the centroid (cx, cy) and the scatter (s00, s01, s11) of the
+    points about it, floats, which the fit's normalization reuses. Up to _SMALL pairs
+    are checked in Python floats, more with numpy.
     """
+    if len(floor_xy) <= _SMALL:
+        planes = [_small_spread(floor_xy), _small_spread(image_pq)]
+    else:
+        planes = _large_spreads(floor_xy, image_pq)
+    spreads = []
+    for (repeated, centroid, scatter), points, what in zip(planes, (floor_xy, image_pq), ("floor points", "pixels")):
+        if repeated:
+            _refuse_duplicates(points, what)
+        a, b, c = scatter
+        half = math.hypot(0.5 * (a - c), b)
+        # Smallest over largest eigenvalue of the scatter matrix, in closed form.
+        if 0.5 * (a + c) - half <= MIN_ASPECT**2 * (0.5 * (a + c) + half):
+            raise DegenerateGeometryError(
+                f"all {what} lie on one line (or nearly): a projective map is not determined "
+                "across it; use points spread over an area, four of them with no three on a line"
+            )
+        spreads.append((centroid, scatter))
+    return tuple(spreads)
+
+
+# Sets of up to this many pairs are checked in Python floats: a numpy call costs as much
+# as a few dozen float operations, and the two ways take the same time at ~25 pairs.
+_SMALL = 16
+
+
+def _small_spread(points: np.ndarray):
+    """(whether two points may coincide, centroid, scatter) of (N, 2) points, in floats."""
+    rows = points.tolist()
+    n = len(rows)
+    cx = cy = 0.0
+    for x, y in rows:
+        cx += x
+        cy += y
+    cx, cy = cx / n, cy / n
+    a = b = c = 0.0
+    for x, y in rows:
+        dx, dy = x - cx, y - cy
+        a += dx * dx
+        b += dx * dy
+        c += dy * dy
+    return len(set(map(tuple, rows))) < n, (cx, cy), (a, b, c)
+
+
+def _large_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
+    """:func:`_small_spread` of both planes with numpy (whether two points may coincide:
+    an exact test follows). The planes are the columns of one (N, 4) array: half the
+    numpy calls."""
     both = np.concatenate((floor_xy, image_pq), axis=1)
     # Points that coincide have the same key x + _KEY * y; others rarely do, and those
     # few are told apart exactly. (Sorting the keys costs half as much as sorting the
@@ -136,23 +182,11 @@ def _check_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
     # The plane only if any at all: the reduction along an axis costs three times as much.
     candidates = repeated.any(axis=0).tolist() if repeated.any() else (False, False)
     n = len(both)
-    centroid = np.ones(n) @ both / n  # faster than both.sum(axis=0)
+    centroid = (np.ones(n) @ both / n).tolist()  # faster than both.sum(axis=0)
     centred = both - centroid
     scatter = (centred.T @ centred).tolist()
-    spreads = []
-    for k, (points, what) in enumerate(((floor_xy, "floor points"), (image_pq, "pixels"))):
-        if candidates[k]:
-            _refuse_duplicates(points, what)
-        a, b, c = scatter[2 * k][2 * k], scatter[2 * k][2 * k + 1], scatter[2 * k + 1][2 * k + 1]
-        half = math.hypot(0.5 * (a - c), b)
-        # Smallest over largest eigenvalue of the scatter matrix, in closed form.
-        if 0.5 * (a + c) - half <= MIN_ASPECT**2 * (0.5 * (a + c) + half):
-            raise DegenerateGeometryError(
-                f"all {what} lie on one line (or nearly): a projective map is not determined "
-                "across it; use points spread over an area, four of them with no three on a line"
-            )
-        spreads.append((centroid[2 * k: 2 * k + 2], centred[:, 2 * k: 2 * k + 2], (a, b, c)))
-    return tuple(spreads)
+    return [(candidates[k], tuple(centroid[2 * k: 2 * k + 2]),
+             (scatter[2 * k][2 * k], scatter[2 * k][2 * k + 1], scatter[2 * k + 1][2 * k + 1])) for k in range(2)]
 
 
 def _refuse_duplicates(points: np.ndarray, what: str) -> None:

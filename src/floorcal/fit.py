@@ -228,18 +228,142 @@ def _propagation_function(with_psi: bool):
         Psi = ca.SX.sym("Psi", 8, 8).T
         inputs.append(Psi.T)
         Z = ca.mtimes(Z, Psi.T)
+    theta, h22, Phi = _sx_paper_parameters(theta_n, T_image, T_floor)
+    Y = ca.mtimes(Z, Phi.T)
+    output = ca.vertcat(ca.vec(_sx_gram(Z)), theta, ca.vec(_sx_gram(Y)), h22, condition)
+    return ca.Function("propagation", inputs, [output])
+
+
+def _sx_paper_parameters(theta_n, T_image, T_floor):
+    """SX: the paper's parameters vec(H)[:8] / vec(H)[8] of normalized floor -> image
+    parameters theta_n (8), H = T_image^-1 H_n T_floor (3x3 SX, affine: their last rows are
+    not read); h22 = vec(H)[8] (the
+    factor between normalized and paper depths); and Phi (8x8), their derivative."""
+    import casadi as ca
+
     matrix = ca.vertcat(ca.horzcat(theta_n[0], theta_n[1], theta_n[2]),
                         ca.horzcat(theta_n[3], theta_n[4], theta_n[5]),
                         ca.horzcat(theta_n[6], theta_n[7], 1))
+    T_image, T_floor = (ca.vertcat(T[:2, :], ca.horzcat(0, 0, 1)) for T in (T_image, T_floor))  # affine
     h = ca.reshape(ca.mtimes([ca.inv(T_image), matrix, T_floor]).T, 9, 1)  # row by row
     theta = h[:8] / h[8]
-    Y = ca.mtimes(Z, ca.jacobian(theta, theta_n).T)
+    return theta, h[8], ca.jacobian(theta, theta_n)
 
-    def gram(A):  # A^T A, exactly symmetric
-        return ca.tril2symm(ca.tril(ca.mtimes(A.T, A)))
 
-    output = ca.vertcat(ca.vec(gram(Z)), theta, ca.vec(gram(Y)), h[8], condition)
-    return ca.Function("propagation", inputs, [output])
+def _sx_gram(A):
+    """SX: A^T A, exactly symmetric."""
+    import casadi as ca
+
+    return ca.tril2symm(ca.tril(ca.mtimes(A.T, A)))
+
+
+# The exact fit through four pairs (:func:`_fit_four`): the system's casadi function
+# writes one vector of T_floor, T_image (3x3, row by row), the normalized floor points and
+# pixels (4x2, row by row) (together, the "frame" the propagation reads), the DLT matrix
+# A (8x8) and [b | I] (8x9) (both column by column, as LAPACK reads them).
+_WORK = {"T_floor": 0, "T_image": 9, "xy": 18, "pq": 26, "A": 34, "rhs": 98, "size": 170}
+
+
+@lru_cache(maxsize=None)
+def _four_point_system():
+    """casadi function: four pairs -> the exact fit's work vector (_WORK).
+
+    (floor_xy, image_pq (4x2, row by row)) -> the work vector: both planes whitened as :func:`_whiten`
+    does, and the DLT equations A theta = b of the normalized points: the rows
+    (x, y, 1, 0, 0, 0, -p x, -p y) and (0, 0, 0, x, y, 1, -q x, -q y), b = (p, q) per
+    point.
+    """
+    import casadi as ca
+
+    floor, image = ca.SX.sym("floor_xy", 2, 4), ca.SX.sym("image_pq", 2, 4)  # column k: point k
+    (T_floor, xy), (T_image, pq) = _sx_whiten(floor), _sx_whiten(image)
+    A = ca.SX(8, 8)
+    for k in range(4):
+        (x, y), (p, q) = xy[:, k].nz, pq[:, k].nz
+        A[2 * k, :] = ca.horzcat(x, y, 1, 0, 0, 0, -p * x, -p * y)
+        A[2 * k + 1, :] = ca.horzcat(0, 0, 0, x, y, 1, -q * x, -q * y)
+    rhs = ca.horzcat(ca.vec(pq), ca.SX.eye(8))
+    output = ca.vertcat(ca.vec(T_floor.T), ca.vec(T_image.T), ca.vec(xy), ca.vec(pq), ca.vec(A), ca.vec(rhs))
+    return ca.Function("four_point_system", [floor, image], [ca.densify(output)])
+
+
+def _sx_whiten(points):
+    """SX: :func:`_whiten` of four points (2x4, a point per column): T (3x3) and the
+    whitened points (2x4)."""
+    import casadi as ca
+
+    n = points.shape[1]
+    centroid = ca.sum2(points) / n
+    centred = points - ca.repmat(centroid, 1, n)
+    (s00, s01), (_, s11) = [[ca.dot(centred[i, :], centred[j, :]) for j in range(2)] for i in range(2)]
+    l00 = 1 / ca.sqrt(s00 / n)
+    l11 = 1 / ca.sqrt((s11 - s01 * s01 / s00) / n)
+    l10 = -s01 / s00 * l11
+    cx, cy = centroid[0], centroid[1]
+    T = ca.vertcat(ca.horzcat(l00, 0, -l00 * cx), ca.horzcat(l10, l11, -l10 * cx - l11 * cy), ca.horzcat(0, 0, 1))
+    return T, ca.mtimes(T[:2, :2], centred)
+
+
+@lru_cache(maxsize=None)
+def _four_point_propagation():
+    """casadi function: the solved equations and the noise -> the exact fit's covariances,
+    in one call.
+
+    (frame (the work vector's first 34 entries, _WORK), [theta_n | A^-1] (8x9, column by
+    column), cov_px, cov_floor (4x2x2 each, zero for no noise), factor (1,)) -> one
+    vector: cov_n (8x8), the paper's parameters (8), their covariance (8x8), h22, the
+    condition bound of the information, and the normalized depths of the four floor
+    points (4).
+
+    The DLT's equations F = A theta - b = 0 (row pair k: depth_k (f(theta, x_k) - p_k))
+    give d theta = A^-1 (depth dp - B dx), B = depth df/dx, so cov_n = factor A^-1 M A^-T,
+    M = blocks depth^2 C_px + B C_floor B^T (noise in normalized coordinates), computed
+    as Z Z^T with Z = A^-1 L, L the blocks' Cholesky factors. Its inverse A^T M^-1 A is the
+    Gauss-Newton information of every noise model at an exact fit (the Gold Standard's
+    true floor points are then the measured ones), and the condition bound
+    8 trace(S^-1) of :func:`_propagation_function` is 8 sum_j M_jj (M^-1)_jj of it.
+    """
+    import casadi as ca
+
+    frame, solution = ca.SX.sym("frame", _WORK["A"]), ca.SX.sym("solution", 8, 9)
+    covariances = [ca.SX.sym("cov_px", 16), ca.SX.sym("cov_floor", 16)]
+    factor = ca.SX.sym("factor")
+
+    def block(start, rows, columns):  # a row-major block of the frame
+        return ca.reshape(frame[start:start + rows * columns], columns, rows).T
+
+    T_floor, T_image = block(_WORK["T_floor"], 3, 3), block(_WORK["T_image"], 3, 3)
+    xy, pq = block(_WORK["xy"], 4, 2), block(_WORK["pq"], 4, 2)
+    theta_n, A_inv = solution[:, 0], solution[:, 1:]
+    a, b = theta_n[6], theta_n[7]
+    Z = ca.SX(8, 8)
+    information_diagonal = ca.SX(8, 1)
+    depths = []
+    for k in range(4):
+        (x, y), (p, q) = xy[k, :].nz, pq[k, :].nz
+        depth = a * x + b * y + 1
+        B = ca.vertcat(ca.horzcat(theta_n[0] - p * a, theta_n[1] - p * b),
+                       ca.horzcat(theta_n[3] - q * a, theta_n[4] - q * b))
+        C_px, C_floor = (ca.reshape(c[4 * k:4 * k + 4], 2, 2) for c in covariances)  # symmetric
+        W_image, W_floor = (ca.vertcat(ca.horzcat(T[0, 0], 0), T[1, :2]) for T in (T_image, T_floor))
+        M = (depth * depth * ca.mtimes([W_image, C_px, W_image.T])
+             + ca.mtimes([B, W_floor, C_floor, W_floor.T, B.T]))
+        l00 = ca.sqrt(M[0, 0])
+        l10 = M[1, 0] / l00
+        l11 = ca.sqrt(M[1, 1] - l10 * l10)
+        u, v = A_inv[:, 2 * k], A_inv[:, 2 * k + 1]
+        Z[:, 2 * k], Z[:, 2 * k + 1] = u * l00 + v * l10, v * l11
+        # The information's diagonal: the squared columns of L^-1 A's row pair.
+        first = ca.horzcat(x, y, 1, 0, 0, 0, -p * x, -p * y).T / l00
+        second = (ca.horzcat(0, 0, 0, x, y, 1, -q * x, -q * y).T - l10 * first) / l11
+        information_diagonal += first * first + second * second
+        depths.append(depth)
+    cov_unit = _sx_gram(Z.T)  # Z Z^T
+    condition = 8 * ca.dot(information_diagonal, ca.diag(cov_unit))
+    theta, h22, Phi = _sx_paper_parameters(theta_n, T_image, T_floor)
+    Y = ca.mtimes(Phi, Z)
+    output = ca.vertcat(ca.vec(factor * cov_unit), theta, ca.vec(factor * _sx_gram(Y.T)), h22, condition, *depths)
+    return ca.Function("four_point_propagation", [frame, solution, *covariances, factor], [ca.densify(output)])
 
 
 @lru_cache(maxsize=None)
@@ -325,13 +449,14 @@ class _Slot:
     Scalar arguments are written into arrays of the slot's own, bound once.
     """
 
-    __slots__ = ("function", "buffer", "evaluate", "bound", "scalars")
+    __slots__ = ("function", "buffer", "evaluate", "bound", "scalars", "owned")
 
     def __init__(self, function):
         self.function = function
         self.buffer, self.evaluate = function.buffer()
         self.bound = [None] * function.n_in()
         self.scalars = [np.empty(1) for _ in range(function.n_in())]
+        self.owned = None  # (arguments, result) of _call
 
 
 def _slot(function) -> _Slot:
@@ -361,6 +486,25 @@ def _run(function, arguments, outputs) -> None:
     for i, array in enumerate(outputs):
         set_res(i, memoryview(array))
     slot.evaluate()
+
+
+def _call(function, *arguments) -> np.ndarray:
+    """Evaluate a casadi function of one output on small arguments (arrays, or floats for
+    scalars), copied into arrays of this thread's own that stay bound: copying a few
+    dozen numbers costs a third of binding a fresh array. Returns the output, an array of
+    this thread's own too: valid until the function's next call."""
+    slot = _slot(function)
+    if slot.owned is None:
+        owned = [np.empty(1 if type(a) is float else np.shape(a)) for a in arguments], np.empty(function.nnz_out(0))
+        for i, array in enumerate(owned[0]):
+            slot.buffer.set_arg(i, memoryview(array))
+        slot.buffer.set_res(0, memoryview(owned[1]))
+        slot.owned = owned
+    owned, result = slot.owned
+    for target, argument in zip(owned, arguments):
+        target[...] = argument
+    slot.evaluate()
+    return result
 
 
 def _pad(array: np.ndarray, padded: int, fill=None) -> np.ndarray:
@@ -443,27 +587,26 @@ def _evaluate(theta: np.ndarray, x: np.ndarray, p: np.ndarray, l: np.ndarray, wi
 # -- small numpy helpers -------------------------------------------------------------
 
 
-def _whiten(spread, padded: int) -> tuple[np.ndarray, np.ndarray]:
-    """Affine whitening of N points: T (3, 3) and the points after it, padded to
+def _whiten(points: np.ndarray, spread, padded: int) -> tuple[np.ndarray, np.ndarray]:
+    """Affine whitening of N points (N, 2): T (3, 3) and the points after it, padded to
     `padded` rows with copies of the first (the layout the casadi kernel reads).
 
-    `spread` is (centroid, centred points, scatter (s00, s01, s11)), as the validation of
-    the correspondences computed it. W is the inverse Cholesky factor of the points'
+    `spread` is (centroid, scatter (s00, s01, s11)), floats, as the validation of the
+    correspondences computed it. W is the inverse Cholesky factor of the points'
     covariance (W C W^T = I): the conditioning of :func:`floorcal.exact.normalize_points`
     (which differs from it by a rotation) in closed form, at a fraction of its cost.
     Centring first keeps the digits that W @ x - W @ centroid would cancel.
     """
-    centroid, centred, (s00, s01, s11) = spread
-    n = len(centred)
+    (cx, cy), (s00, s01, s11) = spread
+    n = len(points)
     l00 = 1.0 / math.sqrt(s00 / n)
     l11 = 1.0 / math.sqrt((s11 - s01 * s01 / s00) / n)
     l10 = -s01 / s00 * l11
-    cx, cy = centroid.tolist()
     T = np.array([[l00, 0.0, -l00 * cx], [l10, l11, -l10 * cx - l11 * cy], [0.0, 0.0, 1.0]])
-    points = np.empty((padded, 2))
-    np.matmul(centred, T[:2, :2].T, out=points[:n])
-    points[n:] = points[0]
-    return T, points
+    whitened = np.empty((padded, 2))
+    np.matmul(points - np.array([cx, cy]), T[:2, :2].T, out=whitened[:n])
+    whitened[n:] = whitened[0]
+    return T, whitened
 
 
 def _affine_inverse(T: np.ndarray) -> np.ndarray:
@@ -576,17 +719,6 @@ def _dlt_from_gram():
 _DLT_FROM_GRAM = _dlt_from_gram()
 
 
-def _dlt_rows(x: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """The DLT equations of N pairs for the eight parameters, (2N, 8): the rows
-    (u, 0, -p (x, y)) and (0, u, -q (x, y)) with u = (x, y, 1); the right-hand side is
-    p, q (the DLT's rows with h22 = 1)."""
-    M = np.zeros((len(x), 2, 8))
-    M[:, 0, :2] = M[:, 1, 3:5] = x
-    M[:, 0, 2] = M[:, 1, 5] = 1.0
-    M[:, :, 6:] = -p[:, :, None] * x[:, None, :]
-    return M.reshape(-1, 8)
-
-
 _UNDETERMINED = (
     "the points do not determine the map (a family of maps fits them, e.g. all but one "
     "on a line): use points spread over an area, four of them with no three on a line"
@@ -672,8 +804,8 @@ class _Problem:
     def __init__(self, corr: Correspondences):
         n = self.n = corr.n
         padded = _padded_size(n)
-        self.T_floor, xy = _whiten(corr._spread[0], padded)
-        self.T_image, pq = _whiten(corr._spread[1], padded)
+        self.T_floor, xy = _whiten(corr.floor_xy, corr._spread[0], padded)
+        self.T_image, pq = _whiten(corr.image_pq, corr._spread[1], padded)
         self.xy_padded, self.pq_padded = xy, pq
         self.xy, self.pq = xy[:n], pq[:n]
         # The stated noise (pixel noise of an unknown scale if none is stated).
@@ -1550,13 +1682,12 @@ def fit_map(correspondences: Correspondences, *, loss: str = "linear",
     corr = correspondences
     stated = corr.cov_px is not None or corr.cov_floor is not None
     estimate = (not stated) if estimate_scale is None else bool(estimate_scale)
-    problem = _Problem(corr)
     n = corr.n
     if n == 4:  # the map interpolates: no loss, noise scale or solver changes it
-        scale2 = math.nan if estimate else 1.0  # no pair is redundant: no scale to estimate
-        exact = _exact_fit(problem, scale2)
+        exact = _fit_four(corr, loss, estimate)
         if exact is not None:  # else the points are (nearly) degenerate: the solver says how
-            return _exact_result(corr, problem, *exact, loss, scale2, estimate)
+            return exact
+    problem = _Problem(corr)
     robust = loss != "linear" and n > 4
     if robust:
         values = _lapack().dsyevd(_dlt_system(problem.src, problem.dst), compute_v=0)[0]
@@ -1674,59 +1805,68 @@ def _information(problem, state, inliers, loss, solver_scale2, scale2, robust):
 # -- four points: the exact map -------------------------------------------------------
 
 
-def _exact_fit(problem: _Problem, factor: float):
+def _fit_four(corr: Correspondences, loss: str, estimate: bool) -> FitResult | None:
     """The exact map through four pairs, and the first-order propagation of their noise.
 
-    In normalized coordinates the map's parameters solve the DLT's eight equations
-    F = A theta - b = 0, row i being depth_i (f(theta, x_i) - p_i). Their derivatives
-    give d theta = A^-1 (depth dp - B dx) with B = depth df/dx, so the information is
-    A^T M^-1 A with M = blocks depth^2 C_px + B C_floor B^T: the Gauss-Newton information
-    of every noise model at an exact fit (the Gold Standard's true floor points are then
-    the measured ones), at a fraction of the solver's cost.
+    One casadi call whitens both planes and writes the DLT's equations, one LU solve
+    gives the normalized parameters and A^-1, and one casadi call propagates the noise
+    (:func:`_four_point_propagation`). The covariance is that of the stated noise (NaN
+    when the noise scale is to be estimated: no pair is redundant); the residuals are
+    zero and every pair is an inlier.
 
-    Returns theta (8,) of the floor -> image map, their propagation
-    (:func:`_propagate`, the covariance times `factor`), the sign of the depth in front
-    and which points are in front (all); or None
-    when anything is amiss (singular equations, a point behind the camera, conditioning
-    short of a wide margin, a map close to singular): the solver then refuses the points
-    as it always has.
+    Returns None when anything is amiss (singular equations, a point behind the camera,
+    conditioning short of a wide margin, a map close to singular): the solver then
+    refuses the points as it always has.
     """
-    x, p = problem.xy, problem.pq
-    A = _dlt_rows(x, p)
-    _, _, theta, info = _lapack().dgesv(A, p.ravel())
-    if info != 0 or not np.abs(theta).max() < _MAX_PARAMETER or _nearly_singular(theta):
+    work = _call(_four_point_system(), corr.floor_xy, corr.image_pq)
+    _, _, solution, info = _lapack().dgesv(work[_WORK["A"]:_WORK["rhs"]].reshape(8, 8, order="F"),
+                                           work[_WORK["rhs"]:].reshape(8, 9, order="F"))
+    theta_n = solution[:, 0]
+    t = theta_n.tolist()
+    if info != 0 or not all(abs(value) < _MAX_PARAMETER for value in t) or _nearly_singular(t):
         return None
-    depth = x @ theta[6:] + 1.0
-    front_n, in_front = _in_front(depth)
-    if not in_front.all():
+    scale2 = math.nan if estimate else 1.0
+    no_noise = corr.cov_px is None and corr.cov_floor is None
+    out = _call(_four_point_propagation(), work[:_WORK["A"]], solution.T,  # .T: column by column
+                _FOUR_IDENTITIES if no_noise else _four_covariances(corr.cov_px), _four_covariances(corr.cov_floor),
+                scale2)
+    depth = out[138:].tolist()
+    front_n = 1.0 if depth[0] > 0 else -1.0
+    if not (out[137] < _EXACT_MAX_CONDITION and all(d * front_n > 0 for d in depth)):
         return None
-    blocks = 0.0
-    if problem.cov_px is not None:
-        blocks = (depth * depth)[:, None, None] * problem.cov_px
-    if problem.cov_floor is not None:
-        B = theta[_B_INDEX] - p[:, :, None] * theta[6:]  # rows (a1 - p a, b1 - p b), (a2 - q a, b2 - q b)
-        blocks = blocks + B @ problem.cov_floor @ B.transpose(0, 2, 1)
-    M_inv = np.zeros((4, 2, 4, 2))
-    with np.errstate(divide="ignore", invalid="ignore"):  # a singular block fails the test below
-        M_inv[_FOUR, :, _FOUR, :] = _inverse_2x2(blocks)
-        information = A.T @ M_inv.reshape(8, 8) @ A
-    propagated = _propagate(problem, information, factor, theta)
-    if not propagated[-1] < _EXACT_MAX_CONDITION:
-        return None
-    return theta, propagated, front_n, in_front
+    model = "pixel" if corr.cov_floor is None else "floor" if corr.cov_px is None else "both"
+    out, frame = out.copy(), work[:_WORK["A"]].copy()
+    # Normalized depths are h22 times the paper's depths a*x + b*y + 1.
+    front = 1 if front_n * out[136] > 0 else -1
+    return FitResult(
+        map=ProjectiveMap(*out[64:72].tolist(), front=front), covariance=out[72:136].reshape(8, 8),
+        chi2=np.zeros(4), inliers=np.ones(4, dtype=bool), correspondences=corr, model=model, loss=loss,
+        noise_scale=math.sqrt(scale2), scale_estimated=estimate, convergence=Convergence(1, 1, 0.0, 0.0, 0.0, False),
+        _theta_n=theta_n, _cov_n=out[:64].reshape(8, 8), _T_floor=frame[:9].reshape(3, 3),
+        _T_image=frame[9:18].reshape(3, 3), _front_n=front_n,
+        # The true floor points are the measured ones.
+        _X_n=frame[_WORK["xy"]:_WORK["pq"]].reshape(4, 2) if model == "both" else None,
+    )
 
 
-def _nearly_singular(theta: np.ndarray) -> bool:
-    """Whether a normalized map is close to singular (sends the plane nearly onto a line):
-    |det H| below _EXACT_MIN_DET |H|^3 (Frobenius norm; also true for NaN)."""
-    t0, t1, t2, t3, t4, t5, t6, t7 = theta.tolist()
+def _four_covariances(cov: np.ndarray | None) -> np.ndarray:
+    """Four points' noise covariances (4, 2, 2), zeros for no noise."""
+    return _FOUR_ZEROS if cov is None else cov
+
+
+_FOUR_ZEROS, _FOUR_IDENTITIES = np.zeros((4, 2, 2)), np.array([np.eye(2)] * 4)
+_FOUR_ZEROS.flags.writeable = _FOUR_IDENTITIES.flags.writeable = False
+
+
+def _nearly_singular(theta) -> bool:
+    """Whether a normalized map (8 floats) is close to singular (sends the plane nearly
+    onto a line): |det H| below _EXACT_MIN_DET |H|^3 (Frobenius norm; also true for NaN)."""
+    t0, t1, t2, t3, t4, t5, t6, t7 = theta
     det = t0 * (t4 - t5 * t7) - t1 * (t3 - t5 * t6) + t2 * (t3 * t7 - t4 * t6)
     norm2 = t0 * t0 + t1 * t1 + t2 * t2 + t3 * t3 + t4 * t4 + t5 * t5 + t6 * t6 + t7 * t7 + 1.0
     return not abs(det) >= _EXACT_MIN_DET * norm2 ** 1.5
 
 
-_B_INDEX = np.array([[0, 1], [3, 4]])
-_FOUR = np.arange(4)
 # The exact fit's information must be this well conditioned, far inside what the
 # solver accepts (_MAX_CONDITION, and the DLT's test of the same degeneracy), so that
 # every set of points the solver would refuse goes to the solver. Likewise the map must
@@ -1734,16 +1874,6 @@ _FOUR = np.arange(4)
 # of 500 random floor cameras, and is below 1e-10 for three pixels (nearly) on a line.
 _EXACT_MAX_CONDITION = 1e10
 _EXACT_MIN_DET = 1e-6
-
-
-def _exact_result(corr, problem, theta, propagated, front_n, in_front, loss, scale2, estimate) -> FitResult:
-    """The FitResult of the exact map through four pairs: zero residuals, all inliers,
-    and the covariance of the stated noise (NaN when the noise scale is to be estimated:
-    no pair is redundant)."""
-    convergence = Convergence(1, 1, 0.0, 0.0, 0.0, False)
-    X_n = problem.xy  # the true floor points are the measured ones
-    return _assemble(corr, problem, theta, propagated, np.zeros(4), in_front, front_n, X_n, loss, scale2,
-                     estimate, convergence)
 
 
 # -- the Cramer-Rao bound -------------------------------------------------------------
