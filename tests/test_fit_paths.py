@@ -11,8 +11,10 @@ import pytest
 from scipy import linalg
 
 import floorcal.fit as fit_module
-from floorcal import Correspondences, DegenerateGeometryError, InputError, fit_points
+import floorcal.correspondences as correspondences_module
+from floorcal import Correspondences, DegenerateGeometryError, InputError, fit_points, four_point_map
 from floorcal.correspondences import _KEY
+from floorcal.exact import triangular_complexes
 from floorcal.synthetic import Camera
 
 # Two computations of the same exact map or covariance in normalized coordinates
@@ -72,6 +74,114 @@ def test_exact_four_point_fit_is_the_solvers_result(four, kwargs, monkeypatch):
     assert (slow.convergence.iterations, slow.convergence.evaluations) == (1, 1)
 
 
+def random_fours(count, seed):
+    """`count` random floor cameras (Camera.random, whole frame on the floor), each with
+    four noisy pixels spread over the frame's lower part and their floor points (every
+    third set far from the floor origin)."""
+    rng = np.random.default_rng(seed)
+    while count:
+        camera = Camera.random(rng)
+        H, (P, Q) = camera.floor_map(), camera.size
+        if not H.sees_floor(np.array([[0, 0], [P, 0], [0, Q], [P, Q]], float)).all():
+            continue
+        pixels = np.column_stack([rng.uniform(0, P, 4), rng.uniform(0.4 * Q, Q, 4)])
+        areas = np.abs(triangular_complexes(pixels - pixels.mean(axis=0)))
+        if areas.min() < 0.05 * areas.max():  # three pixels nearly on a line: the map
+            continue  # bends too fast for the finite differences
+        xy = H.to_floor(pixels) + (1e4 if count % 3 == 0 else 0.0)
+        count -= 1
+        yield xy, pixels + rng.normal(0, 0.5, pixels.shape)
+
+
+def paper_jacobian(xy, pq):
+    """d(a1, ..., b) / d(floor_xy, image_pq) (8, 16) of exact.four_point_map (its own
+    normalization and solve: independent of the fit's), by fourth-order central
+    differences with steps of 1e-4 of each plane's spread."""
+    points = np.concatenate([xy.ravel(), pq.ravel()])
+
+    def parameters(p):
+        return four_point_map(p[:8].reshape(4, 2), p[8:].reshape(4, 2)).as_vector()
+
+    J = np.empty((8, 16))
+    for k in range(16):
+        step = np.zeros(16)
+        step[k] = h = 1e-4 * np.ptp(xy if k < 8 else pq, axis=0).max()
+        J[:, k] = (parameters(points - 2 * step) - 8 * parameters(points - step) + 8 * parameters(points + step)
+                   - parameters(points + 2 * step)) / (12 * h)
+    return J
+
+
+# The finite-difference covariance agrees with the exact one to this, in units of the
+# exact one (the whitened difference): truncation ~h^4 = 1e-16 times the map's fourth
+# derivatives, and rounding ~1e-16 / h = 1e-12 (measured: below 1e-8 on these cameras).
+TOL_FD_WHITENED = 1e-6
+
+
+def test_four_point_fit_is_the_exact_map_and_the_first_order_propagation():
+    noises = [dict(sigma_px=0.5), dict(sigma_floor=0.8), dict(sigma_px=0.5, sigma_floor=0.8),
+              dict(sigma_px=[0.3, 0.5, 0.7, 0.4], sigma_floor=[[[0.5, 0.1], [0.1, 0.3]]] * 4),
+              dict(sigma_px=[[0.3, 0.05], [0.05, 0.2]], loss="cauchy")]
+    for xy, pq in random_fours(12, 11):
+        reference = four_point_map(xy, pq)
+        far = np.abs(xy).max() > 5e3  # differences lose digits to the offset: the map only
+        J = None if far else paper_jacobian(xy, pq)
+        for kwargs in noises:
+            fit = fit_points(xy, pq, **kwargs)
+            np.testing.assert_allclose(fit.map.as_vector(), reference.as_vector(), rtol=RTOL_SAME)
+            assert fit.map.front == reference.front
+            assert np.array_equal(fit.covariance, fit.covariance.T)
+            if far:
+                continue
+            corr = fit.correspondences
+            C = np.zeros((16, 16))
+            for k in range(4):
+                if corr.cov_floor is not None:
+                    C[2 * k:2 * k + 2, 2 * k:2 * k + 2] = corr.cov_floor[k]
+                if corr.cov_px is not None:
+                    C[8 + 2 * k:10 + 2 * k, 8 + 2 * k:10 + 2 * k] = corr.cov_px[k]
+            expected = J @ C @ J.T
+            L = np.linalg.cholesky(fit.covariance)
+            whitened = np.linalg.solve(L, np.linalg.solve(L, expected - fit.covariance).T)
+            assert np.abs(whitened).max() < TOL_FD_WHITENED
+            np.testing.assert_array_equal(fit.chi2, 0.0)
+            assert fit.inliers.all() and fit.inliers.dtype == bool
+            assert (fit.noise_scale, fit.scale_estimated, fit.loss) == (1.0, False, kwargs.get("loss", "linear"))
+            c = fit.convergence
+            assert (c.iterations, c.evaluations, c.cost, c.gradient_norm, c.predicted_decrease, c.robust_init) == (
+                1, 1, 0.0, 0.0, 0.0, False)
+            np.testing.assert_allclose(fit.residuals_px, 0.0, atol=1e-6)  # px: rounding of ~1e4 coordinates
+        unknown = fit_points(xy, pq)
+        assert math.isnan(unknown.noise_scale) and np.isnan(unknown.covariance).all() and unknown.scale_estimated
+        np.testing.assert_allclose(unknown.map.as_vector(), reference.as_vector(), rtol=RTOL_SAME)
+
+
+def test_four_point_fit_gives_the_validations_errors(four, monkeypatch):
+    xy, pq = four
+    cases = {
+        "NaN": (np.where([[0, 0], [0, 1], [0, 0], [0, 0]], np.nan, xy), pq, {}),
+        "inf pixel": (xy, np.where([[0, 0], [0, 0], [1, 0], [0, 0]], np.inf, pq), {}),
+        "duplicate floor points": (xy[[0, 1, 2, 1]], pq, dict(sigma_px=0.5)),
+        "duplicate pixels": (xy, pq[[0, 1, 0, 3]], dict(sigma_floor=0.5)),
+        "floor points on a line": (np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 1e-9]]), pq, {}),
+        "three pairs": (xy[:3], pq[:3], {}),
+        "bad sigma": (xy, pq, dict(sigma_px=-1.0)),
+        "indefinite covariance": (xy, pq, dict(sigma_floor=[[1.0, 2.0], [2.0, 1.0]])),
+    }
+
+    def messages():
+        found = {}
+        for name, (floor, pixels, kwargs) in cases.items():
+            with pytest.raises((InputError, DegenerateGeometryError)) as info:
+                fit_points(floor, pixels, **kwargs)
+            found[name] = (type(info.value), str(info.value))
+        return found
+
+    fast = messages()
+    solver_only(monkeypatch)
+    assert messages() == fast
+    assert "rows 1" in fast["NaN"][1] and "floor points 1 and 3 are the same point" in fast["duplicate floor points"][1]
+
+
 def outcome(call):
     """The refusal's message, or "accepted"."""
     # The solver starts some of these sets from a map with a point on its horizon: numpy
@@ -106,8 +216,9 @@ def test_exact_fit_leaves_doubtful_points_to_the_solver(four, kwargs, monkeypatc
     assert all(message != "accepted" for message in fast.values())
 
 
-def test_duplicates_are_found_whatever_their_key(four):
+def test_duplicates_are_found_whatever_their_key(four, monkeypatch):
     xy, pq = four
+    monkeypatch.setattr(correspondences_module, "_SMALL", 0)  # the numpy check, with keys
     # Distinct points can share the key x + _KEY * y: they are told apart exactly.
     shared = np.vstack([xy, [xy[0, 0] + _KEY * 10.0, xy[0, 1] - 10.0]])
     assert shared[0, 0] + _KEY * shared[0, 1] == shared[4, 0] + _KEY * shared[4, 1]
@@ -117,6 +228,30 @@ def test_duplicates_are_found_whatever_their_key(four):
         Correspondences(np.vstack([xy, xy[:1]]), pixels)
     with pytest.raises(InputError, match="pixels 1 and 4 are the same point"):
         Correspondences(shared, np.vstack([pq, pq[1:2]]))
+
+
+def test_small_and_large_point_sets_are_checked_alike(monkeypatch):
+    rng = np.random.default_rng(12)
+    sets = [(rng.normal(size=(n, 2)) * 100 + 1e4, rng.normal(size=(n, 2)) * 300) for n in (4, 5, 9, 16)]
+    xy, pq = rng.normal(size=(6, 2)), rng.normal(size=(6, 2))
+    line = np.column_stack([np.arange(6.0), 2.0 * np.arange(6.0) + 1.0])
+    refused = [(line, pq), (xy, line + np.array([0, 0, 0, 0, 0, 1e-7])[:, None] * [0, 1]), (xy[[0, 1, 2, 3, 4, 2]], pq),
+               (xy, pq[[0, 5, 2, 3, 4, 5]]), (xy[[0, 1, 2, 3, 4, 2]], line)]  # the floor's error first
+
+    def check(floor, pixels):
+        try:
+            return correspondences_module._check_spreads(floor, pixels)
+        except (InputError, DegenerateGeometryError) as exc:
+            return type(exc), str(exc)
+
+    small = [check(*points) for points in sets + refused]
+    monkeypatch.setattr(correspondences_module, "_SMALL", 0)
+    large = [check(*points) for points in sets + refused]
+    assert small[len(sets):] == large[len(sets):]
+    assert all(isinstance(outcome[0], type) for outcome in small[len(sets):])
+    for a, b in zip(small[:len(sets)], large[:len(sets)]):  # centroids and scatters: sums in another order
+        np.testing.assert_allclose(np.concatenate([np.ravel(v) for plane in a for v in plane]),
+                                   np.concatenate([np.ravel(v) for plane in b for v in plane]), rtol=1e-12)
 
 
 def test_dlt_system_is_the_gram_matrix_of_the_equations():

@@ -19,7 +19,8 @@ true floor points (2x2 blocks, Schur complement), so every step is an 8x8 solve.
 step, and at the end the covariance and its propagation to the paper's parameters, are
 casadi functions too: a fit is ~150 numpy and casadi calls, whose overhead (a
 microsecond each) is most of its time. Four points are interpolated exactly, and their
-covariance is the first-order propagation of the noise through the exact solve.
+covariance is the first-order propagation of the noise through the exact solve: two
+casadi calls and one 8x8 LU solve (:func:`_fit_four`, ~30 us with its result).
 """
 
 from __future__ import annotations
@@ -831,8 +832,7 @@ class _Problem:
 
     @cached_property
     def kernel(self) -> _Kernel:
-        """The residual function of the solved map (made when first needed: an exact fit
-        through four points does without)."""
+        """The residual function of the solved map (made when first needed)."""
         n, padded = self.n, len(self.xy_padded)
         if not self.forward:
             l_floor = _whitening_rows(self.noise_floor, self.T_floor, padded, 0.0)
@@ -1835,13 +1835,13 @@ def _fit_four(corr: Correspondences, loss: str, estimate: bool) -> FitResult | N
     if not (out[137] < _EXACT_MAX_CONDITION and all(d * front_n > 0 for d in depth)):
         return None
     model = "pixel" if corr.cov_floor is None else "floor" if corr.cov_px is None else "both"
-    out, frame = out.copy(), work[:_WORK["A"]].copy()
+    out, frame, chi2 = out.copy(), work[:_WORK["A"]].copy(), np.zeros(4)
     # Normalized depths are h22 times the paper's depths a*x + b*y + 1.
     front = 1 if front_n * out[136] > 0 else -1
     return FitResult(
         map=ProjectiveMap(*out[64:72].tolist(), front=front), covariance=out[72:136].reshape(8, 8),
-        chi2=np.zeros(4), inliers=np.ones(4, dtype=bool), correspondences=corr, model=model, loss=loss,
-        noise_scale=math.sqrt(scale2), scale_estimated=estimate, convergence=Convergence(1, 1, 0.0, 0.0, 0.0, False),
+        chi2=chi2, inliers=chi2 <= OUTLIER_CHI2, correspondences=corr, model=model, loss=loss,
+        noise_scale=math.sqrt(scale2), scale_estimated=estimate, convergence=_EXACT_CONVERGENCE,
         _theta_n=theta_n, _cov_n=out[:64].reshape(8, 8), _T_floor=frame[:9].reshape(3, 3),
         _T_image=frame[9:18].reshape(3, 3), _front_n=front_n,
         # The true floor points are the measured ones.
@@ -1854,6 +1854,8 @@ def _four_covariances(cov: np.ndarray | None) -> np.ndarray:
     return _FOUR_ZEROS if cov is None else cov
 
 
+# The exact fit's convergence report (the same for every one: it is immutable).
+_EXACT_CONVERGENCE = Convergence(1, 1, 0.0, 0.0, 0.0, False)
 _FOUR_ZEROS, _FOUR_IDENTITIES = np.zeros((4, 2, 2)), np.array([np.eye(2)] * 4)
 _FOUR_ZEROS.flags.writeable = _FOUR_IDENTITIES.flags.writeable = False
 
