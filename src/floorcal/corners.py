@@ -1,31 +1,30 @@
 """Floor-grid corners in one photo: ``detect_grid(image) -> GridCorners``.
 
 The floor is a plane and its pattern a square lattice, so the whole grid is one
-projective map of the lattice; floorcal finds it in four steps (docs/detection.md says
+projective map of the lattice; floorcal finds it in five steps (docs/detection.md says
 why these, what else was tried, and what was measured):
 
-1. **Candidates.** Saddles of the gray image (a checkerboard's X-corners) and of its
-   orientation field (the double angle of the gradients: grout lines, edges and a
-   parquet's grain all change direction at a lattice corner), as local maxima of
-   ``-det`` of the Hessian on a small image pyramid.
-2. **Seed.** Around a candidate, the two line directions (from the gradients around
-   it); along each line, in both directions, the nearest candidate corner of the same
-   two lines is refined as a corner; a homography through the five points predicts the
-   diagonal corners; the 3 x 3 patch is kept if its corners pass the local tests below,
-   look alike, and have the pattern on their lattice lines rather than half a cell away.
+1. **Seeds**, in turn, until a lattice of MIN_CORNERS has grown: a printed board around
+   the strongest saddles of the gray image that are X-corners themselves; lattice
+   hypotheses from line families (LSD segments vote for two vanishing points; in the
+   affine view they leave, a periodic fit of each family's lines, its two best periods,
+   and a one-dimensional projective line map), in the gray image and in the grain's
+   orientation image; seeds around other corner candidates (saddles of the gray image
+   and of its orientation field). A seed is a 3 x 3 patch whose corners pass the local
+   tests and lie on one homography.
+2. **Corner models.** X-corners and parquet blocks are centres of symmetry: the
+   pattern at x + d equals the pattern at x - d, with the pairs placed by the
+   lattice's homography (Gauss-Newton, robust weights, coarse to fine). Grout crossings
+   are located on their arms: each line is fitted to the profile across it on both
+   arms (an arm that fits far worse, at a wall's foot, is dropped), and both lines must
+   show against the structure beside them.
 3. **Growth.** A homography fitted to the lattice found so far, corrected by the
-   residuals of the nearest corners, predicts the next ring of lattice nodes; each is
-   refined from there and accepted only if it is a centre of symmetry, of two crossing
-   lines, with contrast above the noise, near its prediction, and like the corners
-   already found. Growth stops at the frame's edges, behind occluders and where the
-   grid lines come closer than 3 px.
-4. **Refinement.** A lattice corner is a centre of symmetry of the floor pattern: the
-   pattern at x + d equals the pattern at x - d. Pairs of points placed so about the
-   corner and mapped by the lattice's homography give residuals (less two brightness
-   offsets between opposite cells and a linear lighting gradient) whose Gauss-Newton
-   zero is the corner, coarse to fine on the image pyramid, with robust weights; their
-   spread gives each corner its 2 x 2 covariance. Tiles and checkerboards are refined on
-   the gray image, high-passed; parquet on its grain orientation in the lattice frame.
+   residuals of the nearest corners, predicts the next ring of nodes; each is refined
+   from there and accepted only if it passes the local tests, near its prediction.
+4. **Refinement** of every corner from the final lattice, at full resolution (12 MP
+   photos: on level 1, the grain's field computed in windows around the corners).
+5. **Consistency.** Each corner is checked against the homography of its neighbours
+   (fitted without it) and of the whole lattice; a doubtful one is dropped, never kept.
 
 Pixels follow OpenCV: integer coordinates are pixel centres, p to the right, q down.
 """
@@ -1135,7 +1134,7 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
     _, J = _map(H, x[:, None, :])
     # At the finest level the feature has (a thin line is faint at coarse ones), in
     # groups of similar reach.
-    finest = feat.base if feat.kind == "orientation" else 0
+    finest = _final_level(feat)
     spacing = _line_spacing_px(J[:, 0])
     levels = np.full(n, finest) + 100 * np.floor(np.log2(np.maximum(spacing, 1.0))).astype(int)
     for l in np.unique(levels):
@@ -1145,8 +1144,10 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
         response = np.abs(response)  # (m, family, arm, scale, G)
         c = len(offsets) // 2
         at = response[..., c - 1:c + 2].max(axis=4)  # (m, family, arm, scale)
-        away = np.abs(offsets)[None, None, None, None, :] >= np.maximum(
-            _PRESENCE_AWAY_CELLS * across[:, :, None, None, None], 3.0)
+        # Away: beyond the line's own flanks at each scale, too (3 sigmas).
+        sig = np.asarray(_SEARCH_SIGMAS_PX[:response.shape[3]])[None, None, None, :, None]
+        away = np.abs(offsets)[None, None, None, None, :] >= np.maximum(np.maximum(
+            _PRESENCE_AWAY_CELLS * across[:, :, None, None, None], 3.0), _PRESENCE_AWAY_SIGMAS * sig)
         away = np.broadcast_to(away, response.shape)
         # The median of all structure away from the line (ridges, edges), and at least
         # the noise's.
@@ -1169,9 +1170,10 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
 # renders, 95 % of the true corners reach 2 and their median is 17; nodes midway along
 # a line (one line only) stay under 6 but for the edges of rugs.
 _PRESENCE_AWAY_CELLS = 0.08
+_PRESENCE_AWAY_SIGMAS = 3.0
 _PRESENCE_REACH_CELLS = 0.3
 _PRESENCE_REACH_MAX_PX = 16.0
-_MIN_PRESENCE = 3.0
+_MIN_PRESENCE = 2.5
 
 
 # Line searches reach at most this far (level px) at the level they run, with cells of
@@ -1654,7 +1656,7 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
 
 
 def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
-                 first_uncertainty_cells: float) -> _Seed | None:
+                 first_uncertainty_cells: float, one_may_fail: bool = False) -> _Seed | None:
     """The 3 x 3 patch of lattice nodes around node (0, 0) of the lattice H (lattice ->
     level-0 px), refined and tested, or None.
 
@@ -1664,6 +1666,9 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     homography to 8 % of a cell, have the pattern on their lattice lines rather than half
     a cell away, look alike, and, for a printed board, are X-corners throughout (the
     last three for the point model; the arms models test each line at each corner).
+    With `one_may_fail` (a lattice that line families already support), the ninth may
+    also be a faint corner: every test passed but the contrast over the noise, which
+    reaches _FAINT_SNR of settings.min_snr.
     """
     x1 = _SEED_IJ.copy()
     cell = _cell_px(_jacobian(H, x1))
@@ -1674,8 +1679,10 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     H = _fit_homography(_SEED_IJ, ref2.pq)
     ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell, final_level=final)
     ok2 = _local_tests(ref2, x1, settings)
-    # All nine, or eight when the ninth is out of the frame.
-    if ok2.sum() < 8 or (not ok2.all() and ref2.valid[~ok2].max() >= settings.min_valid):
+    # All nine, or eight when the ninth is out of the frame (or faint, if it may fail).
+    faint = one_may_fail & _local_tests(ref2, x1, replace(settings, min_snr=_FAINT_SNR * settings.min_snr))
+    if ok2.sum() < 8 or (not ok2.all() and not (ref2.valid[~ok2] < settings.min_valid).all()
+                         and not faint[~ok2].all()):
         return None
     ij9, pq9 = _SEED_IJ[ok2], ref2.pq[ok2]
     H = _fit_homography(ij9, pq9)
@@ -1686,6 +1693,17 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     templates = _Templates()
     parity = (ij9.sum(axis=1) % 2).astype(int)
     templates.add(patches, parity)
+    if feat.model != "point":
+        # Lines of the pattern midway between the lattice's (grout as strong as at the
+        # corners): a lattice of every other line, whose nodes are all corners and
+        # pass every test of the arms.
+        n9 = len(ij9)
+        shown = _line_presence(feat, H, np.vstack([ij9, ij9 + [0.5, 0.0], ij9 + [0.0, 0.5]]))
+        for family in (0, 1):
+            at = np.median(shown[:n9, family])
+            mid = np.median(shown[(1 + family) * n9:(2 + family) * n9, family])
+            if mid >= max(_MIN_PRESENCE, _MIDLINE_RATIO * at):
+                return None
     if feat.model == "point":
         # (The arms models have tested each line at each corner already.)
         e = _line_energy(feat, H, ij9).sum(axis=0)
@@ -1700,6 +1718,13 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
         if float(np.max(step)) >= _BOARD_STEP and not passing.all():
             return None
     return _Seed(ij9.astype(int), pq9, H, templates)
+
+
+# A seed's ninth corner on a line hypothesis may be this faint (fraction of min_snr).
+_FAINT_SNR = 0.75
+# Lines midway between a seed's show at most this fraction of its own lines' presence
+# (a tile's own pattern may show there, faintly; another grout line shows as strongly).
+_MIDLINE_RATIO = 0.3
 
 
 # -- seeds from line families --------------------------------------------------------
@@ -1743,8 +1768,10 @@ _PERIOD_PHASES = 8
 _PERIOD_MAX_CELLS = 3
 # Cells narrower than this (px) do not count as support: seeds need room.
 _MIN_SUPPORT_CELL_PX = 8.0
-# Nodes tried as the centre of a seed, per hypothesis.
+# Nodes tried as the centre of a seed, per hypothesis (of the best periods, of an
+# alternative period).
 _SEED_CENTRES = 4
+_SEED_CENTRES_ALTERNATIVE = 2
 # The smallest cell of a seed, level-0 px.
 _MIN_SEED_CELL_PX = 12.0
 
@@ -1755,6 +1782,7 @@ class _Hypothesis:
     score: float  # weight (segment px) of the lines on it, penalized for gaps
     kind: str  # the feature whose segments made it ("gray" or "orientation")
     nodes: np.ndarray  # (K, 2) lattice nodes ranked as seed centres, best first
+    alternative: bool = False  # made with a family's second-best period
 
 
 def _segments(image: np.ndarray, scale: float) -> np.ndarray:
@@ -1833,10 +1861,9 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
     out = []
     for ka in range(len(points)):
         for kb in range(ka + 1, len(points)):
-            hyp = _lattice_from_families(points[ka], points[kb], mid, length_px, f, centre, shape, kind)
-            if hyp is not None:
-                out.append(hyp)
-    out.sort(key=lambda h: -h.score)
+            out.extend(_lattice_from_families(points[ka], points[kb], mid, length_px, f, centre, shape, kind))
+    # The best periods first: the alternatives only where those fail.
+    out.sort(key=lambda h: (h.alternative, -h.score))
     return out
 
 
@@ -1845,32 +1872,32 @@ def _family_direction(v: np.ndarray) -> np.ndarray:
     return v[:2] if abs(v[2]) < 1e-12 else v[:2] * np.sign(v[2])
 
 
-def _lattice_from_families(fa, fb, mid, length_px, f, centre, shape, kind) -> _Hypothesis | None:
-    """The lattice hypothesis of two families of segments (vanishing point, inlier mask)."""
+def _lattice_from_families(fa, fb, mid, length_px, f, centre, shape, kind) -> list:
+    """The lattice hypotheses of two families of segments (vanishing point, inlier
+    mask): one per pair of the families' periodic fits (the best two periods of each)."""
     (va, ia), (vb, ib) = fa, fb
     da, db = _family_direction(va), _family_direction(vb)
     cos = abs(da @ db) / max(np.linalg.norm(da) * np.linalg.norm(db), 1e-300)
     if cos > np.cos(np.radians(_MIN_FAMILY_ANGLE_DEG)):
-        return None
+        return []
     h = np.cross(va, vb)
     # The floor is on the side of the horizon where its segments are.
     side = np.sign(((mid @ h[:2] + h[2]) * length_px).sum())
     h = h * side / np.linalg.norm(h)
-    fits = []
-    for v, inl in ((va, ia), (vb, ib)):
-        fit = _family_fit(v, h, mid[inl], length_px[inl], f)
-        if fit is None:
-            return None
-        fits.append(fit)
-    H, nodes = _lattice_homography(h, fits, f, centre, shape)
-    if H is None:
-        return None
-    return _Hypothesis(H, min(fits[0][3], fits[1][3]), kind, nodes)
+    fits = [_family_fit(v, h, mid[inl], length_px[inl], f) for v, inl in ((va, ia), (vb, ib))]
+    out = []
+    for ka, a in enumerate(fits[0]):
+        for kb, b in enumerate(fits[1]):
+            H, nodes = _lattice_homography(h, (a, b), f, centre, shape)
+            if H is not None:
+                out.append(_Hypothesis(H, min(a[3], b[3]), kind, nodes, alternative=ka + kb > 0))
+    return out
 
 
-def _family_fit(v, h, mid, length_px, f):
-    """Spacing of one family in the affine view: (line map (a1, c1, a), normal (2,),
-    inlier lines as (index k, u, coverage) rows, score), or None.
+def _family_fit(v, h, mid, length_px, f) -> list:
+    """Spacings of one family in the affine view, best first: a list of (line map
+    (a1, c1, a), normal (2,), inlier lines as (index k, u) rows, score), one per period of
+    _periodic_fit that gives a line map (none, if none does).
 
     The family's lines through v map to parallel lines u = n . x' = const in the affine
     view x' = x / (h . x); their positions are u_k = (a1 k + c1) / (a k + 1).
@@ -1878,6 +1905,10 @@ def _family_fit(v, h, mid, length_px, f):
     n = np.array([-v[1], v[0]])
     n /= max(np.linalg.norm(n), 1e-300)
     w = mid @ h[:2] + h[2]
+    # Segments beyond the horizon (a ceiling's lights and beams, which share the floor's
+    # vanishing points) are not on the floor.
+    floor = w > 0
+    mid, length_px, w = mid[floor], length_px[floor], w[floor]
     nm = mid @ n
     u = nm / w
     # u per px at each segment: the gradient of u over the normalized coordinates, / f.
@@ -1896,22 +1927,28 @@ def _family_fit(v, h, mid, length_px, f):
             W.append([length_px[k]])
             S.append(per_px[k])
     if len(U) < MIN_LINES:
-        return None
+        return []
     U = np.array([np.average(x, weights=y) for x, y in zip(U, W)])
     W = np.array([np.sum(y) for y in W])
     S = np.array(S)
-    period = _periodic_fit(U, W, S)
-    if period is None:
-        return None
-    T, phase, score = period
-    fit = _line_map_fit(U, W, S, T, phase)
-    if fit is None:
-        return None
-    return fit[0], n, fit[1], score
+    out = []
+    for T, phase, score in _periodic_fit(U, W, S):
+        fit = _line_map_fit(U, W, S, T, phase)
+        if fit is not None:
+            out.append((fit[0], n, fit[1], score))
+    return out
 
 
-def _periodic_fit(U, W, S):
-    """(period, phase, score) of line positions U (L,) with weights W and u-per-px S, or None.
+# The periodic fits kept per family: the best, and the best whose period differs from it
+# by more than _PERIOD_DISTINCT (a parquet's plank seams, or lines inside its blocks, can
+# make a wrong period score best).
+_PERIODS = 2
+_PERIOD_DISTINCT = 0.1
+
+
+def _periodic_fit(U, W, S) -> list:
+    """The best _PERIODS (period, phase, score) of line positions U (L,) with weights W
+    and u-per-px S, with periods _PERIOD_DISTINCT apart, best first (maybe none).
 
     A line is on (T, phase) when within _PERIOD_TOL_PX (+ _PERIOD_SLACK of T) of a
     multiple and the cells there are at least _MIN_SUPPORT_CELL_PX wide. The score is the
@@ -1925,7 +1962,7 @@ def _periodic_fit(U, W, S):
     T = np.concatenate([diff / k for k in range(1, _PERIOD_MAX_CELLS + 1)])
     T = T[T > 0]
     if len(T) == 0:
-        return None
+        return []
     phases = top[:_PERIOD_PHASES]
     Tc = T[:, None, None]
     z = (U[None, None, :] - phases[None, :, None]) / Tc
@@ -1938,10 +1975,15 @@ def _periodic_fit(U, W, S):
     distinct = ((np.diff(ks, axis=2) != 0) & (ks[..., 1:] < big)).sum(axis=2) + (ks[..., 0] < big)
     span = np.max(np.where(on, k, -big), axis=2) - ks[..., 0] + 1
     score = np.where(distinct >= MIN_LINES, total * (distinct / np.maximum(span, 1)) ** 2, 0.0)
-    a, b = np.unravel_index(np.argmax(score), score.shape)
-    if score[a, b] <= 0:
-        return None
-    return float(T[a]), float(phases[b]), float(score[a, b])
+    best = score.max(axis=1)
+    phase = phases[np.argmax(score, axis=1)]
+    out = []
+    for a in np.argsort(-best):
+        if best[a] <= 0 or len(out) == _PERIODS:
+            break
+        if all(abs(T[a] - t) > _PERIOD_DISTINCT * t for t, _, _ in out):
+            out.append((float(T[a]), float(phase[a]), float(best[a])))
+    return out
 
 
 def _line_map_fit(U, W, S, T, phase):
@@ -1953,7 +1995,10 @@ def _line_map_fit(U, W, S, T, phase):
     plus _LINE_MAP_SLACK of a period."""
     a1, c1, a = T, phase, 0.0
     k = np.round((U - phase) / T)
-    on = np.abs(U - phase - k * T) < _PERIOD_TOL_PX * S + _PERIOD_SLACK * T
+    # Lines where the cells are narrower than _MIN_SUPPORT_CELL_PX (near the horizon,
+    # where a small error of u is many cells) do not count, as in _periodic_fit.
+    support = T / S >= _MIN_SUPPORT_CELL_PX
+    on = (np.abs(U - phase - k * T) < _PERIOD_TOL_PX * S + _PERIOD_SLACK * T) & support
     rows = None
     for _ in range(4):
         ks = np.unique(k[on])
@@ -1973,7 +2018,7 @@ def _line_map_fit(U, W, S, T, phase):
         with np.errstate(divide="ignore", invalid="ignore"):
             k = np.round((U - c1) / (a1 - a * U))
             pred = (a1 * k + c1) / (a * k + 1.0)
-            on = (np.isfinite(pred) & (a * k + 1.0 > 0.2)
+            on = (np.isfinite(pred) & (a * k + 1.0 > 0.2) & support
                   & (np.abs(pred - U) < _PERIOD_TOL_PX * S + _LINE_MAP_SLACK * abs(a1)))
     if rows is None or len(rows) < MIN_LINES or np.ptp(rows[:, 0]) > 400:
         return None
@@ -2321,6 +2366,18 @@ def _is_board(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> bool:
     return bool(passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP)
 
 
+def _x_corner_candidate(pyr: _Pyramid, cand: _Candidates, c: int, dirs: np.ndarray) -> bool:
+    """Whether candidate c is an X-corner of a printed board in the plain gray image
+    (_x_corners, on a cell of _BOARD_PROBE_PX level px along its two line directions)."""
+    H = np.eye(3)
+    size = _BOARD_PROBE_PX * 2.0 ** cand.level[c]
+    H[:2, 0], H[:2, 1], H[:2, 2] = dirs[0] * size, dirs[1] * size, cand.pq[c]
+    passing, step = _x_corners(pyr, H, np.zeros((1, 2)), with_step=True)
+    return bool(passing[0] and step[0] >= _BOARD_STEP)
+
+
+# A candidate is probed for a board's X-corner over cells of this size (px of its level).
+_BOARD_PROBE_PX = 12.0
 # Printed boards are sought first among this many of the strongest saddles of the gray
 # image (their X-corners are the strongest there); a board among other lines (a floor's
 # own) seldom makes line hypotheses of its own.
@@ -2362,10 +2419,13 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         tried_candidates.add(("gray", int(cand.level[c]), *np.round(cand.pq[c]).astype(int)))
         if search.covered(cand.pq[c]) or np.isnan(_cached_directions(features["gray"], cand, c)).any():
             continue
+        if not _x_corner_candidate(pyr, cand, c, _cached_directions(features["gray"], cand, c)):
+            continue  # not a board's X-corner itself: no board seed around it
         search.tried += 1
         seed = _seed_rays(features["gray"], cand, trees, c, settings, board_only=True)
         if seed is not None and _is_board(pyr, seed.H, seed.ij):
             search.grow(features["gray"], seed)
+            diagnostics.setdefault("seeds", []).append("board among the strongest saddles")
     diagnostics["time_board_seeds_s"] = time.perf_counter() - t
 
     for kind in ("gray", "orientation"):
@@ -2374,8 +2434,8 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         t = time.perf_counter()
         hypotheses = _hypotheses(pyr, first, kind, rng)
         diagnostics["hypotheses"] += len(hypotheses)
-        for hyp in hypotheses[:_MAX_HYPOTHESES]:
-            for node in hyp.nodes[:_SEED_CENTRES]:
+        for rank, hyp in enumerate(hypotheses[:_MAX_HYPOTHESES]):
+            for node_rank, node in enumerate(hyp.nodes[:_SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES]):
                 if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
                     continue
                 search.tried += 1
@@ -2385,10 +2445,13 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                     # X-corners (a printed board) are located by point symmetry;
                     # crossing lines (grout), each on its own arms.
                     feat = feat.with_model("point" if _is_board(pyr, H, _SEED_IJ) else "ridge")
-                seed = _verify_seed(feat, H, settings,
+                seed = _verify_seed(feat, H, settings, one_may_fail=True,
                                     first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
                 if seed is not None:
                     search.grow(feat, seed)
+                    diagnostics.setdefault("seeds", []).append(
+                        f"{kind} lines: hypothesis {rank}{' (alternative period)' if hyp.alternative else ''}, "
+                        f"node {node_rank}, {feat.kind} {feat.model}")
                     break
             if search.done():
                 break
@@ -2423,6 +2486,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                     feat, seed = feat.with_model("ridge"), ridge
             if seed is not None:
                 search.grow(feat, seed)
+                diagnostics.setdefault("seeds", []).append(f"candidate corner, {feat.kind} {feat.model}")
         diagnostics["time_candidate_seeds_s"] = time.perf_counter() - t
     diagnostics["seeds_tried"] = search.tried
     diagnostics["lattices_grown"] = search.grown
@@ -2474,7 +2538,11 @@ def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, aliv
     k = ij[:, None, :] - lo + d[None].astype(int)
     nb = table[k[..., 0], k[..., 1]]  # (n, K) neighbour index or -1
     have = nb >= 0
-    sel = np.flatnonzero(have.sum(axis=1) >= _CHECK_MIN_NEIGHBOURS)
+    # At least _CHECK_MIN_NEIGHBOURS, on three lines of each family at least (two rows
+    # of points do not fix a homography).
+    spans = [np.stack([(have & (d[None, :, axis] == v)).any(axis=1) for v in range(-radius, radius + 1)],
+                      axis=1).sum(axis=1) for axis in (0, 1)]
+    sel = np.flatnonzero((have.sum(axis=1) >= _CHECK_MIN_NEIGHBOURS) & (spans[0] >= 3) & (spans[1] >= 3))
     if len(sel) == 0:
         return pred, pcov
     have, nb = have[sel], np.where(have[sel], nb[sel], 0)
@@ -2515,7 +2583,7 @@ def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, aliv
         if it == 2:
             break
         e = (np.stack([pu, pv], axis=-1) - b) * sw[..., None]
-        theta = theta - np.linalg.solve(N, np.matmul(Jw.transpose(0, 2, 1), e.reshape(m, -1, 1)))[..., 0]
+        theta = theta - np.matmul(_inverse(N), np.matmul(Jw.transpose(0, 2, 1), e.reshape(m, -1, 1)))[..., 0]
     # At lattice offset (0, 0): (theta2, theta5); its Jacobian picks those parameters.
     g = np.zeros((m, 2, 8))
     g[:, 0, 2] = g[:, 1, 5] = 1.0
@@ -2525,47 +2593,71 @@ def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, aliv
     return pred, pcov
 
 
+def _worst_nearby(ij: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(N,) whether each corner's z is the largest within _CHECK_RADIUS cells."""
+    import cv2
+
+    lo = ij.min(axis=0)
+    table = np.zeros(tuple(ij.max(axis=0) - lo + 1), np.float32)
+    table[tuple((ij - lo).T)] = z
+    side = 2 * _CHECK_RADIUS + 1
+    top = cv2.dilate(table, np.ones((side, side), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return z >= top[tuple((ij - lo).T)]
+
+
 def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """(N,) which corners agree with their neighbours and with the whole lattice."""
     n = len(ij)
     alive = np.ones(n, bool)
     if n == 0:
         return alive
-    while alive.sum() > 0:
-        pred, pcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS)
+    def whole_lattice():
+        # The whole lattice: the worst corner too far from the homography of all goes,
+        # until none is (a slipped edge row, or a corner at the lattice's rim, bends a
+        # homography of its own few neighbours, not that of all). Too far: beyond
+        # _CHECK_GLOBAL_SIGMAS robust standard deviations of all the corners' distances
+        # (lens distortion makes them a pixel or more on real photos), and beyond
+        # _CHECK_GLOBAL_CELLS of a cell and _CHECK_GLOBAL_MIN_PX.
+        while alive.sum() > 4:
+            sel = np.flatnonzero(alive)
+            H = _fit_lattice(ij[sel], pq[sel])
+            cell = _cell_px(_jacobian(H, ij[sel].astype(float)))
+            off = np.linalg.norm(_apply(H, ij[sel]) - pq[sel], axis=1)
+            sigma = np.sqrt(np.median(off**2) / 1.386)
+            bound = np.maximum(np.maximum(_CHECK_GLOBAL_SIGMAS * sigma, _CHECK_GLOBAL_CELLS * cell),
+                               _CHECK_GLOBAL_MIN_PX)
+            if (off <= bound).all():
+                break
+            alive[sel[np.argmax(off / bound)]] = False
+
+    def judged(source):
+        """z2 (N,) of every alive corner against the neighbours in `source`, and which
+        corners had enough of them (the window widens once where they are too few)."""
+        pred, pcov = _neighbour_predictions(ij, pq, cov, source, _CHECK_RADIUS)
         missing = alive & ~np.isfinite(pred).all(axis=1)
         if missing.any():
-            wide, wcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS + 1)
+            wide, wcov = _neighbour_predictions(ij, pq, cov, source, _CHECK_RADIUS + 1)
             pred[missing], pcov[missing] = wide[missing], wcov[missing]
-        alone = alive & ~np.isfinite(pred).all(axis=1)
-        checked = alive & ~alone
+        checked = alive & np.isfinite(pred).all(axis=1)
         r = np.where(checked[:, None], pq - pred, 0.0)
         total = np.where(checked[:, None, None], cov + pcov, np.eye(2))
-        z2 = np.einsum("na,nab,nb->n", r, _inverse(total), r)
+        return np.einsum("na,nab,nb->n", r, _inverse(total), r), checked
+
+    while alive.sum() > 0:
+        z2, checked = judged(alive)
+        alone = alive & ~checked
         scale = max(1.0, float(np.median(z2[checked])) / 1.386) if checked.any() else 1.0
         bad = checked & (z2 > _CHECK_CHI2 * scale)
-        drop = alone | (bad & (z2 > 4.0 * _CHECK_CHI2 * scale))
+        # Far beyond the bound, several go at once, but only each the worst among its
+        # neighbours: a good corner beside bad ones is predicted from them, and is judged
+        # again once they are gone.
+        drop = alone | (bad & (z2 > 4.0 * _CHECK_CHI2 * scale) & _worst_nearby(ij, np.where(checked, z2, 0.0)))
         if bad.any():
             drop[np.argmax(np.where(bad, z2, -np.inf))] = True
         if not drop.any():
             break
         alive &= ~drop
-    # The whole lattice: the worst corner too far from the homography of all goes,
-    # until none is (a slipped edge row, or a corner at the lattice's rim, bends a
-    # homography of its own few neighbours, not that of all). Too far: beyond
-    # _CHECK_GLOBAL_SIGMAS robust standard deviations of all the corners' distances
-    # (lens distortion makes them a pixel or more on real photos), and beyond
-    # _CHECK_GLOBAL_CELLS of a cell and _CHECK_GLOBAL_MIN_PX.
-    while alive.sum() > 4:
-        sel = np.flatnonzero(alive)
-        H = _fit_lattice(ij[sel], pq[sel])
-        cell = _cell_px(_jacobian(H, ij[sel].astype(float)))
-        off = np.linalg.norm(_apply(H, ij[sel]) - pq[sel], axis=1)
-        sigma = np.sqrt(np.median(off**2) / 1.386)
-        bound = np.maximum(np.maximum(_CHECK_GLOBAL_SIGMAS * sigma, _CHECK_GLOBAL_CELLS * cell), _CHECK_GLOBAL_MIN_PX)
-        if (off <= bound).all():
-            break
-        alive[sel[np.argmax(off / bound)]] = False
+    whole_lattice()
     return alive
 
 
