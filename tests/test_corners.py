@@ -251,3 +251,43 @@ def test_a_lattice_of_every_other_grout_line_is_no_seed(tiles):
     settings = C._Settings()
     assert C._verify_seed(feat, H1, settings, first_uncertainty_cells=0.04) is not None
     assert C._verify_seed(feat, H2, settings, first_uncertainty_cells=0.04) is None
+
+
+def _bent_board(seed):
+    """A 12 x 12 printed board's corners as a real photo gives them: cells of 20-22 px,
+    rim rows bent up to ~1 px from the homography of all (lens, a sheet not quite flat),
+    and heavy-tailed errors (Student t, 3 dof: median ~0.1 px, a few 0.4 px)."""
+    H = np.array([[22.0, 3.0, 300.0], [1.5, 20.0, 1100.0], [0.0008, 0.002, 1.0]])
+    ii, jj = np.meshgrid(np.arange(12), np.arange(12), indexing="ij")
+    ij = np.column_stack([ii.ravel(), jj.ravel()])
+    hom = np.column_stack([ij, np.ones(len(ij))]) @ H.T
+    pq = hom[:, :2] / hom[:, 2:]
+    d = pq - pq.mean(axis=0)
+    rho = np.linalg.norm(d, axis=1)
+    bend_px = 3.0 * (rho / rho.max()) ** 2  # radial, barrel-like
+    pq = pq + bend_px[:, None] * d / rho[:, None]
+    pq = pq + 0.07 * np.random.default_rng(seed).standard_t(3, pq.shape)
+    # The refinement's stated covariance on such photos: far below the real errors.
+    cov = np.broadcast_to(2.5e-4 * np.eye(2), (len(ij), 2, 2)).copy()
+    return ij, pq, cov
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_consistency_keeps_a_bent_board_with_heavy_tailed_errors(seed):
+    # The photos IMG_0214/0215/0217 (a printed 12 x 12 board): the check once dropped
+    # 5-7 right corners of each, rim corners 1-1.5 px off the homography of all and
+    # corners 0.4-0.6 px off their neighbours' prediction.
+    from floorcal.corners import _consistent
+
+    ij, pq, cov = _bent_board(seed)
+    assert _consistent(ij, pq, cov).all()
+
+
+def test_consistency_drops_a_rim_row_slid_a_fifth_of_a_cell():
+    # A row slid onto a wall's foot: on the same bent, noisy board it still goes.
+    from floorcal.corners import _consistent
+
+    ij, pq, cov = _bent_board(2)
+    row = ij[:, 0] == 0
+    pq[row] += [0.2 * 22.0, 0.0]
+    assert not _consistent(ij, pq, cov)[row].any()

@@ -2511,12 +2511,18 @@ _CHECK_MIN_NEIGHBOURS = 8
 # exceeds this (chi-square with 2 dof: p = 3e-4), in units of the median over the
 # lattice when the stated covariances turn out too small (JPEG's correlated noise).
 _CHECK_CHI2 = 16.0
+# ... and only when it is also this far (cells) from that prediction: real corners'
+# errors have heavier tails than a Gaussian (JPEG blocks, print texture; 0.3-0.6 px
+# beside a median of 0.1 px at cells of 20-30 px on printed boards), a corner misplaced
+# onto another feature is a sizeable part of a cell off.
+_CHECK_NEIGHBOUR_CELLS = 0.05
 # ... or when it is too far from the whole lattice's homography: beyond 5 robust
 # standard deviations of the corners' distances from it (chi-square, 2 dof: p = 4e-6)
-# and beyond 3 % of a cell and 1 px (a slipped index is a cell off, a row slid onto a
-# wall's foot a fifth of one).
+# and beyond a tenth of a cell and 1 px (a slipped index is a cell off, a row slid onto
+# a wall's foot a fifth of one; a real lens bends a board's rim rows 1-1.5 px, 0.04-0.07
+# of a cell, from the homography of all).
 _CHECK_GLOBAL_SIGMAS = 5.0
-_CHECK_GLOBAL_CELLS = 0.03
+_CHECK_GLOBAL_CELLS = 0.1
 _CHECK_GLOBAL_MIN_PX = 1.0
 
 
@@ -2632,7 +2638,8 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
 
     def judged(source):
         """z2 (N,) of every alive corner against the neighbours in `source`, and which
-        corners had enough of them (the window widens once where they are too few)."""
+        corners had enough of them (the window widens once where they are too few), and
+        the distance (px) from the prediction."""
         pred, pcov = _neighbour_predictions(ij, pq, cov, source, _CHECK_RADIUS)
         missing = alive & ~np.isfinite(pred).all(axis=1)
         if missing.any():
@@ -2641,13 +2648,15 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
         checked = alive & np.isfinite(pred).all(axis=1)
         r = np.where(checked[:, None], pq - pred, 0.0)
         total = np.where(checked[:, None, None], cov + pcov, np.eye(2))
-        return np.einsum("na,nab,nb->n", r, _inverse(total), r), checked
+        return np.einsum("na,nab,nb->n", r, _inverse(total), r), checked, np.linalg.norm(r, axis=1)
 
+    # The cell's size (px) at each corner, from the homography of all.
+    cell = _cell_px(_jacobian(_fit_lattice(ij, pq), ij.astype(float)))
     while alive.sum() > 0:
-        z2, checked = judged(alive)
+        z2, checked, off = judged(alive)
         alone = alive & ~checked
         scale = max(1.0, float(np.median(z2[checked])) / 1.386) if checked.any() else 1.0
-        bad = checked & (z2 > _CHECK_CHI2 * scale)
+        bad = checked & (z2 > _CHECK_CHI2 * scale) & (off > _CHECK_NEIGHBOUR_CELLS * cell)
         # Far beyond the bound, several go at once, but only each the worst among its
         # neighbours: a good corner beside bad ones is predicted from them, and is judged
         # again once they are gone.
