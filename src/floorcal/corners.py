@@ -2511,27 +2511,28 @@ _CHECK_MIN_NEIGHBOURS = 8
 # exceeds this (chi-square with 2 dof: p = 3e-4), in units of the median over the
 # lattice when the stated covariances turn out too small (JPEG's correlated noise).
 _CHECK_CHI2 = 16.0
-# ... and only when it is also this far (cells) from that prediction: real corners'
-# errors have heavier tails than a Gaussian (JPEG blocks, print texture; 0.3-0.6 px
-# beside a median of 0.1 px at cells of 20-30 px on printed boards), a corner misplaced
-# onto another feature is a sizeable part of a cell off.
-_CHECK_NEIGHBOUR_CELLS = 0.05
+# ... and only when it is also this far (px) from that prediction: real corners'
+# errors have heavier tails than a Gaussian (JPEG blocks, print texture: 0.3-0.6 px
+# beside a median of 0.1 px on photos of a printed board), while a corner misplaced
+# onto another feature, or pulled by an occluder, is pixels off.
+_CHECK_NEIGHBOUR_MIN_PX = 1.0
 # ... or when it is too far from the whole lattice's homography: beyond 5 robust
 # standard deviations of the corners' distances from it (chi-square, 2 dof: p = 4e-6)
-# and beyond a tenth of a cell and 1 px (a slipped index is a cell off, a row slid onto
-# a wall's foot a fifth of one; a real lens bends a board's rim rows 1-1.5 px, 0.04-0.07
-# of a cell, from the homography of all).
+# and beyond 3 % of a cell and 2 px (a slipped index is a cell off, a row slid onto a
+# wall's foot a fifth of one; a real lens bends a board's rim rows 1-1.5 px from the
+# homography of all).
 _CHECK_GLOBAL_SIGMAS = 5.0
-_CHECK_GLOBAL_CELLS = 0.1
-_CHECK_GLOBAL_MIN_PX = 1.0
+_CHECK_GLOBAL_CELLS = 0.03
+_CHECK_GLOBAL_MIN_PX = 2.0
 
 
 def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, alive: np.ndarray,
-                           radius: int):
+                           radius: int, which: np.ndarray | None = None):
     """Each corner's position (N, 2) predicted by the homography of its alive neighbours
     within `radius` cells (weighted least squares on their pixel errors: a DLT, then two
     Gauss-Newton steps), and the prediction's covariance (N, 2, 2) from that fit; NaN
-    where there are fewer than _CHECK_MIN_NEIGHBOURS."""
+    where there are fewer than _CHECK_MIN_NEIGHBOURS, and for the corners not in
+    `which` (N,) bool (default all)."""
     n = len(ij)
     pred = np.full((n, 2), np.nan)
     pcov = np.full((n, 2, 2), np.nan)
@@ -2548,7 +2549,8 @@ def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, aliv
     # of points do not fix a homography).
     spans = [np.stack([(have & (d[None, :, axis] == v)).any(axis=1) for v in range(-radius, radius + 1)],
                       axis=1).sum(axis=1) for axis in (0, 1)]
-    sel = np.flatnonzero((have.sum(axis=1) >= _CHECK_MIN_NEIGHBOURS) & (spans[0] >= 3) & (spans[1] >= 3))
+    enough = (have.sum(axis=1) >= _CHECK_MIN_NEIGHBOURS) & (spans[0] >= 3) & (spans[1] >= 3)
+    sel = np.flatnonzero(enough if which is None else enough & which)
     if len(sel) == 0:
         return pred, pcov
     have, nb = have[sel], np.where(have[sel], nb[sel], 0)
@@ -2636,27 +2638,30 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
                 break
             alive[sel[np.argmax(off / bound)]] = False
 
-    def judged(source):
-        """z2 (N,) of every alive corner against the neighbours in `source`, and which
-        corners had enough of them (the window widens once where they are too few), and
-        the distance (px) from the prediction."""
-        pred, pcov = _neighbour_predictions(ij, pq, cov, source, _CHECK_RADIUS)
-        missing = alive & ~np.isfinite(pred).all(axis=1)
+    pred, pcov = np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan)
+    stale = alive.copy()
+
+    def judged():
+        """z2 (N,) of every alive corner against its alive neighbours, which corners had
+        enough of them (the window widens once where they are too few), and the distance
+        (px) from the prediction. Only the `stale` predictions are computed again (those
+        with a corner gone within reach)."""
+        fresh, fcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS, stale)
+        missing = stale & alive & ~np.isfinite(fresh).all(axis=1)
         if missing.any():
-            wide, wcov = _neighbour_predictions(ij, pq, cov, source, _CHECK_RADIUS + 1)
-            pred[missing], pcov[missing] = wide[missing], wcov[missing]
+            wide, wcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS + 1, missing)
+            fresh[missing], fcov[missing] = wide[missing], wcov[missing]
+        pred[stale], pcov[stale] = fresh[stale], fcov[stale]
         checked = alive & np.isfinite(pred).all(axis=1)
         r = np.where(checked[:, None], pq - pred, 0.0)
         total = np.where(checked[:, None, None], cov + pcov, np.eye(2))
         return np.einsum("na,nab,nb->n", r, _inverse(total), r), checked, np.linalg.norm(r, axis=1)
 
-    # The cell's size (px) at each corner, from the homography of all.
-    cell = _cell_px(_jacobian(_fit_lattice(ij, pq), ij.astype(float)))
     while alive.sum() > 0:
-        z2, checked, off = judged(alive)
+        z2, checked, off = judged()
         alone = alive & ~checked
         scale = max(1.0, float(np.median(z2[checked])) / 1.386) if checked.any() else 1.0
-        bad = checked & (z2 > _CHECK_CHI2 * scale) & (off > _CHECK_NEIGHBOUR_CELLS * cell)
+        bad = checked & (z2 > _CHECK_CHI2 * scale) & (off > _CHECK_NEIGHBOUR_MIN_PX)
         # Far beyond the bound, several go at once, but only each the worst among its
         # neighbours: a good corner beside bad ones is predicted from them, and is judged
         # again once they are gone.
@@ -2666,6 +2671,9 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
         if not drop.any():
             break
         alive &= ~drop
+        # A prediction reaches _CHECK_RADIUS + 1 cells (the widened window).
+        reach = np.abs(ij[:, None, :] - ij[drop][None]).max(axis=2) <= _CHECK_RADIUS + 1
+        stale = alive & reach.any(axis=1)
     whole_lattice()
     return alive
 
