@@ -291,3 +291,27 @@ def test_consistency_drops_a_rim_row_slid_a_fifth_of_a_cell():
     row = ij[:, 0] == 0
     pq[row] += [0.2 * 22.0, 0.0]
     assert not _consistent(ij, pq, cov)[row].any()
+
+
+@pytest.mark.parametrize("shift_px, good_lost", [(2.0, 0), (3.0, 0), (5.0, 1)])
+def test_consistency_drops_a_slid_edge_row_alone(shift_px, good_lost):
+    # An edge row slid by a few pixels (a wall's foot): its own corners do not vouch for
+    # each other, so it goes, and the good row beside it (whose prediction it bends)
+    # stays. (The check once dropped the two good rows beside it as well.) At 5 px one
+    # good corner of that row goes too: the slid corners go one at a time (each is the
+    # worst only among its own neighbours), and the good one they bend most, predicted
+    # by interpolation, is for a moment the worst of all.
+    from floorcal.corners import _consistent
+
+    H = np.array([[30.0, 4.0, 100.0], [2.0, 25.0, 80.0], [0.002, 0.004, 1.0]])
+    ii, jj = np.meshgrid(np.arange(10), np.arange(10), indexing="ij")
+    ij = np.column_stack([ii.ravel(), jj.ravel()])
+    hom = np.column_stack([ij, np.ones(len(ij))]) @ H.T
+    sigma_px = 0.03
+    pq = hom[:, :2] / hom[:, 2:] + np.random.default_rng(0).normal(0.0, sigma_px, (len(ij), 2))
+    row = ij[:, 0] == 9
+    pq[row] += [shift_px, 0.0]
+    cov = np.broadcast_to(sigma_px**2 * np.eye(2), (len(ij), 2, 2)).copy()
+    alive = _consistent(ij, pq, cov)
+    assert not alive[row].any()
+    assert (~alive[~row]).sum() <= good_lost

@@ -2504,9 +2504,15 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
 # globally). A doubtful corner is dropped rather than kept.
 
 # Neighbours: the corners within this many cells (Chebyshev distance), at least
-# _CHECK_MIN_NEIGHBOURS of them (else the window widens once, else the corner goes).
+# _CHECK_MIN_NEIGHBOURS of them on three lines of each family; first those off the
+# corner's own two lines (a row slid by a few pixels would support its own corners,
+# and bend the prediction of the good row beside it more than its own), the window
+# widened once where they are too few; then, at a narrow strip of lattice, with its own
+# lines too; else the corner goes.
 _CHECK_RADIUS = 2
 _CHECK_MIN_NEIGHBOURS = 8
+_CHECK_WINDOWS = ((False, _CHECK_RADIUS), (False, _CHECK_RADIUS + 1),
+                  (True, _CHECK_RADIUS), (True, _CHECK_RADIUS + 1))
 # A corner goes when its squared Mahalanobis distance from its neighbours' prediction
 # exceeds this (chi-square with 2 dof: p = 3e-4), in units of the median over the
 # lattice when the stated covariances turn out too small (JPEG's correlated noise).
@@ -2527,12 +2533,13 @@ _CHECK_GLOBAL_MIN_PX = 2.0
 
 
 def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, alive: np.ndarray,
-                           radius: int, which: np.ndarray | None = None):
+                           radius: int, which: np.ndarray | None = None, own_lines: bool = True):
     """Each corner's position (N, 2) predicted by the homography of its alive neighbours
     within `radius` cells (weighted least squares on their pixel errors: a DLT, then two
     Gauss-Newton steps), and the prediction's covariance (N, 2, 2) from that fit; NaN
     where there are fewer than _CHECK_MIN_NEIGHBOURS, and for the corners not in
-    `which` (N,) bool (default all)."""
+    `which` (N,) bool (default all). Without `own_lines`, the neighbours on the corner's
+    own two lattice lines are left out (a slid row does not support its own corners)."""
     n = len(ij)
     pred = np.full((n, 2), np.nan)
     pcov = np.full((n, 2, 2), np.nan)
@@ -2541,7 +2548,7 @@ def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, aliv
     table = np.full(tuple(size), -1)
     table[tuple((ij[alive] - lo).T)] = np.flatnonzero(alive)
     d = np.array([(a, b) for a in range(-radius, radius + 1) for b in range(-radius, radius + 1)
-                  if (a, b) != (0, 0)], float)
+                  if (a, b) != (0, 0) and (own_lines or (a != 0 and b != 0))], float)
     k = ij[:, None, :] - lo + d[None].astype(int)
     nb = table[k[..., 0], k[..., 1]]  # (n, K) neighbour index or -1
     have = nb >= 0
@@ -2646,11 +2653,13 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
         enough of them (the window widens once where they are too few), and the distance
         (px) from the prediction. Only the `stale` predictions are computed again (those
         with a corner gone within reach)."""
-        fresh, fcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS, stale)
-        missing = stale & alive & ~np.isfinite(fresh).all(axis=1)
-        if missing.any():
-            wide, wcov = _neighbour_predictions(ij, pq, cov, alive, _CHECK_RADIUS + 1, missing)
-            fresh[missing], fcov[missing] = wide[missing], wcov[missing]
+        fresh, fcov = np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan)
+        for own_lines, radius in _CHECK_WINDOWS:
+            missing = stale & alive & ~np.isfinite(fresh).all(axis=1)
+            if not missing.any():
+                break
+            more, mcov = _neighbour_predictions(ij, pq, cov, alive, radius, missing, own_lines)
+            fresh[missing], fcov[missing] = more[missing], mcov[missing]
         pred[stale], pcov[stale] = fresh[stale], fcov[stale]
         checked = alive & np.isfinite(pred).all(axis=1)
         r = np.where(checked[:, None], pq - pred, 0.0)
