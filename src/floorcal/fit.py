@@ -687,37 +687,33 @@ def _truncated_chi2_mean(t: float) -> float:
 
 def _dlt_system(x: np.ndarray, p: np.ndarray) -> np.ndarray:
     """M^T M of the DLT equations M h = 0 (h the 3x3 matrix, row by row)."""
-    # The rows are (u, 0, -p u) and (0, u, -q u) with u = (x, y, 1): all of M^T M
-    # follows from the Gram matrix of (u, p u, q u), half the size of M's.
+    # The rows are (u, 0, -p u) and (0, u, -q u) with u = (x, y, 1), so M^T M is made of
+    # the sums S_k = sum w_k u u^T for the weights w = 1, p, q, p^2 + q^2 (3x3 blocks
+    # [[S_0, 0, -S_1], [0, S_0, -S_2], [-S_1, -S_2, S_3]]). They are one product of
+    # the rows w_k u_i (12, N) with u (N, 3); rows of N numbers keep numpy's loops long.
     n = len(x)
-    U = np.empty((n, 3, 3))
-    U[:, 0, :2] = x
-    U[:, 0, 2] = 1.0
-    np.multiply(U[:, :1], p[:, :, None], out=U[:, 1:])
-    U = U.reshape(n, 9)
-    G = (U.T @ U).ravel()
-    first, sign, second, has_second = _DLT_FROM_GRAM
-    return G[first] * sign + G[second] * has_second
+    u = np.empty((3, n))
+    u[:2], u[2] = x.T, 1.0
+    w = np.empty((4, n))
+    w[0], w[1:3] = 1.0, p.T
+    np.add(w[1] * w[1], w[2] * w[2], out=w[3])
+    S = (w[:, None, :] * u).reshape(12, n) @ u.T
+    return S.ravel()[_DLT_FROM_SUMS] * _DLT_SIGNS
 
 
-def _dlt_from_gram():
-    """Index tables that assemble M^T M from the Gram matrix G of (u, p u, q u):
-    M^T M = [[G00, 0, -G01], [0, G00, -G02], [-G10, -G20, G11 + G22]] in 3x3 blocks
-    Gij. Indices into G's 81 entries of the first block with its sign (0 where M^T M is
-    0), and of the second (G22, in the last diagonal block only) with its weight."""
-    first, sign = np.zeros((9, 9), dtype=int), np.zeros((9, 9))
-    second, has_second = np.zeros((9, 9), dtype=int), np.zeros((9, 9))
+def _dlt_from_sums():
+    """Index table into the 36 entries of the sums S (4 x 3x3, :func:`_dlt_system`) that
+    assembles M^T M (9x9), and the signs (0 where M^T M is 0)."""
+    index, sign = np.zeros((9, 9), dtype=int), np.zeros((9, 9))
     a, b = np.indices((3, 3))
-    for (i, j), (gi, gj, s) in {(0, 0): (0, 0, 1), (1, 1): (0, 0, 1), (0, 2): (0, 1, -1), (1, 2): (0, 2, -1),
-                                (2, 0): (1, 0, -1), (2, 1): (2, 0, -1), (2, 2): (1, 1, 1)}.items():
-        first[3 * i + a, 3 * j + b] = (3 * gi + a) * 9 + 3 * gj + b
+    for (i, j), (k, s) in {(0, 0): (0, 1), (1, 1): (0, 1), (0, 2): (1, -1), (2, 0): (1, -1),
+                           (1, 2): (2, -1), (2, 1): (2, -1), (2, 2): (3, 1)}.items():
+        index[3 * i + a, 3 * j + b] = 9 * k + 3 * a + b
         sign[3 * i + a, 3 * j + b] = s
-    second[6 + a, 6 + b] = (6 + a) * 9 + 6 + b
-    has_second[6 + a, 6 + b] = 1.0
-    return first, sign, second, has_second
+    return index, sign
 
 
-_DLT_FROM_GRAM = _dlt_from_gram()
+_DLT_FROM_SUMS, _DLT_SIGNS = _dlt_from_sums()
 
 
 _UNDETERMINED = (
