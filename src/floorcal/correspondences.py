@@ -171,20 +171,23 @@ def _small_spread(points: np.ndarray):
 
 def _large_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
     """:func:`_small_spread` of both planes with numpy (whether two points may coincide:
-    an exact test follows). The planes are the columns of one (N, 4) array: half the
-    numpy calls."""
-    both = np.concatenate((floor_xy, image_pq), axis=1)
+    an exact test follows). The planes' coordinates are the rows of one (4, N) array:
+    half the numpy calls, each on rows of N numbers."""
+    n = len(floor_xy)
+    both = np.empty((4, n))
+    both[:2], both[2:] = floor_xy.T, image_pq.T
     # Points that coincide have the same key x + _KEY * y; others rarely do, and those
     # few are told apart exactly. (Sorting the keys costs half as much as sorting the
     # points lexicographically.)
-    keys = np.sort(both[:, 0::2] + _KEY * both[:, 1::2], axis=0)
-    repeated = keys[1:] == keys[:-1]
+    keys = both[0::2] + _KEY * both[1::2]
+    keys.sort(axis=1)
+    repeated = keys[:, 1:] == keys[:, :-1]
     # The plane only if any at all: the reduction along an axis costs three times as much.
-    candidates = repeated.any(axis=0).tolist() if repeated.any() else (False, False)
-    n = len(both)
-    centroid = (np.ones(n) @ both / n).tolist()  # faster than both.sum(axis=0)
-    centred = both - centroid
-    scatter = (centred.T @ centred).tolist()
+    candidates = repeated.any(axis=1).tolist() if repeated.any() else (False, False)
+    centroid = both @ np.full(n, 1.0 / n)  # faster than both.mean(axis=1)
+    centred = both - centroid[:, None]
+    scatter = (centred @ centred.T).tolist()
+    centroid = centroid.tolist()
     return [(candidates[k], tuple(centroid[2 * k: 2 * k + 2]),
              (scatter[2 * k][2 * k], scatter[2 * k][2 * k + 1], scatter[2 * k + 1][2 * k + 1])) for k in range(2)]
 
