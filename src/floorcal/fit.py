@@ -656,12 +656,10 @@ def _propagate(problem: _Problem, information: np.ndarray, factor: float, theta_
 
     Returns cov_n (8, 8), the paper's parameters (8,), their covariance (8, 8), h22 and
     the condition bound of `information` (compare with _MAX_CONDITION)."""
-    out = np.empty(138)
-    arguments = [np.ascontiguousarray(information), float(factor), np.ascontiguousarray(theta_n),
-                 problem.T_image, problem.T_floor]
+    arguments = [information, float(factor), theta_n, problem.T_image, problem.T_floor]
     if Psi is not None:
-        arguments.append(np.ascontiguousarray(Psi))
-    _run(_propagation_function(Psi is not None), arguments, [out])
+        arguments.append(Psi)
+    out = _call(_propagation_function(Psi is not None), *arguments).copy()
     return out[:64].reshape(8, 8), out[64:72], out[72:136].reshape(8, 8), float(out[136]), float(out[137])
 
 
@@ -1057,9 +1055,8 @@ def _damped_step(G: np.ndarray, lam: float) -> tuple[np.ndarray, float, float]:
     """The Marquardt step at damping `lam`, its predicted decrease of the cost, and the
     smallest pivot of the damped matrix's Cholesky factorization
     (:func:`_step_function`)."""
-    out = np.empty(10)
-    _run(_step_function(), (G, lam), (out,))
-    return out[:8], float(out[8]), float(out[9])
+    out = _call(_step_function(), G, lam)
+    return out[:8].copy(), float(out[8]), float(out[9])
 
 
 def _with_z(state: _State, scale2: float) -> _State:
