@@ -337,6 +337,21 @@ def test_kernels_rebind_their_arrays_when_they_change():
     assert not np.array_equal(moved, reference(third))
 
 
-def test_inverse_3x3_is_numpys():
-    M = np.random.default_rng(9).normal(size=(3, 3))
-    np.testing.assert_allclose(fit_module._inverse_3x3(M), np.linalg.inv(M), rtol=1e-12)
+def test_invert_is_numpys_inverse_with_its_derivative():
+    theta = np.random.default_rng(9).normal(size=8)
+    inverse, jacobian, h22 = fit_module._invert(theta)
+    H = np.linalg.inv(np.append(theta, 1.0).reshape(3, 3))
+    assert h22 == pytest.approx(H[2, 2], rel=1e-12)
+    np.testing.assert_allclose(inverse, (H / H[2, 2]).ravel()[:8], rtol=1e-12)
+
+    def normalized_inverse(t):
+        G = np.linalg.inv(np.append(t, 1.0).reshape(3, 3))
+        return (G / G[2, 2]).ravel()[:8]
+
+    # Central differences: truncation ~h^2 times the third derivative and rounding
+    # ~1e-16 / h, both ~1e-10 relative at h = 1e-5.
+    h = 1e-5
+    numeric = np.column_stack([(normalized_inverse(theta + h * e) - normalized_inverse(theta - h * e)) / (2 * h)
+                               for e in np.eye(8)])
+    np.testing.assert_allclose(jacobian, numeric, rtol=1e-7, atol=1e-8 * np.abs(numeric).max())
+    assert fit_module._invert(inverse)[0] == pytest.approx(theta, rel=1e-12)

@@ -618,11 +618,6 @@ def _affine_inverse(T: np.ndarray) -> np.ndarray:
     return np.array([[ia, ib, -ia * c - ib * f], [id_, ie, -id_ * c - ie * f], [0.0, 0.0, 1.0]])
 
 
-def _kron3(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Kronecker product of two 3x3 matrices (numpy.kron, without its overhead)."""
-    return (A[:, None, :, None] * B[None, :, None, :]).reshape(9, 9)
-
-
 def _whitening(cov: np.ndarray) -> np.ndarray:
     """(N, 3) lower-triangular L = (l00, l10, l11) with L cov L^T = I, for (N, 2, 2) cov."""
     c00 = np.sqrt(cov[:, 0, 0])
@@ -742,26 +737,32 @@ def _dlt(x: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def _invert(theta: np.ndarray):
     """Parameters of the inverse map (both normalized so H[2, 2] = 1), with the Jacobian,
-    and H[2, 2] of the inverse matrix before the normalization.
+    and H[2, 2] of the inverse matrix before the normalization (:func:`_inverse_function`)."""
+    out = _call(_inverse_function(), theta)
+    out = out.copy()  # the buffer is the next call's
+    return out[:8], out[8:72].reshape(8, 8), float(out[72])
 
-    d(G^-1) = -G^-1 dG G^-1, i.e. vec(dH) = -(H (x) H^T) vec(dG); then the scaling.
+
+@lru_cache(maxsize=None)
+def _inverse_function():
+    """casadi function: normalized parameters theta (8) -> one vector: those of the inverse
+    map (8), their derivative d inverse / d theta (8x8, row by row) and H[2, 2] of the
+    inverse matrix H = G^-1 before the normalization (G = [theta, 1] as 3x3).
+
+    H is the adjugate over the determinant: the fit's matrices are normalized, so the
+    adjugate loses no digits. One evaluation replaces ~15 small numpy calls.
     """
-    H = _inverse_3x3(np.concatenate((theta, _ONE)).reshape(3, 3))
-    D = -_kron3(H, H.T)[:, :8]
-    h22 = float(H[2, 2])
-    inverse = H.reshape(9)[:8] / h22
-    return inverse, (D[:8] - inverse[:, None] * D[8]) / h22, h22
+    import casadi as ca
 
-
-def _inverse_3x3(M: np.ndarray) -> np.ndarray:
-    """Inverse of a 3x3 matrix by its adjugate, in floats (a fifth of numpy.linalg.inv's
-    cost); the fit's matrices are normalized, so the adjugate loses no digits."""
-    (a, b, c), (d, e, f), (g, h, i) = M.tolist()
+    theta = ca.SX.sym("theta", 8)
+    (a, b, c), (d, e, f), (g, h) = (theta[0], theta[1], theta[2]), (theta[3], theta[4], theta[5]), (theta[6], theta[7])
+    i = 1
     A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
     det = a * A + b * B + c * C
-    return np.array([[A, c * h - b * i, b * f - c * e],
-                     [B, a * i - c * g, c * d - a * f],
-                     [C, b * g - a * h, a * e - b * d]]) / det
+    H = ca.vertcat(A, c * h - b * i, b * f - c * e, B, a * i - c * g, c * d - a * f,
+                   C, b * g - a * h, a * e - b * d) / det  # row by row
+    inverse = H[:8] / H[8]
+    return ca.Function("inverse", [theta], [ca.vertcat(inverse, ca.vec(ca.jacobian(inverse, theta).T), H[8])])
 
 
 def _batch_apply(theta: np.ndarray, points: np.ndarray):
