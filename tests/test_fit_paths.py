@@ -250,8 +250,11 @@ def test_small_and_large_point_sets_are_checked_alike(monkeypatch):
     assert small[len(sets):] == large[len(sets):]
     assert all(isinstance(outcome[0], type) for outcome in small[len(sets):])
     for a, b in zip(small[:len(sets)], large[:len(sets)]):  # centroids and scatters: sums in another order
-        np.testing.assert_allclose(np.concatenate([np.ravel(v) for plane in a for v in plane]),
-                                   np.concatenate([np.ravel(v) for plane in b for v in plane]), rtol=1e-12)
+        np.testing.assert_allclose(np.concatenate([np.ravel(v) for plane in a for v in plane[:2]]),
+                                   np.concatenate([np.ravel(v) for plane in b for v in plane[:2]]), rtol=1e-12)
+    for points, planes in zip(sets, large[:len(sets)]):  # the centred rows the fit whitens
+        for plane, (centroid, _, centred) in zip(points, planes):
+            np.testing.assert_allclose(centred, (plane - centroid).T, rtol=0, atol=1e-12 * np.abs(plane).max())
 
 
 def test_dlt_system_is_the_gram_matrix_of_the_equations():

@@ -123,15 +123,17 @@ def _check_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
     on one line.
 
     Returns, for each plane, the centroid (cx, cy) and the scatter (s00, s01, s11) of the
-    points about it, floats, which the fit's normalization reuses. Up to _SMALL pairs
-    are checked in Python floats, more with numpy.
+    points about it, floats, and the centred points as rows (2, N) (None for small
+    sets), which the fit's normalization reuses. Up to _SMALL pairs are checked in
+    Python floats, more with numpy.
     """
     if len(floor_xy) <= _SMALL:
         planes = [_small_spread(floor_xy), _small_spread(image_pq)]
     else:
         planes = _large_spreads(floor_xy, image_pq)
     spreads = []
-    for (repeated, centroid, scatter), points, what in zip(planes, (floor_xy, image_pq), ("floor points", "pixels")):
+    for (repeated, centroid, scatter, centred), points, what in zip(planes, (floor_xy, image_pq),
+                                                                   ("floor points", "pixels")):
         if repeated:
             _refuse_duplicates(points, what)
         a, b, c = scatter
@@ -142,7 +144,7 @@ def _check_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
                 f"all {what} lie on one line (or nearly): a projective map is not determined "
                 "across it; use points spread over an area, four of them with no three on a line"
             )
-        spreads.append((centroid, scatter))
+        spreads.append((centroid, scatter, centred))
     return tuple(spreads)
 
 
@@ -152,7 +154,8 @@ _SMALL = 16
 
 
 def _small_spread(points: np.ndarray):
-    """(whether two points may coincide, centroid, scatter) of (N, 2) points, in floats."""
+    """(whether two points may coincide, centroid, scatter, None) of (N, 2) points, in
+    floats."""
     rows = points.tolist()
     n = len(rows)
     cx = cy = 0.0
@@ -166,13 +169,14 @@ def _small_spread(points: np.ndarray):
         a += dx * dx
         b += dx * dy
         c += dy * dy
-    return len(set(map(tuple, rows))) < n, (cx, cy), (a, b, c)
+    return len(set(map(tuple, rows))) < n, (cx, cy), (a, b, c), None
 
 
 def _large_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
     """:func:`_small_spread` of both planes with numpy (whether two points may coincide:
-    an exact test follows). The planes' coordinates are the rows of one (4, N) array:
-    half the numpy calls, each on rows of N numbers."""
+    an exact test follows), with the centred points (2, N) of each. The planes'
+    coordinates are the rows of one (4, N) array: half the numpy calls, each on rows of
+    N numbers."""
     n = len(floor_xy)
     both = np.empty((4, n))
     both[:2], both[2:] = floor_xy.T, image_pq.T
@@ -189,7 +193,8 @@ def _large_spreads(floor_xy: np.ndarray, image_pq: np.ndarray):
     scatter = (centred @ centred.T).tolist()
     centroid = centroid.tolist()
     return [(candidates[k], tuple(centroid[2 * k: 2 * k + 2]),
-             (scatter[2 * k][2 * k], scatter[2 * k][2 * k + 1], scatter[2 * k + 1][2 * k + 1])) for k in range(2)]
+             (scatter[2 * k][2 * k], scatter[2 * k][2 * k + 1], scatter[2 * k + 1][2 * k + 1]),
+             centred[2 * k: 2 * k + 2]) for k in range(2)]
 
 
 def _refuse_duplicates(points: np.ndarray, what: str) -> None:

@@ -592,20 +592,22 @@ def _whiten(points: np.ndarray, spread, padded: int) -> tuple[np.ndarray, np.nda
     """Affine whitening of N points (N, 2): T (3, 3) and the points after it, padded to
     `padded` rows with copies of the first (the layout the casadi kernel reads).
 
-    `spread` is (centroid, scatter (s00, s01, s11)), floats, as the validation of the
-    correspondences computed it. W is the inverse Cholesky factor of the points'
-    covariance (W C W^T = I): the conditioning of :func:`floorcal.exact.normalize_points`
-    (which differs from it by a rotation) in closed form, at a fraction of its cost.
-    Centring first keeps the digits that W @ x - W @ centroid would cancel.
+    `spread` is (centroid, scatter (s00, s01, s11), the centred points (2, N) or None),
+    as the validation of the correspondences computed it. W is the inverse Cholesky
+    factor of the points' covariance (W C W^T = I): the conditioning of
+    :func:`floorcal.exact.normalize_points` (which differs from it by a rotation) in
+    closed form, at a fraction of its cost. Centring first keeps the digits that
+    W @ x - W @ centroid would cancel.
     """
-    (cx, cy), (s00, s01, s11) = spread
+    (cx, cy), (s00, s01, s11), centred = spread
     n = len(points)
     l00 = 1.0 / math.sqrt(s00 / n)
     l11 = 1.0 / math.sqrt((s11 - s01 * s01 / s00) / n)
     l10 = -s01 / s00 * l11
     T = np.array([[l00, 0.0, -l00 * cx], [l10, l11, -l10 * cx - l11 * cy], [0.0, 0.0, 1.0]])
     whitened = np.empty((padded, 2))
-    np.matmul(points - np.array([cx, cy]), T[:2, :2].T, out=whitened[:n])
+    centred = points - np.array([cx, cy]) if centred is None else centred.T
+    np.matmul(centred, T[:2, :2].T, out=whitened[:n])
     whitened[n:] = whitened[0]
     return T, whitened
 
