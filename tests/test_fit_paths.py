@@ -287,27 +287,38 @@ def test_damped_step_is_lapacks(monkeypatch):
     assert not fit_module._damped_step(G, 1e-8)[2] > 0
 
 
-@pytest.mark.parametrize("with_psi", [False, True])
-def test_propagation_is_the_numpy_computation(four, with_psi):
+@pytest.mark.parametrize("inverse", [False, True])
+def test_propagation_is_the_numpy_computation(four, inverse):
     xy, pq = four
     problem = fit_module._Problem(Correspondences.from_sigmas(xy, pq, 0.5))
     rng = np.random.default_rng(7)
     information = random_information(rng)
-    theta_n = np.array([0.9, 0.1, 0.05, -0.2, 1.1, 0.02, 0.03, -0.01])
-    Psi = np.eye(8) + 0.1 * rng.normal(size=(8, 8)) if with_psi else None
-    cov_n, theta, covariance, h22, condition = fit_module._propagate(problem, information, 2.5, theta_n, Psi)
-    # Reference: numpy's inverse, and the paper's parameters and their derivative by
-    # central differences of H = T_image^-1 H_n T_floor.
+    solved = np.array([0.9, 0.1, 0.05, -0.2, 1.1, 0.02, 0.03, -0.01])
+    cov_n, theta, covariance, h22, condition, theta_n = fit_module._propagate(problem, information, 2.5, solved,
+                                                                              inverse)
+    # Reference: numpy's inverses, and the derivatives of the inverse map and of the
+    # paper's parameters (H = T_image^-1 H_n T_floor) by central differences.
+    def inverted(t):
+        G = np.linalg.inv(np.append(t, 1.0).reshape(3, 3))
+        return (G / G[2, 2]).ravel()[:8]
+
+    def derivative(f, t):
+        return np.column_stack([(f(t + e) - f(t - e)) / 2e-6 for e in 1e-6 * np.eye(8)])
+
     expected_n = 2.5 * np.linalg.inv(information)
-    if with_psi:
+    if inverse:
+        np.testing.assert_allclose(theta_n, inverted(solved), rtol=1e-12)
+        Psi = derivative(inverted, solved)
         expected_n = Psi @ expected_n @ Psi.T
-    np.testing.assert_allclose(cov_n, expected_n, rtol=1e-9)
+    else:
+        np.testing.assert_array_equal(theta_n, solved)
+    np.testing.assert_allclose(cov_n, expected_n, rtol=1e-5 if inverse else 1e-9)
 
     def paper(t):
         H = np.linalg.inv(problem.T_image) @ np.append(t, 1.0).reshape(3, 3) @ problem.T_floor
         return H.ravel()[:8] / H[2, 2]
 
-    Phi = np.column_stack([(paper(theta_n + e) - paper(theta_n - e)) / 2e-6 for e in 1e-6 * np.eye(8)])
+    Phi = derivative(paper, theta_n)
     np.testing.assert_allclose(theta, paper(theta_n), rtol=1e-12)
     np.testing.assert_allclose(covariance, Phi @ expected_n @ Phi.T, rtol=1e-5)
     H = np.linalg.inv(problem.T_image) @ np.append(theta_n, 1.0).reshape(3, 3) @ problem.T_floor
@@ -315,7 +326,7 @@ def test_propagation_is_the_numpy_computation(four, with_psi):
     d = 1 / np.sqrt(np.diag(information))
     assert condition == pytest.approx(8 * np.trace(np.linalg.inv(information * np.outer(d, d))), rel=1e-9)
     # Not positive definite: no finite condition bound, so the fit refuses it.
-    assert not fit_module._propagate(problem, -information, 1.0, theta_n)[-1] < fit_module._MAX_CONDITION
+    assert not fit_module._propagate(problem, -information, 1.0, solved)[4] < fit_module._MAX_CONDITION
 
 
 def test_kernels_rebind_their_arrays_when_they_change():
@@ -345,6 +356,7 @@ def test_invert_is_numpys_inverse_with_its_derivative():
     inverse, jacobian, h22 = fit_module._invert(theta)
     H = np.linalg.inv(np.append(theta, 1.0).reshape(3, 3))
     assert h22 == pytest.approx(H[2, 2], rel=1e-12)
+    assert fit_module._inverse_h22(theta) == pytest.approx(H[2, 2], rel=1e-12)
     np.testing.assert_allclose(inverse, (H / H[2, 2]).ravel()[:8], rtol=1e-12)
 
     def normalized_inverse(t):

@@ -197,42 +197,46 @@ def _mapped_function(kind: str, shared: bool, blocks: int):
 
 
 @lru_cache(maxsize=None)
-def _propagation_function(with_psi: bool):
+def _propagation_function(inverse: bool):
     """casadi function: a fit's information matrix -> its covariances, in one call.
 
-    (information M (8x8) of the solved map's normalized parameters at noise scale 1,
-    factor (1,) (the noise scale^2, over the loss's efficiency), theta_n (8) (the
-    normalized floor -> image parameters), T_image, T_floor (3x3)[, Psi (8x8) = d theta_n
-    / d theta_solved]) -> one vector: cov_n (8x8), the paper's parameters (8), their
-    covariance (8x8), h22 and the condition bound of M.
+    (information M (8x8) of the solved map's normalized parameters theta at noise scale
+    1, factor (1,) (the noise scale^2, over the loss's efficiency), theta (8), T_image,
+    T_floor (3x3)) -> one vector: cov_n (8x8), the paper's parameters (8), their
+    covariance (8x8), h22, the condition bound of M, and theta_n (8), the normalized
+    floor -> image parameters: theta, or with `inverse` (the solved map goes from the
+    image to the floor) those of its inverse map.
 
-    cov_n = factor Psi M^-1 Psi^T, with M^-1 from the Cholesky factor of M (its lower
-    triangle) Jacobi-scaled to a unit diagonal S: n trace(S^-1) bounds the condition
-    number from above (by at most a factor of n^2), and is NaN or inf where M is not
-    positive definite to rounding. The paper's parameters are vec(H)[:8] / vec(H)[8]
-    with H = T_image^-1 H_n T_floor (h22 = vec(H)[8] is the factor between normalized and
+    cov_n = factor Psi M^-1 Psi^T (Psi = d theta_n / d theta, I or the inverse's
+    derivative), with M^-1 from the Cholesky factor of M (its lower triangle)
+    Jacobi-scaled to a unit diagonal S: n trace(S^-1) bounds the condition number from
+    above (by at most a factor of n^2), and is NaN or inf where M is not positive
+    definite to rounding. The paper's parameters are vec(H)[:8] / vec(H)[8] with
+    H = T_image^-1 H_n T_floor (h22 = vec(H)[8] is the factor between normalized and
     paper depths), and their covariance Phi cov_n Phi^T with Phi their derivative. One
-    evaluation (~3000 instructions, a few microseconds) replaces ~30 small numpy calls
-    that cost several times as much.
+    evaluation (~2000-4000 instructions, a few microseconds) replaces ~30 small numpy
+    calls that cost several times as much.
     """
     import casadi as ca
 
     # casadi reads the (row-major) numpy matrices column by column: transpose them.
     M = ca.SX.sym("information", 8, 8).T
     factor = ca.SX.sym("factor")
-    theta_n = ca.SX.sym("theta_n", 8)
+    theta, theta_n = ca.SX.sym("theta", 8), ca.SX.sym("theta_n", 8)
     T_image, T_floor = ca.SX.sym("T_image", 3, 3).T, ca.SX.sym("T_floor", 3, 3).T
-    inputs = [M.T, factor, theta_n, T_image.T, T_floor.T]
     Z, condition = _sx_inverse_factor(M)  # M^-1 = Z^T Z
     Z = Z * ca.sqrt(factor)
-    if with_psi:
-        Psi = ca.SX.sym("Psi", 8, 8).T
-        inputs.append(Psi.T)
-        Z = ca.mtimes(Z, Psi.T)
-    theta, h22, Phi = _sx_paper_parameters(theta_n, T_image, T_floor)
+    if inverse:
+        inverse_n, _ = _sx_inverse(theta)
+        Z = ca.mtimes(Z, ca.jacobian(inverse_n, theta).T)
+    paper, h22, Phi = _sx_paper_parameters(theta_n, T_image, T_floor)
     Y = ca.mtimes(Z, Phi.T)
-    output = ca.vertcat(ca.vec(_sx_gram(Z)), theta, ca.vec(_sx_gram(Y)), h22, condition)
-    return ca.Function("propagation", inputs, [output])
+    output = ca.vertcat(ca.vec(_sx_gram(Z)), paper, ca.vec(_sx_gram(Y)), h22, condition, theta_n)
+    if inverse:
+        output = ca.substitute(output, theta_n, inverse_n)
+    else:
+        output = ca.substitute(output, theta_n, theta)
+    return ca.Function("propagation", [M.T, factor, theta, T_image.T, T_floor.T], [output])
 
 
 def _sx_paper_parameters(theta_n, T_image, T_floor):
@@ -647,17 +651,16 @@ def _inverse_2x2(M: np.ndarray) -> np.ndarray:
     return inverse
 
 
-def _propagate(problem: _Problem, information: np.ndarray, factor: float, theta_n: np.ndarray,
-               Psi: np.ndarray | None = None):
+def _propagate(problem: _Problem, information: np.ndarray, factor: float, theta: np.ndarray,
+               inverse: bool = False):
     """The covariances of a fit from its information (:func:`_propagation_function`).
 
-    Returns cov_n (8, 8), the paper's parameters (8,), their covariance (8, 8), h22 and
-    the condition bound of `information` (compare with _MAX_CONDITION)."""
-    arguments = [information, float(factor), theta_n, problem.T_image, problem.T_floor]
-    if Psi is not None:
-        arguments.append(Psi)
-    out = _call(_propagation_function(Psi is not None), *arguments).copy()
-    return out[:64].reshape(8, 8), out[64:72], out[72:136].reshape(8, 8), float(out[136]), float(out[137])
+    Returns cov_n (8, 8), the paper's parameters (8,), their covariance (8, 8), h22, the
+    condition bound of `information` (compare with _MAX_CONDITION) and theta_n (8,)."""
+    out = _call(_propagation_function(inverse), information, float(factor), theta, problem.T_image,
+                problem.T_floor).copy()
+    return (out[:64].reshape(8, 8), out[64:72], out[72:136].reshape(8, 8), float(out[136]), float(out[137]),
+            out[138:])
 
 
 def _rho(loss: str, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -749,22 +752,35 @@ def _invert(theta: np.ndarray):
 def _inverse_function():
     """casadi function: normalized parameters theta (8) -> one vector: those of the inverse
     map (8), their derivative d inverse / d theta (8x8, row by row) and H[2, 2] of the
-    inverse matrix H = G^-1 before the normalization (G = [theta, 1] as 3x3).
-
-    H is the adjugate over the determinant: the fit's matrices are normalized, so the
-    adjugate loses no digits. One evaluation replaces ~15 small numpy calls.
-    """
+    inverse matrix before the normalization (:func:`_sx_inverse`). One evaluation
+    replaces ~15 small numpy calls."""
     import casadi as ca
 
     theta = ca.SX.sym("theta", 8)
+    inverse, h22 = _sx_inverse(theta)
+    return ca.Function("inverse", [theta], [ca.vertcat(inverse, ca.vec(ca.jacobian(inverse, theta).T), h22)])
+
+
+def _sx_inverse(theta):
+    """SX: the normalized parameters (8) of the inverse map of normalized parameters theta
+    (8), and H[2, 2] of the inverse matrix H = G^-1 before the normalization (G = [theta,
+    1] as 3x3). H is the adjugate over the determinant: the fit's matrices are
+    normalized, so the adjugate loses no digits."""
+    import casadi as ca
+
     (a, b, c), (d, e, f), (g, h) = (theta[0], theta[1], theta[2]), (theta[3], theta[4], theta[5]), (theta[6], theta[7])
-    i = 1
-    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    A, B, C = e - f * h, f * g - d, d * h - e * g
     det = a * A + b * B + c * C
-    H = ca.vertcat(A, c * h - b * i, b * f - c * e, B, a * i - c * g, c * d - a * f,
+    H = ca.vertcat(A, c * h - b, b * f - c * e, B, a - c * g, c * d - a * f,
                    C, b * g - a * h, a * e - b * d) / det  # row by row
-    inverse = H[:8] / H[8]
-    return ca.Function("inverse", [theta], [ca.vertcat(inverse, ca.vec(ca.jacobian(inverse, theta).T), H[8])])
+    return H[:8] / H[8], H[8]
+
+
+def _inverse_h22(theta: np.ndarray) -> float:
+    """H[2, 2] of the inverse matrix of normalized parameters theta (:func:`_sx_inverse`),
+    in floats."""
+    a, b, c, d, e, f, g, h = theta.tolist()
+    return (a * e - b * d) / (a * (e - f * h) + b * (f * g - d) + c * (d * h - e * g))
 
 
 def _batch_apply(theta: np.ndarray, points: np.ndarray):
@@ -1721,19 +1737,17 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
     z = state.z[:n] * rescale if rescale != 1.0 else state.z[:n]
     X_n = state.X[:n] if problem.model == "both" else problem.xy  # the true floor points
     if problem.forward:
-        theta_f, Psi = state.theta, None
-        depth = X_n @ theta_f[6:] + 1.0
+        depth = X_n @ state.theta[6:] + 1.0
     else:
-        theta_f, Psi, h22 = _invert(state.theta)  # Psi: d theta_f / d theta (solved)
         # The floor points seen at the pixels, x = g(p), have the depths 1 / (h22 w(p)),
         # w the solved map g's depth at the pixel: the same signs as h22 w(p).
-        depth = (problem.pq @ state.theta[6:] + 1.0) * h22
+        depth = (problem.pq @ state.theta[6:] + 1.0) * _inverse_h22(state.theta)
     front_n, in_front = _in_front(depth)
     if not robust:
         _refuse_points_behind(in_front)
     inliers = (z <= OUTLIER_CHI2) & in_front
     information, factor = _information(problem, state, inliers, loss, solver_scale2, scale2, robust)
-    propagated = _propagate(problem, information, factor, theta_f, Psi)
+    *propagated, theta_f = _propagate(problem, information, factor, state.theta, not problem.forward)
     if not propagated[-1] < _MAX_CONDITION:
         raise DegenerateGeometryError(_UNDETERMINED)
     convergence = Convergence(state.iterations, state.evaluations, state.cost * rescale,
@@ -1968,7 +1982,7 @@ def cramer_rao_bound(true_map: ProjectiveMap, floor_xy, *, sigma_px=None, sigma_
     if problem.cov_floor is not None:
         C = C + A @ problem.cov_floor @ np.swapaxes(A, -1, -2)
     information = (np.swapaxes(J, -1, -2) @ _inverse_2x2(C) @ J).sum(axis=0)
-    cov_n, _, covariance, _, condition = _propagate(problem, information, 1.0, theta_n)
+    cov_n, _, covariance, _, condition, _ = _propagate(problem, information, 1.0, theta_n)
     if not condition < _MAX_CONDITION:
         raise DegenerateGeometryError(_UNDETERMINED)
     return CramerRaoBound(true_map, corr.floor_xy, covariance, theta_n, cov_n, problem.T_floor, problem.T_image)
