@@ -1725,7 +1725,7 @@ def fit_map(correspondences: Correspondences, *, loss: str = "linear",
         if abs(scale2 / solver_scale2 - 1.0) < 0.01:
             break
     if estimate and not robust:
-        scale2 = float(state.z[:n].sum()) / (2 * n - 8) if n > 4 else math.nan
+        scale2 = state.cost / (2 * n - 8) if n > 4 else math.nan  # the cost is sum(z)
     return _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
 
 
@@ -1742,10 +1742,10 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
         # The floor points seen at the pixels, x = g(p), have the depths 1 / (h22 w(p)),
         # w the solved map g's depth at the pixel: the same signs as h22 w(p).
         depth = (problem.pq @ state.theta[6:] + 1.0) * _inverse_h22(state.theta)
-    front_n, in_front = _in_front(depth)
-    if not robust:
+    front_n, in_front, every = _in_front(depth)
+    if not (robust or every):
         _refuse_points_behind(in_front)
-    inliers = (z <= OUTLIER_CHI2) & in_front
+    inliers = z <= OUTLIER_CHI2 if every else (z <= OUTLIER_CHI2) & in_front
     information, factor = _information(problem, state, inliers, loss, solver_scale2, scale2, robust)
     *propagated, theta_f = _propagate(problem, information, factor, state.theta, not problem.forward)
     if not propagated[-1] < _MAX_CONDITION:
@@ -1773,13 +1773,15 @@ def _assemble(corr, problem, theta_n, propagated, chi2, inliers, front_n, X_n, l
     )
 
 
-def _in_front(depth: np.ndarray) -> tuple[float, np.ndarray]:
-    """The sign of the normalized depth in front of the camera (that of most points), and
-    which points (N,) are in front."""
+def _in_front(depth: np.ndarray) -> tuple[float, np.ndarray, bool]:
+    """The sign of the normalized depth in front of the camera (that of most points),
+    which points (N,) are in front, and whether all are."""
     positive = depth > 0
-    if 2 * np.count_nonzero(positive) >= len(depth):
-        return 1.0, positive
-    return -1.0, depth < 0
+    count = np.count_nonzero(positive)
+    if 2 * count >= len(depth):
+        return 1.0, positive, count == len(depth)
+    negative = depth < 0
+    return -1.0, negative, bool(negative.all())
 
 
 def _refuse_points_behind(in_front: np.ndarray) -> None:
