@@ -36,22 +36,32 @@ from floorcal.synthetic import render, scene_suite
 RESULTS = Path(__file__).with_name("results") / "bench_calibrate.json"
 SYMMETRIES = [np.array(m) for m in ([[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]],
                                     [[1, 0], [0, -1]], [[0, 1], [1, 0]], [[-1, 0], [0, 1]], [[0, -1], [-1, 0]])]
+# A detection is right when it lies within this distance (px) of the exact image of the
+# lattice point its index names: far beyond the localization error of a right corner,
+# far below the spacing of resolvable corners (as in bench_detect.py).
+MATCH_PX = 3.0
 
 
 def align(corners, truth):
     """Affine map (3x3) from the detector's floor frame to the render's lattice frame, and
-    the true pixel of every detected corner; None if any index disagrees."""
+    the exact pixel of the lattice point each detected corner's index names; None if any
+    detection lies more than MATCH_PX from that pixel (a wrong index).
+
+    The lattice symmetry and shift are voted by pairing each detection with the nearest
+    listed true corner; the check is against the exact image of the named point, listed
+    or not (a board's border corner is a lattice point too)."""
     pq, ij = corners.image_pq, corners.grid_ij
     near = np.argmin(np.linalg.norm(pq[:, None] - truth.corners_pq[None], axis=2), axis=1)
     truth_ij = truth.corners_ij[near]
     best = max(((np.count_nonzero((ij @ R.T + np.median(truth_ij - ij @ R.T, 0).round() == truth_ij).all(1)),
                  R, np.median(truth_ij - ij @ R.T, 0).round()) for R in SYMMETRIES), key=lambda t: t[0])
-    matches, R, shift = best
-    if matches < len(ij):
+    _, R, shift = best
+    exact = truth.floor_map.to_image((ij @ R.T + shift) * truth.spacing)
+    if not (np.linalg.norm(pq - exact, axis=1) < MATCH_PX).all():
         return None, None
     A = np.eye(3)
     A[:2, :2], A[:2, 2] = R, shift * truth.spacing
-    return A, truth.corners_pq[near]
+    return A, exact
 
 
 def test_pixels(truth, n=15):
