@@ -197,42 +197,46 @@ def _mapped_function(kind: str, shared: bool, blocks: int):
 
 
 @lru_cache(maxsize=None)
-def _propagation_function(with_psi: bool):
+def _propagation_function(inverse: bool):
     """casadi function: a fit's information matrix -> its covariances, in one call.
 
-    (information M (8x8) of the solved map's normalized parameters at noise scale 1,
-    factor (1,) (the noise scale^2, over the loss's efficiency), theta_n (8) (the
-    normalized floor -> image parameters), T_image, T_floor (3x3)[, Psi (8x8) = d theta_n
-    / d theta_solved]) -> one vector: cov_n (8x8), the paper's parameters (8), their
-    covariance (8x8), h22 and the condition bound of M.
+    (information M (8x8) of the solved map's normalized parameters theta at noise scale
+    1, factor (1,) (the noise scale^2, over the loss's efficiency), theta (8), T_image,
+    T_floor (3x3)) -> one vector: cov_n (8x8), the paper's parameters (8), their
+    covariance (8x8), h22, the condition bound of M, and theta_n (8), the normalized
+    floor -> image parameters: theta, or with `inverse` (the solved map goes from the
+    image to the floor) those of its inverse map.
 
-    cov_n = factor Psi M^-1 Psi^T, with M^-1 from the Cholesky factor of M (its lower
-    triangle) Jacobi-scaled to a unit diagonal S: n trace(S^-1) bounds the condition
-    number from above (by at most a factor of n^2), and is NaN or inf where M is not
-    positive definite to rounding. The paper's parameters are vec(H)[:8] / vec(H)[8]
-    with H = T_image^-1 H_n T_floor (h22 = vec(H)[8] is the factor between normalized and
+    cov_n = factor Psi M^-1 Psi^T (Psi = d theta_n / d theta, I or the inverse's
+    derivative), with M^-1 from the Cholesky factor of M (its lower triangle)
+    Jacobi-scaled to a unit diagonal S: n trace(S^-1) bounds the condition number from
+    above (by at most a factor of n^2), and is NaN or inf where M is not positive
+    definite to rounding. The paper's parameters are vec(H)[:8] / vec(H)[8] with
+    H = T_image^-1 H_n T_floor (h22 = vec(H)[8] is the factor between normalized and
     paper depths), and their covariance Phi cov_n Phi^T with Phi their derivative. One
-    evaluation (~3000 instructions, a few microseconds) replaces ~30 small numpy calls
-    that cost several times as much.
+    evaluation (~2000-4000 instructions, a few microseconds) replaces ~30 small numpy
+    calls that cost several times as much.
     """
     import casadi as ca
 
     # casadi reads the (row-major) numpy matrices column by column: transpose them.
     M = ca.SX.sym("information", 8, 8).T
     factor = ca.SX.sym("factor")
-    theta_n = ca.SX.sym("theta_n", 8)
+    theta, theta_n = ca.SX.sym("theta", 8), ca.SX.sym("theta_n", 8)
     T_image, T_floor = ca.SX.sym("T_image", 3, 3).T, ca.SX.sym("T_floor", 3, 3).T
-    inputs = [M.T, factor, theta_n, T_image.T, T_floor.T]
     Z, condition = _sx_inverse_factor(M)  # M^-1 = Z^T Z
     Z = Z * ca.sqrt(factor)
-    if with_psi:
-        Psi = ca.SX.sym("Psi", 8, 8).T
-        inputs.append(Psi.T)
-        Z = ca.mtimes(Z, Psi.T)
-    theta, h22, Phi = _sx_paper_parameters(theta_n, T_image, T_floor)
+    if inverse:
+        inverse_n, _ = _sx_inverse(theta)
+        Z = ca.mtimes(Z, ca.jacobian(inverse_n, theta).T)
+    paper, h22, Phi = _sx_paper_parameters(theta_n, T_image, T_floor)
     Y = ca.mtimes(Z, Phi.T)
-    output = ca.vertcat(ca.vec(_sx_gram(Z)), theta, ca.vec(_sx_gram(Y)), h22, condition)
-    return ca.Function("propagation", inputs, [output])
+    output = ca.vertcat(ca.vec(_sx_gram(Z)), paper, ca.vec(_sx_gram(Y)), h22, condition, theta_n)
+    if inverse:
+        output = ca.substitute(output, theta_n, inverse_n)
+    else:
+        output = ca.substitute(output, theta_n, theta)
+    return ca.Function("propagation", [M.T, factor, theta, T_image.T, T_floor.T], [output])
 
 
 def _sx_paper_parameters(theta_n, T_image, T_floor):
@@ -592,20 +596,22 @@ def _whiten(points: np.ndarray, spread, padded: int) -> tuple[np.ndarray, np.nda
     """Affine whitening of N points (N, 2): T (3, 3) and the points after it, padded to
     `padded` rows with copies of the first (the layout the casadi kernel reads).
 
-    `spread` is (centroid, scatter (s00, s01, s11)), floats, as the validation of the
-    correspondences computed it. W is the inverse Cholesky factor of the points'
-    covariance (W C W^T = I): the conditioning of :func:`floorcal.exact.normalize_points`
-    (which differs from it by a rotation) in closed form, at a fraction of its cost.
-    Centring first keeps the digits that W @ x - W @ centroid would cancel.
+    `spread` is (centroid, scatter (s00, s01, s11), the centred points (2, N) or None),
+    as the validation of the correspondences computed it. W is the inverse Cholesky
+    factor of the points' covariance (W C W^T = I): the conditioning of
+    :func:`floorcal.exact.normalize_points` (which differs from it by a rotation) in
+    closed form, at a fraction of its cost. Centring first keeps the digits that
+    W @ x - W @ centroid would cancel.
     """
-    (cx, cy), (s00, s01, s11) = spread
+    (cx, cy), (s00, s01, s11), centred = spread
     n = len(points)
     l00 = 1.0 / math.sqrt(s00 / n)
     l11 = 1.0 / math.sqrt((s11 - s01 * s01 / s00) / n)
     l10 = -s01 / s00 * l11
     T = np.array([[l00, 0.0, -l00 * cx], [l10, l11, -l10 * cx - l11 * cy], [0.0, 0.0, 1.0]])
     whitened = np.empty((padded, 2))
-    np.matmul(points - np.array([cx, cy]), T[:2, :2].T, out=whitened[:n])
+    centred = points - np.array([cx, cy]) if centred is None else centred.T
+    np.matmul(centred, T[:2, :2].T, out=whitened[:n])
     whitened[n:] = whitened[0]
     return T, whitened
 
@@ -616,11 +622,6 @@ def _affine_inverse(T: np.ndarray) -> np.ndarray:
     det = a * e - b * d
     ia, ib, id_, ie = e / det, -b / det, -d / det, a / det
     return np.array([[ia, ib, -ia * c - ib * f], [id_, ie, -id_ * c - ie * f], [0.0, 0.0, 1.0]])
-
-
-def _kron3(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Kronecker product of two 3x3 matrices (numpy.kron, without its overhead)."""
-    return (A[:, None, :, None] * B[None, :, None, :]).reshape(9, 9)
 
 
 def _whitening(cov: np.ndarray) -> np.ndarray:
@@ -650,19 +651,16 @@ def _inverse_2x2(M: np.ndarray) -> np.ndarray:
     return inverse
 
 
-def _propagate(problem: _Problem, information: np.ndarray, factor: float, theta_n: np.ndarray,
-               Psi: np.ndarray | None = None):
+def _propagate(problem: _Problem, information: np.ndarray, factor: float, theta: np.ndarray,
+               inverse: bool = False):
     """The covariances of a fit from its information (:func:`_propagation_function`).
 
-    Returns cov_n (8, 8), the paper's parameters (8,), their covariance (8, 8), h22 and
-    the condition bound of `information` (compare with _MAX_CONDITION)."""
-    out = np.empty(138)
-    arguments = [np.ascontiguousarray(information), float(factor), np.ascontiguousarray(theta_n),
-                 problem.T_image, problem.T_floor]
-    if Psi is not None:
-        arguments.append(np.ascontiguousarray(Psi))
-    _run(_propagation_function(Psi is not None), arguments, [out])
-    return out[:64].reshape(8, 8), out[64:72], out[72:136].reshape(8, 8), float(out[136]), float(out[137])
+    Returns cov_n (8, 8), the paper's parameters (8,), their covariance (8, 8), h22, the
+    condition bound of `information` (compare with _MAX_CONDITION) and theta_n (8,)."""
+    out = _call(_propagation_function(inverse), information, float(factor), theta, problem.T_image,
+                problem.T_floor).copy()
+    return (out[:64].reshape(8, 8), out[64:72], out[72:136].reshape(8, 8), float(out[136]), float(out[137]),
+            out[138:])
 
 
 def _rho(loss: str, z: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -687,37 +685,33 @@ def _truncated_chi2_mean(t: float) -> float:
 
 def _dlt_system(x: np.ndarray, p: np.ndarray) -> np.ndarray:
     """M^T M of the DLT equations M h = 0 (h the 3x3 matrix, row by row)."""
-    # The rows are (u, 0, -p u) and (0, u, -q u) with u = (x, y, 1): all of M^T M
-    # follows from the Gram matrix of (u, p u, q u), half the size of M's.
+    # The rows are (u, 0, -p u) and (0, u, -q u) with u = (x, y, 1), so M^T M is made of
+    # the sums S_k = sum w_k u u^T for the weights w = 1, p, q, p^2 + q^2 (3x3 blocks
+    # [[S_0, 0, -S_1], [0, S_0, -S_2], [-S_1, -S_2, S_3]]). They are one product of
+    # the rows w_k u_i (12, N) with u (N, 3); rows of N numbers keep numpy's loops long.
     n = len(x)
-    U = np.empty((n, 3, 3))
-    U[:, 0, :2] = x
-    U[:, 0, 2] = 1.0
-    np.multiply(U[:, :1], p[:, :, None], out=U[:, 1:])
-    U = U.reshape(n, 9)
-    G = (U.T @ U).ravel()
-    first, sign, second, has_second = _DLT_FROM_GRAM
-    return G[first] * sign + G[second] * has_second
+    u = np.empty((3, n))
+    u[:2], u[2] = x.T, 1.0
+    w = np.empty((4, n))
+    w[0], w[1:3] = 1.0, p.T
+    np.add(w[1] * w[1], w[2] * w[2], out=w[3])
+    S = (w[:, None, :] * u).reshape(12, n) @ u.T
+    return S.ravel()[_DLT_FROM_SUMS] * _DLT_SIGNS
 
 
-def _dlt_from_gram():
-    """Index tables that assemble M^T M from the Gram matrix G of (u, p u, q u):
-    M^T M = [[G00, 0, -G01], [0, G00, -G02], [-G10, -G20, G11 + G22]] in 3x3 blocks
-    Gij. Indices into G's 81 entries of the first block with its sign (0 where M^T M is
-    0), and of the second (G22, in the last diagonal block only) with its weight."""
-    first, sign = np.zeros((9, 9), dtype=int), np.zeros((9, 9))
-    second, has_second = np.zeros((9, 9), dtype=int), np.zeros((9, 9))
+def _dlt_from_sums():
+    """Index table into the 36 entries of the sums S (4 x 3x3, :func:`_dlt_system`) that
+    assembles M^T M (9x9), and the signs (0 where M^T M is 0)."""
+    index, sign = np.zeros((9, 9), dtype=int), np.zeros((9, 9))
     a, b = np.indices((3, 3))
-    for (i, j), (gi, gj, s) in {(0, 0): (0, 0, 1), (1, 1): (0, 0, 1), (0, 2): (0, 1, -1), (1, 2): (0, 2, -1),
-                                (2, 0): (1, 0, -1), (2, 1): (2, 0, -1), (2, 2): (1, 1, 1)}.items():
-        first[3 * i + a, 3 * j + b] = (3 * gi + a) * 9 + 3 * gj + b
+    for (i, j), (k, s) in {(0, 0): (0, 1), (1, 1): (0, 1), (0, 2): (1, -1), (2, 0): (1, -1),
+                           (1, 2): (2, -1), (2, 1): (2, -1), (2, 2): (3, 1)}.items():
+        index[3 * i + a, 3 * j + b] = 9 * k + 3 * a + b
         sign[3 * i + a, 3 * j + b] = s
-    second[6 + a, 6 + b] = (6 + a) * 9 + 6 + b
-    has_second[6 + a, 6 + b] = 1.0
-    return first, sign, second, has_second
+    return index, sign
 
 
-_DLT_FROM_GRAM = _dlt_from_gram()
+_DLT_FROM_SUMS, _DLT_SIGNS = _dlt_from_sums()
 
 
 _UNDETERMINED = (
@@ -748,26 +742,45 @@ def _dlt(x: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def _invert(theta: np.ndarray):
     """Parameters of the inverse map (both normalized so H[2, 2] = 1), with the Jacobian,
-    and H[2, 2] of the inverse matrix before the normalization.
-
-    d(G^-1) = -G^-1 dG G^-1, i.e. vec(dH) = -(H (x) H^T) vec(dG); then the scaling.
-    """
-    H = _inverse_3x3(np.concatenate((theta, _ONE)).reshape(3, 3))
-    D = -_kron3(H, H.T)[:, :8]
-    h22 = float(H[2, 2])
-    inverse = H.reshape(9)[:8] / h22
-    return inverse, (D[:8] - inverse[:, None] * D[8]) / h22, h22
+    and H[2, 2] of the inverse matrix before the normalization (:func:`_inverse_function`)."""
+    out = _call(_inverse_function(), theta)
+    out = out.copy()  # the buffer is the next call's
+    return out[:8], out[8:72].reshape(8, 8), float(out[72])
 
 
-def _inverse_3x3(M: np.ndarray) -> np.ndarray:
-    """Inverse of a 3x3 matrix by its adjugate, in floats (a fifth of numpy.linalg.inv's
-    cost); the fit's matrices are normalized, so the adjugate loses no digits."""
-    (a, b, c), (d, e, f), (g, h, i) = M.tolist()
-    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+@lru_cache(maxsize=None)
+def _inverse_function():
+    """casadi function: normalized parameters theta (8) -> one vector: those of the inverse
+    map (8), their derivative d inverse / d theta (8x8, row by row) and H[2, 2] of the
+    inverse matrix before the normalization (:func:`_sx_inverse`). One evaluation
+    replaces ~15 small numpy calls."""
+    import casadi as ca
+
+    theta = ca.SX.sym("theta", 8)
+    inverse, h22 = _sx_inverse(theta)
+    return ca.Function("inverse", [theta], [ca.vertcat(inverse, ca.vec(ca.jacobian(inverse, theta).T), h22)])
+
+
+def _sx_inverse(theta):
+    """SX: the normalized parameters (8) of the inverse map of normalized parameters theta
+    (8), and H[2, 2] of the inverse matrix H = G^-1 before the normalization (G = [theta,
+    1] as 3x3). H is the adjugate over the determinant: the fit's matrices are
+    normalized, so the adjugate loses no digits."""
+    import casadi as ca
+
+    (a, b, c), (d, e, f), (g, h) = (theta[0], theta[1], theta[2]), (theta[3], theta[4], theta[5]), (theta[6], theta[7])
+    A, B, C = e - f * h, f * g - d, d * h - e * g
     det = a * A + b * B + c * C
-    return np.array([[A, c * h - b * i, b * f - c * e],
-                     [B, a * i - c * g, c * d - a * f],
-                     [C, b * g - a * h, a * e - b * d]]) / det
+    H = ca.vertcat(A, c * h - b, b * f - c * e, B, a - c * g, c * d - a * f,
+                   C, b * g - a * h, a * e - b * d) / det  # row by row
+    return H[:8] / H[8], H[8]
+
+
+def _inverse_h22(theta: np.ndarray) -> float:
+    """H[2, 2] of the inverse matrix of normalized parameters theta (:func:`_sx_inverse`),
+    in floats."""
+    a, b, c, d, e, f, g, h = theta.tolist()
+    return (a * e - b * d) / (a * (e - f * h) + b * (f * g - d) + c * (d * h - e * g))
 
 
 def _batch_apply(theta: np.ndarray, points: np.ndarray):
@@ -1061,9 +1074,8 @@ def _damped_step(G: np.ndarray, lam: float) -> tuple[np.ndarray, float, float]:
     """The Marquardt step at damping `lam`, its predicted decrease of the cost, and the
     smallest pivot of the damped matrix's Cholesky factorization
     (:func:`_step_function`)."""
-    out = np.empty(10)
-    _run(_step_function(), (G, lam), (out,))
-    return out[:8], float(out[8]), float(out[9])
+    out = _call(_step_function(), G, lam)
+    return out[:8].copy(), float(out[8]), float(out[9])
 
 
 def _with_z(state: _State, scale2: float) -> _State:
@@ -1713,7 +1725,7 @@ def fit_map(correspondences: Correspondences, *, loss: str = "linear",
         if abs(scale2 / solver_scale2 - 1.0) < 0.01:
             break
     if estimate and not robust:
-        scale2 = float(state.z[:n].sum()) / (2 * n - 8) if n > 4 else math.nan
+        scale2 = state.cost / (2 * n - 8) if n > 4 else math.nan  # the cost is sum(z)
     return _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
 
 
@@ -1725,19 +1737,17 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
     z = state.z[:n] * rescale if rescale != 1.0 else state.z[:n]
     X_n = state.X[:n] if problem.model == "both" else problem.xy  # the true floor points
     if problem.forward:
-        theta_f, Psi = state.theta, None
-        depth = X_n @ theta_f[6:] + 1.0
+        depth = X_n @ state.theta[6:] + 1.0
     else:
-        theta_f, Psi, h22 = _invert(state.theta)  # Psi: d theta_f / d theta (solved)
         # The floor points seen at the pixels, x = g(p), have the depths 1 / (h22 w(p)),
         # w the solved map g's depth at the pixel: the same signs as h22 w(p).
-        depth = (problem.pq @ state.theta[6:] + 1.0) * h22
-    front_n, in_front = _in_front(depth)
-    if not robust:
+        depth = (problem.pq @ state.theta[6:] + 1.0) * _inverse_h22(state.theta)
+    front_n, in_front, every = _in_front(depth)
+    if not (robust or every):
         _refuse_points_behind(in_front)
-    inliers = (z <= OUTLIER_CHI2) & in_front
+    inliers = z <= OUTLIER_CHI2 if every else (z <= OUTLIER_CHI2) & in_front
     information, factor = _information(problem, state, inliers, loss, solver_scale2, scale2, robust)
-    propagated = _propagate(problem, information, factor, theta_f, Psi)
+    *propagated, theta_f = _propagate(problem, information, factor, state.theta, not problem.forward)
     if not propagated[-1] < _MAX_CONDITION:
         raise DegenerateGeometryError(_UNDETERMINED)
     convergence = Convergence(state.iterations, state.evaluations, state.cost * rescale,
@@ -1763,13 +1773,15 @@ def _assemble(corr, problem, theta_n, propagated, chi2, inliers, front_n, X_n, l
     )
 
 
-def _in_front(depth: np.ndarray) -> tuple[float, np.ndarray]:
-    """The sign of the normalized depth in front of the camera (that of most points), and
-    which points (N,) are in front."""
+def _in_front(depth: np.ndarray) -> tuple[float, np.ndarray, bool]:
+    """The sign of the normalized depth in front of the camera (that of most points),
+    which points (N,) are in front, and whether all are."""
     positive = depth > 0
-    if 2 * np.count_nonzero(positive) >= len(depth):
-        return 1.0, positive
-    return -1.0, depth < 0
+    count = np.count_nonzero(positive)
+    if 2 * count >= len(depth):
+        return 1.0, positive, count == len(depth)
+    negative = depth < 0
+    return -1.0, negative, bool(negative.all())
 
 
 def _refuse_points_behind(in_front: np.ndarray) -> None:
@@ -1972,7 +1984,7 @@ def cramer_rao_bound(true_map: ProjectiveMap, floor_xy, *, sigma_px=None, sigma_
     if problem.cov_floor is not None:
         C = C + A @ problem.cov_floor @ np.swapaxes(A, -1, -2)
     information = (np.swapaxes(J, -1, -2) @ _inverse_2x2(C) @ J).sum(axis=0)
-    cov_n, _, covariance, _, condition = _propagate(problem, information, 1.0, theta_n)
+    cov_n, _, covariance, _, condition, _ = _propagate(problem, information, 1.0, theta_n)
     if not condition < _MAX_CONDITION:
         raise DegenerateGeometryError(_UNDETERMINED)
     return CramerRaoBound(true_map, corr.floor_xy, covariance, theta_n, cov_n, problem.T_floor, problem.T_image)
