@@ -2504,28 +2504,42 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
 # globally). A doubtful corner is dropped rather than kept.
 
 # Neighbours: the corners within this many cells (Chebyshev distance), at least
-# _CHECK_MIN_NEIGHBOURS of them (else the window widens once, else the corner goes).
+# _CHECK_MIN_NEIGHBOURS of them on three lines of each family; first those off the
+# corner's own two lines (a row slid by a few pixels would support its own corners,
+# and bend the prediction of the good row beside it more than its own), the window
+# widened once where they are too few; then, at a narrow strip of lattice, with its own
+# lines too; else the corner goes.
 _CHECK_RADIUS = 2
 _CHECK_MIN_NEIGHBOURS = 8
+_CHECK_WINDOWS = ((False, _CHECK_RADIUS), (False, _CHECK_RADIUS + 1),
+                  (True, _CHECK_RADIUS), (True, _CHECK_RADIUS + 1))
 # A corner goes when its squared Mahalanobis distance from its neighbours' prediction
 # exceeds this (chi-square with 2 dof: p = 3e-4), in units of the median over the
 # lattice when the stated covariances turn out too small (JPEG's correlated noise).
 _CHECK_CHI2 = 16.0
+# ... and only when it is also this far (px) from that prediction: real corners'
+# errors have heavier tails than a Gaussian (JPEG blocks, print texture: 0.3-0.6 px
+# beside a median of 0.1 px on photos of a printed board), while a corner misplaced
+# onto another feature, or pulled by an occluder, is pixels off.
+_CHECK_NEIGHBOUR_MIN_PX = 1.0
 # ... or when it is too far from the whole lattice's homography: beyond 5 robust
 # standard deviations of the corners' distances from it (chi-square, 2 dof: p = 4e-6)
-# and beyond 3 % of a cell and 1 px (a slipped index is a cell off, a row slid onto a
-# wall's foot a fifth of one).
+# and beyond 3 % of a cell and 2 px (a slipped index is a cell off, a row slid onto a
+# wall's foot a fifth of one; a real lens bends a board's rim rows 1-1.5 px from the
+# homography of all).
 _CHECK_GLOBAL_SIGMAS = 5.0
 _CHECK_GLOBAL_CELLS = 0.03
-_CHECK_GLOBAL_MIN_PX = 1.0
+_CHECK_GLOBAL_MIN_PX = 2.0
 
 
 def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, alive: np.ndarray,
-                           radius: int):
+                           radius: int, which: np.ndarray | None = None, own_lines: bool = True):
     """Each corner's position (N, 2) predicted by the homography of its alive neighbours
     within `radius` cells (weighted least squares on their pixel errors: a DLT, then two
     Gauss-Newton steps), and the prediction's covariance (N, 2, 2) from that fit; NaN
-    where there are fewer than _CHECK_MIN_NEIGHBOURS."""
+    where there are fewer than _CHECK_MIN_NEIGHBOURS, and for the corners not in
+    `which` (N,) bool (default all). Without `own_lines`, the neighbours on the corner's
+    own two lattice lines are left out (a slid row does not support its own corners)."""
     n = len(ij)
     pred = np.full((n, 2), np.nan)
     pcov = np.full((n, 2, 2), np.nan)
@@ -2534,7 +2548,7 @@ def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, aliv
     table = np.full(tuple(size), -1)
     table[tuple((ij[alive] - lo).T)] = np.flatnonzero(alive)
     d = np.array([(a, b) for a in range(-radius, radius + 1) for b in range(-radius, radius + 1)
-                  if (a, b) != (0, 0)], float)
+                  if (a, b) != (0, 0) and (own_lines or (a != 0 and b != 0))], float)
     k = ij[:, None, :] - lo + d[None].astype(int)
     nb = table[k[..., 0], k[..., 1]]  # (n, K) neighbour index or -1
     have = nb >= 0
@@ -2542,7 +2556,8 @@ def _neighbour_predictions(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray, aliv
     # of points do not fix a homography).
     spans = [np.stack([(have & (d[None, :, axis] == v)).any(axis=1) for v in range(-radius, radius + 1)],
                       axis=1).sum(axis=1) for axis in (0, 1)]
-    sel = np.flatnonzero((have.sum(axis=1) >= _CHECK_MIN_NEIGHBOURS) & (spans[0] >= 3) & (spans[1] >= 3))
+    enough = (have.sum(axis=1) >= _CHECK_MIN_NEIGHBOURS) & (spans[0] >= 3) & (spans[1] >= 3)
+    sel = np.flatnonzero(enough if which is None else enough & which)
     if len(sel) == 0:
         return pred, pcov
     have, nb = have[sel], np.where(have[sel], nb[sel], 0)
@@ -2630,24 +2645,32 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
                 break
             alive[sel[np.argmax(off / bound)]] = False
 
-    def judged(source):
-        """z2 (N,) of every alive corner against the neighbours in `source`, and which
-        corners had enough of them (the window widens once where they are too few)."""
-        pred, pcov = _neighbour_predictions(ij, pq, cov, source, _CHECK_RADIUS)
-        missing = alive & ~np.isfinite(pred).all(axis=1)
-        if missing.any():
-            wide, wcov = _neighbour_predictions(ij, pq, cov, source, _CHECK_RADIUS + 1)
-            pred[missing], pcov[missing] = wide[missing], wcov[missing]
+    pred, pcov = np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan)
+    stale = alive.copy()
+
+    def judged():
+        """z2 (N,) of every alive corner against its alive neighbours, which corners had
+        enough of them (the window widens once where they are too few), and the distance
+        (px) from the prediction. Only the `stale` predictions are computed again (those
+        with a corner gone within reach)."""
+        fresh, fcov = np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan)
+        for own_lines, radius in _CHECK_WINDOWS:
+            missing = stale & alive & ~np.isfinite(fresh).all(axis=1)
+            if not missing.any():
+                break
+            more, mcov = _neighbour_predictions(ij, pq, cov, alive, radius, missing, own_lines)
+            fresh[missing], fcov[missing] = more[missing], mcov[missing]
+        pred[stale], pcov[stale] = fresh[stale], fcov[stale]
         checked = alive & np.isfinite(pred).all(axis=1)
         r = np.where(checked[:, None], pq - pred, 0.0)
         total = np.where(checked[:, None, None], cov + pcov, np.eye(2))
-        return np.einsum("na,nab,nb->n", r, _inverse(total), r), checked
+        return np.einsum("na,nab,nb->n", r, _inverse(total), r), checked, np.linalg.norm(r, axis=1)
 
     while alive.sum() > 0:
-        z2, checked = judged(alive)
+        z2, checked, off = judged()
         alone = alive & ~checked
         scale = max(1.0, float(np.median(z2[checked])) / 1.386) if checked.any() else 1.0
-        bad = checked & (z2 > _CHECK_CHI2 * scale)
+        bad = checked & (z2 > _CHECK_CHI2 * scale) & (off > _CHECK_NEIGHBOUR_MIN_PX)
         # Far beyond the bound, several go at once, but only each the worst among its
         # neighbours: a good corner beside bad ones is predicted from them, and is judged
         # again once they are gone.
@@ -2657,6 +2680,9 @@ def _consistent(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> np.ndarray:
         if not drop.any():
             break
         alive &= ~drop
+        # A prediction reaches _CHECK_RADIUS + 1 cells (the widened window).
+        reach = np.abs(ij[:, None, :] - ij[drop][None]).max(axis=2) <= _CHECK_RADIUS + 1
+        stale = alive & reach.any(axis=1)
     whole_lattice()
     return alive
 
