@@ -15,9 +15,9 @@ sign vectors:
 The machine is shared with other work, so every timing is the median of several runs
 (floorcal: 5, peers: 3 on the small frame, 1 on the large one), and the numbers are noisy;
 the load average at the start and end is recorded with them.
-floorcal runs on all cores (two threads here): its CPU time is recorded beside the wall
-time, and is about twice the wall time when the machine is otherwise idle. Peak memory is
-numpy's traced allocation during one run (tracemalloc).
+floorcal runs on one core (see bounds._BLOCK_PIXELS for why); its CPU time is recorded
+beside the wall time. Peak memory is numpy's traced allocation during one run
+(tracemalloc).
 
 Run from the repository root: python benchmarks/bench_error_field.py
 """

@@ -30,8 +30,6 @@ corners, and pixels are counted from its top-left corner inside the formulas.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,10 +71,12 @@ _INF_KEY = 0x7F800000  # float32 inf; keys at or above it mark pixels with no fi
 # the reported vector only between vectors that tie to that accuracy.
 LINEAR_RTOL = 1e-5
 # Pixels per block of work: small enough that a block's float32 buffers (about 1 MB)
-# stay in the 2 MB L2 cache, large enough that numpy's per-call overhead and the
-# interpreter lock stay small beside the arithmetic. Measured on a 1920 x 1080 frame
-# with two threads: 2^14 pixels takes the least CPU time (2.2-2.6 s), 2^16 a third more
-# and 2^17 60 % more.
+# stay in the 2 MB L2 cache, large enough that numpy's per-call overhead stays small
+# beside the arithmetic. Measured on a 1920 x 1080 frame: 2^14 pixels takes 2.05 s,
+# 2^13 2.2 s, 2^16 3.0 s. The blocks run one after another: on this 2-core machine two
+# threads took 1.6-2.4x the time of one (each numpy call on a block lasts microseconds,
+# and handing the interpreter lock back and forth at that rate costs more than the
+# second core gives; blocks large enough to amortize it no longer fit the cache).
 _BLOCK_PIXELS = 1 << 14
 
 
@@ -686,15 +686,9 @@ def _blocks(nq: int, npix: int) -> list[tuple[int, int]]:
 
 
 def _run_blocks(work, blocks) -> None:
-    """Run ``work(i0, i1)`` on every block of rows, on all cores (numpy releases the GIL)."""
-    workers = min(len(blocks), os.cpu_count() or 1)
-    if workers <= 1:
-        for i0, i1 in blocks:
-            work(i0, i1)
-        return
-    with ThreadPoolExecutor(workers) as pool:
-        for _ in pool.map(lambda block: work(*block), blocks):
-            pass
+    """Run ``work(i0, i1)`` on every block of rows (see _BLOCK_PIXELS for why serially)."""
+    for i0, i1 in blocks:
+        work(i0, i1)
 
 
 def _grid_axes(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1008,10 +1002,10 @@ def error_field(quad, frame, *, delta: float = 1.0, rect=None, method: str = "ex
     vertices move by ``delta * s``, the closed form gives the perturbed map, and each
     pixel's floor point under it is compared with the true one. It is computed as three
     linear forms u, v, w per map over blocks of rows, in float32 on the differences from
-    the nominal forms and on all cores, and each pixel's winning vector is evaluated again
-    in float64 (the reported maxima may fall short by ``SCAN_RTOL`` relative where two
-    vectors nearly tie). A 1920 x 1080 frame costs about 2.4 s of CPU time, the linearized
-    field about 0.2 s (benchmarks/bench_error_field.py).
+    the nominal forms, and each pixel's winning vector is evaluated again in float64 (the
+    reported maxima may fall short by ``SCAN_RTOL`` relative where two vectors nearly
+    tie). A 1920 x 1080 frame takes about 2 s, the linearized field about 0.15 s
+    (benchmarks/bench_error_field.py).
 
     Examples
     --------
