@@ -38,6 +38,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .errors import CornerDetectionError, InputError
+from .images import read_image
 from .projective import ProjectiveMap
 
 #: Corner models floorcal recognizes, by the look of the image at a lattice corner.
@@ -68,15 +69,7 @@ def _load_gray(image) -> tuple[np.ndarray, tuple[int, ...], str | None]:
     source = None
     if isinstance(image, (str, os.PathLike)):
         source = os.fspath(image)
-        if not os.path.exists(source):
-            raise InputError(f"no such image file: {source}")
-        if os.path.isdir(source):
-            raise InputError(f"{source} is a folder, not an image file")
-        array = cv2.imread(source, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
-        if array is None:
-            raise InputError(
-                f"cannot read {source} as an image (OpenCV reads PNG, JPEG, TIFF, BMP, ...)"
-            )
+        array = read_image(source)
     else:
         try:
             array = np.asarray(image)
@@ -2180,9 +2173,6 @@ def _to_lattice(H: np.ndarray, pq: np.ndarray) -> np.ndarray:
     return _apply(np.linalg.inv(H), pq)
 
 
-_DEBUG = None
-
-
 def _final_level(feat: _Feature) -> int:
     """The finest level corners are refined at: one finer than the candidates' level of
     an image over 1024 px (a 12 MP photo's level 1 locates a corner to hundredths of its
@@ -2263,9 +2253,6 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             ok &= corr >= max(settings.min_correlation, med - margin)
         if x_corners and ok.any():
             ok[ok] = _x_corners(feat.pyr, H, ref.x[ok])
-        if _DEBUG is not None:
-            _DEBUG.append(dict(front=front, ref=ref, x0=x0, corr=corr, med=med, margin=margin, local=local,
-                               contrast_min=settings.min_contrast_ratio * float(np.median(contrasts)), ok=ok.copy(), H=H))
         grid.set(front[ok], _ACCEPTED, ref.pq[ok])
         grid.set(front[~ok], _REJECTED)
         if feat.model == "point":
@@ -2463,7 +2450,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         # features taking turns.
         t = time.perf_counter()
         cand, trees, ranked = candidates((0, 1))
-        diagnostics["candidates"] = int(len(cand.pq))
+        diagnostics["candidates"] = len(cand.pq)
         queues = [[(feat, int(k)) for k in ranked] for feat in features.values()]
         attempts = [item for pair in zip(*queues) for item in pair]
         budget = search.tried + settings.max_seed_attempts
@@ -2964,7 +2951,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     grid_ij, H_grid = _floor_frame(ij, pq, H, shape)
     order = np.lexsort((grid_ij[:, 1], grid_ij[:, 0]))
     kind = _kind(pyr, best, H, ij)
-    diagnostics.update({"corners": int(len(ij)), "feature": feat.kind, "rounds": int(best.rounds),
+    diagnostics.update({"corners": len(ij), "feature": feat.kind, "rounds": int(best.rounds),
                         "x_corners": bool(best.x_corners),
                         "time_total_s": time.perf_counter() - start})
     return GridCorners(
