@@ -315,3 +315,44 @@ def test_consistency_drops_a_slid_edge_row_alone(shift_px, good_lost):
     alive = _consistent(ij, pq, cov)
     assert not alive[row].any()
     assert (~alive[~row]).sum() <= good_lost
+
+
+def test_foreign_edge_cuts_the_arm_beyond_it_and_the_pairs_beside_the_line():
+    from floorcal.corners import _ARM_ALONG, _ARM_PAIRS, _CUT_KEEP, _CUT_KEEP_ACROSS, _cut_foreign_edges
+
+    T, P = _ARM_ALONG, _ARM_PAIRS
+    rng = np.random.default_rng(4)
+    noise = 0.01
+    shape = (1, 4, T, P)  # corner, arm (arms 0 and 1 are line i's), stretch along, pair across
+    e = rng.normal(0.0, noise, shape)
+    value = rng.normal(0.0, 0.2, shape)  # the profile's variance sets the scale of a fit
+    f0 = np.repeat([True, True, False, False], T * P)
+    inside = np.ones(shape, bool)
+    w = np.ones(shape)
+    flat = lambda a: a.reshape(1, -1)  # noqa: E731
+    var_a = value.reshape(1, 4, -1).var(axis=2) + (2 * noise) ** 2
+    args = (flat(value), flat(inside).astype(float), f0, var_a, noise)
+    # Clean arms keep every sample.
+    assert (_cut_foreign_edges(flat(w), flat(e), *args) == 1.0).all()
+    # A chair leg across arm 2 from its 6th stretch on: the arm ends there, but for
+    # a bad stretch in the middle of arm 3 (the line goes on beyond it).
+    bad = e.copy()
+    bad[0, 2, 5:] += 1.0
+    bad[0, 3, 4] += 1.0
+    # A wall's foot beside line i, along it: its outer two offsets on both of its arms.
+    bad[0, :2, :, 4:] += 1.0
+    out = _cut_foreign_edges(flat(w), flat(bad), *args).reshape(shape)
+    assert (out[0, 2, 5:] == 0).all() and (out[0, 2, :5] == 1).all()
+    assert (out[0, 3] == 1).all()
+    assert (out[0, :2, :, 4:] == 0).all() and (out[0, :2, :, :4] == 1).all()
+    assert _CUT_KEEP <= 5 and _CUT_KEEP_ACROSS <= 4
+
+
+def test_wall_foot_corners_kept(suite):
+    # 52-tiles-moderate: a row of corners a few px from the skirting's foot, whose arms
+    # cross it (0.676 of the visible corners found before the foreign-edge cut).
+    r = render(**suite["52-tiles-moderate"])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0 and s["wrong_index"] == 0
+    assert s["found"] >= 0.7

@@ -597,7 +597,7 @@ def _inverse(A: np.ndarray) -> np.ndarray:
 def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
             target: float = 12.0, samples: int = 24, iterations: int = 4,
             level: int | None = None, max_radius_px: float = np.inf,
-            prior_cells=None, prior_x=None, line_scale_px=None) -> _Refined:
+            prior_cells=None, prior_x=None, line_scale_px=None, foreign_edges: bool = False) -> _Refined:
     """Move each corner to the centre of symmetry of the floor pattern around it.
 
     The floor pattern is symmetric under a half turn about each lattice corner x: the
@@ -630,6 +630,11 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     line_scale_px : (N, 2) array, optional
         For the arms models: each line's scale (level-0 px), which sets the profile's
         extent across it.
+    foreign_edges : bool
+        For the arms models: leave out the samples beyond an edge that is not one of
+        the corner's lines (_cut_foreign_edges). The final refinement only: during
+        growth the predictions are a cell's tenth off, and a stretch that fits badly
+        is as often the line not yet found as an occluder.
 
     Notes
     -----
@@ -646,7 +651,7 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     if feat.model != "point":
         return _refine_arms(feat, H, x0, target=target, iterations=iterations, level=level,
                             max_radius_px=max_radius_px, prior_cells=prior_cells, prior_x=prior_x,
-                            line_scale_px=line_scale_px)
+                            line_scale_px=line_scale_px, foreign_edges=foreign_edges)
     n = len(x0)
     out = _Refined(np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full(n, np.inf),
                    np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool))
@@ -810,14 +815,61 @@ _ARM_TURN_SIGMA = 0.05
 # profile variance, and at least _ARM_DROP_MIN) is left out.
 _ARM_DROP_RATIO = 3.0
 _ARM_DROP_MIN = 0.1
+# Foreign edges (the final refinement only): where a stretch of an arm (one of its
+# _ARM_ALONG rows of pairs) and every stretch beyond it fits _CUT_RATIO times worse than
+# the arm's median stretch (and above _ARM_DROP_MIN), the arm ends there; the
+# _CUT_KEEP innermost stretches stay. Across a line, the pairs from the first offset
+# that fits _CUT_RATIO_ACROSS times worse than the median offset (over both arms)
+# outwards are left out; the _CUT_KEEP_ACROSS innermost offsets stay.
+_CUT_RATIO = 4.0
+_CUT_KEEP = 3
+_CUT_RATIO_ACROSS = 3.0
+_CUT_KEEP_ACROSS = 2
 # Arms: (family, sign); family 0 is the line i = const (its across coordinate is i).
 _ARMS = ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0))
+
+
+def _cut_foreign_edges(w, e, value, inside, f0, var_a, noise_l):
+    """The weights `w` (m, K) of _refine_arms with the samples beyond a foreign edge
+    set to 0.
+
+    A skirting's foot where a line ends, a chair leg or a rug's border that crosses an
+    arm spoils the arm from there on (the line's two sides no longer match): the arm
+    ends at the first stretch from which every stretch outwards fits _CUT_RATIO times
+    worse than the arm's median one. An edge beside a line and along it (a wall's foot
+    a few px from the last grout line) spoils the outer pairs across the line on both
+    arms alike: they go from the first offset that fits _CUT_RATIO_ACROSS times worse
+    than the median offset. Fit: the mean squared residual over the profile's variance
+    (and the noise's), as for the arms' drop. Fewer samples leave the corner a larger
+    covariance (the sandwich form), rather than a smaller one pulled off.
+    """
+    m, K = w.shape
+    T, P = _ARM_ALONG, _ARM_PAIRS
+    for f in (0, 1):
+        sel = f0 if f == 0 else ~f0
+        ef = (inside[:, sel] * e[:, sel] ** 2).reshape(m, 2 * T, P).sum(axis=1)
+        nf = inside[:, sel].reshape(m, 2 * T, P).sum(axis=1)
+        var_f = value[:, sel].var(axis=1) + (2.0 * noise_l) ** 2
+        fit = ef / np.maximum(nf, 1.0) / var_f[:, None]  # (m, P)
+        bad = (fit > _CUT_RATIO_ACROSS * np.median(fit, axis=1, keepdims=True)) & (fit > _ARM_DROP_MIN)
+        bad[:, :_CUT_KEEP_ACROSS] = False
+        bad = np.maximum.accumulate(bad, axis=1)
+        cut = np.zeros((m, K), bool)
+        cut[:, sel] = np.broadcast_to(bad[:, None, :], (m, 2 * T, P)).reshape(m, -1)
+        w = np.where(cut, 0.0, w)
+    ek = (inside * e**2).reshape(m, 4, T, P).sum(axis=3)
+    nk = inside.reshape(m, 4, T, P).sum(axis=3)
+    fit = ek / np.maximum(nk, 1.0) / var_a[:, :, None]  # (m, arm, T)
+    bad = (fit > _CUT_RATIO * np.median(fit, axis=2, keepdims=True)) & (fit > _ARM_DROP_MIN)
+    bad[:, :, :_CUT_KEEP] = False
+    bad = np.flip(np.minimum.accumulate(np.flip(bad, axis=2), axis=2), axis=2)  # to the arm's end
+    return np.where(np.broadcast_to(bad[..., None], (m, 4, T, P)).reshape(m, K), 0.0, w)
 
 
 def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
                  iterations: int = 4, level: int | None = None,
                  max_radius_px: float = np.inf, prior_cells=None, prior_x=None,
-                 line_scale_px=None) -> _Refined:
+                 line_scale_px=None, foreign_edges: bool = False) -> _Refined:
     """Locate each corner as the crossing of its two lattice lines, each fitted to the
     profile across it on its arms (see _refine for the parameters and the result).
 
@@ -952,6 +1004,8 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
                     ratio = np.maximum(fit_a[:, a], fit_a[:, b]) / np.maximum(np.minimum(fit_a[:, a], fit_a[:, b]), 1e-12)
                     drop = (ratio > _ARM_DROP_RATIO) & (np.maximum(fit_a[:, a], fit_a[:, b]) > _ARM_DROP_MIN)
                     w = np.where(drop[:, None] & (arm[None] == worse[:, None]), 0.0, w)
+                if foreign_edges:
+                    w = _cut_foreign_edges(w, e, value, inside, f0, var_a, noise_l)
             Rw = rows * w[..., None]
             A = np.matmul(Rw.transpose(0, 2, 1), rows)
             lam = prior * spread**2
@@ -1179,7 +1233,7 @@ _SEARCH_CELL_PX = 16.0
 
 def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
                  final_level: int = 0, radius: float = 8.0, samples: int = 24,
-                 iterations: int = 3, uncertainty_px=None) -> _Refined:
+                 iterations: int = 3, uncertainty_px=None, foreign_edges: bool = False) -> _Refined:
     """Coarse to fine: refine at a coarse level, then at every finer level down to
     `final_level`, in windows of at most `radius` px of that level.
 
@@ -1216,7 +1270,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     if feat.model != "point" and uncertainty_px is not None and n:
         prior = {"prior_cells": u / np.maximum(_cell_px(J[:, 0]), 1e-9), "prior_x": x_prior,
                  "line_scale_px": widths}
-    ref = _refine(feat, H, x0, iterations=iterations, samples=samples, **prior,
+    ref = _refine(feat, H, x0, iterations=iterations, samples=samples, foreign_edges=foreign_edges, **prior,
                   level=None if uncertainty_px is None else int(start.max()),
                   target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
     if uncertainty_px is not None:
@@ -1226,6 +1280,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             if l == start.max() or len(idx) == 0:
                 continue
             sub = _refine(feat, H[idx], np.asarray(x0, float)[idx], iterations=iterations, level=int(l),
+                          foreign_edges=foreign_edges,
                           samples=samples, max_radius_px=radius * 2.0**l,
                           **{k: v[idx] for k, v in prior.items()})
             for name in _REFINED_FIELDS:
@@ -1235,7 +1290,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         idx = np.flatnonzero(start > l)
         if len(idx) == 0:
             continue
-        sub = _refine(feat, H[idx], ref.x[idx], iterations=iterations, level=l,
+        sub = _refine(feat, H[idx], ref.x[idx], iterations=iterations, level=l, foreign_edges=foreign_edges,
                       samples=samples, max_radius_px=radius * 2.0**l,
                       **{k: v[idx] for k, v in prior.items()})
         for name in _REFINED_FIELDS:
@@ -2923,7 +2978,8 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
         # finished one level finer, that level's field computed around them only.
         final = feat.base - 1
         feat = feat.with_windows(final, best.pq, radius=_WINDOW_RADIUS_PX + 2.0)
-    ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX)
+    ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX,
+                       foreign_edges=True)
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
