@@ -195,6 +195,9 @@ def suite():
     # Parquet whose plank seams make a wrong period of the block lines score best: the
     # second-best period gives the lattice.
     ("13-parquet-easy", 0.9),
+    # A row of corners a few px from the skirting's foot, whose arms cross it: 0.676
+    # of the visible corners before the final refinement cut out foreign edges.
+    ("52-tiles-moderate", 0.7),
 ])
 def test_suite_scenes_once_refused(suite, scene, min_found):
     r = render(**suite[scene])
@@ -347,12 +350,3 @@ def test_foreign_edge_cuts_the_arm_beyond_it_and_the_pairs_beside_the_line():
     assert (out[0, :2, :, 4:] == 0).all() and (out[0, :2, :, :4] == 1).all()
     assert _CUT_KEEP <= 5 and _CUT_KEEP_ACROSS <= 4
 
-
-def test_wall_foot_corners_kept(suite):
-    # 52-tiles-moderate: a row of corners a few px from the skirting's foot, whose arms
-    # cross it (0.676 of the visible corners found before the foreign-edge cut).
-    r = render(**suite["52-tiles-moderate"])
-    corners = detect_grid(r.image)
-    s = bench.score(corners.grid_ij, corners.image_pq, r)
-    assert s["wrong"] == 0 and s["wrong_index"] == 0
-    assert s["found"] >= 0.7
