@@ -199,7 +199,7 @@ def suite():
     # of the visible corners before the final refinement cut out foreign edges.
     ("52-tiles-moderate", 0.7),
 ])
-def test_suite_scenes_once_refused(suite, scene, min_found):
+def test_suite_scenes_that_once_failed(suite, scene, min_found):
     r = render(**suite[scene])
     corners = detect_grid(r.image)
     s = bench.score(corners.grid_ij, corners.image_pq, r)
