@@ -747,28 +747,8 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
             step[:, :2] *= np.minimum(1.0, 0.1 / np.maximum(norm, 1e-12))[:, None]
             xl = xl + step[:, :2]
             theta[:, 2:] += step[:, 2:]
-        wsum = w.sum(axis=1)
-        values = np.concatenate([sp[..., 0], sm[..., 0]], axis=1)
-        w2 = np.concatenate([w, w], axis=1)
-        mean = (w2 * values).sum(axis=1) / np.maximum(w2.sum(axis=1), 1e-12)
-        var = (w2 * (values - mean[:, None]) ** 2).sum(axis=1) / np.maximum(w2.sum(axis=1), 1e-12)
-        rss = (w * e**2).sum(axis=1)
-        # Residual variance per pair, then the sandwich covariance of the weighted fit.
-        k_eff = wsum**2 / np.maximum((w**2).sum(axis=1), 1e-30)
-        s2 = rss / np.maximum(wsum, 1e-30) * k_eff / np.maximum(k_eff - 6.0, 1.0)
-        B = np.matmul((rows * (w**2)[..., None]).transpose(0, 2, 1), rows)
-        cov_x = s2[:, None, None] * np.matmul(np.matmul(Ainv, B), Ainv)[:, :2, :2]
-        pq, Jc = _map(Hl, xl[:, None, :])
-        pq, Jc = pq[:, 0], Jc[:, 0]
-        cov = np.matmul(np.matmul(Jc, cov_x), Jc.transpose(0, 2, 1))
-        # Information about the position alone (in pixels): the inverse of its covariance
-        # block, without the residual scale.
-        info = _inverse(np.matmul(np.matmul(Jc, Ainv[:, :2, :2]), Jc.transpose(0, 2, 1))
-                        + 1e-30 * np.eye(2))
-        tr = info[:, 0, 0] + info[:, 1, 1]
-        det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] * info[:, 1, 0]
-        disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
-        ratio = (tr / 2 - disc) / np.maximum(tr / 2 + disc, 1e-30)
+        wsum, rss, var, cov_x, pq, cov, det, ratio = _fit_summary(
+            w, e, sp[..., 0], sm[..., 0], rows, Ainv, Hl, xl, 6)
         out.x[idx] = xl
         out.offsets[idx] = np.abs(theta[:, 2:4]).max(axis=1) / np.maximum(np.sqrt(var), 1e-12)
         out.pq[idx] = pq / scale
@@ -780,6 +760,41 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         out.valid[idx] = inside.mean(axis=1)
         out.ok[idx] = np.isfinite(xl).all(axis=1) & (det > 0) & np.isfinite(cov).all(axis=(1, 2))
     return out
+
+
+def _fit_summary(w, e, plus, minus, rows, Ainv, Hl, xl, npar):
+    """What a corner's weighted least-squares refinement reports of its final fit.
+
+    w, e (m, n): the pairs' weights and residuals; plus, minus (m, n): the feature at the
+    pairs' two ends; rows (m, n, npar) and Ainv (m, npar, npar): the fit's design and
+    inverse normal matrix; Hl, xl: the lattice-to-level homography and the corners. Returns
+    wsum, rss (m,); var (m,), the weighted variance of the feature over the window (its
+    contrast squared); cov_x (m, 2, 2), the sandwich covariance of the lattice position;
+    pq (m, 2) and cov (m, 2, 2), the corner and its covariance in level px; det and ratio
+    (m,), the determinant and eigenvalue ratio of the position's information (without
+    the residual scale: the shape of the crossing).
+    """
+    wsum = w.sum(axis=1)
+    values = np.concatenate([plus, minus], axis=1)
+    w2 = np.concatenate([w, w], axis=1)
+    mean = (w2 * values).sum(axis=1) / np.maximum(w2.sum(axis=1), 1e-12)
+    var = (w2 * (values - mean[:, None]) ** 2).sum(axis=1) / np.maximum(w2.sum(axis=1), 1e-12)
+    rss = (w * e**2).sum(axis=1)
+    # Residual variance per pair, then the sandwich covariance of the weighted fit.
+    k_eff = wsum**2 / np.maximum((w**2).sum(axis=1), 1e-30)
+    s2 = rss / np.maximum(wsum, 1e-30) * k_eff / np.maximum(k_eff - npar, 1.0)
+    B = np.matmul((rows * (w**2)[..., None]).transpose(0, 2, 1), rows)
+    cov_x = s2[:, None, None] * np.matmul(np.matmul(Ainv, B), Ainv)[:, :2, :2]
+    pq, Jc = _map(Hl, xl[:, None, :])
+    pq, Jc = pq[:, 0], Jc[:, 0]
+    cov = np.matmul(np.matmul(Jc, cov_x), Jc.transpose(0, 2, 1))
+    info = _inverse(np.matmul(np.matmul(Jc, Ainv[:, :2, :2]), Jc.transpose(0, 2, 1))
+                    + 1e-30 * np.eye(2))
+    tr = info[:, 0, 0] + info[:, 1, 1]
+    det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] * info[:, 1, 0]
+    disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
+    ratio = (tr / 2 - disc) / np.maximum(tr / 2 + disc, 1e-30)
+    return wsum, rss, var, cov_x, pq, cov, det, ratio
 
 
 # -- refinement on the arms of a corner ----------------------------------------------
@@ -1030,25 +1045,8 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             xl = xl + step[:, :2]
             turn = turn + step[:, 2:4]
             nu = nu + step[:, 4:]
-        wsum = w.sum(axis=1)
-        values = np.concatenate([sp[..., 0], sm[..., 0]], axis=1)
-        w2 = np.concatenate([w, w], axis=1)
-        mean = (w2 * values).sum(axis=1) / np.maximum(w2.sum(axis=1), 1e-12)
-        var = (w2 * (values - mean[:, None]) ** 2).sum(axis=1) / np.maximum(w2.sum(axis=1), 1e-12)
-        rss = (w * e**2).sum(axis=1)
-        k_eff = wsum**2 / np.maximum((w**2).sum(axis=1), 1e-30)
-        s2 = rss / np.maximum(wsum, 1e-30) * k_eff / np.maximum(k_eff - npar, 1.0)
-        B = np.matmul((rows * (w**2)[..., None]).transpose(0, 2, 1), rows)
-        cov_x = s2[:, None, None] * np.matmul(np.matmul(Ainv, B), Ainv)[:, :2, :2]
-        pq, Jc = _map(Hl, xl[:, None, :])
-        pq, Jc = pq[:, 0], Jc[:, 0]
-        cov = np.matmul(np.matmul(Jc, cov_x), Jc.transpose(0, 2, 1))
-        info = _inverse(np.matmul(np.matmul(Jc, Ainv[:, :2, :2]), Jc.transpose(0, 2, 1))
-                        + 1e-30 * np.eye(2))
-        tr = info[:, 0, 0] + info[:, 1, 1]
-        det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] * info[:, 1, 0]
-        disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
-        ratio = (tr / 2 - disc) / np.maximum(tr / 2 + disc, 1e-30)
+        wsum, rss, var, cov_x, pq, cov, det, ratio = _fit_summary(
+            w, e, sp[..., 0], sm[..., 0], rows, Ainv, Hl, xl, npar)
         out.x[idx] = xl
         out.line_sigma[idx] = np.sqrt(np.maximum(np.diagonal(cov_x, axis1=1, axis2=2), 0.0)) * acr_px / scale
         out.pq[idx] = pq / scale
