@@ -32,6 +32,7 @@ Planks (no lattice) must be refused: floorcal raises CornerDetectionError; OpenC
 A few 12 MP renders (4000 x 3000) of the same scenes time detection at full size.
 
 Run from the repository root: python benchmarks/bench_detect.py [--scenes 60] [--big 4]
+[--only parquet] (a subset of the scenes, for quick checks)
 Writes benchmarks/results/bench_detect.json. The machine is shared: timings are noisy,
 medians are reported.
 """
@@ -236,12 +237,21 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes", type=int, default=60)
     parser.add_argument("--big", type=int, default=4, help="12 MP renders to time")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--out", default=str(RESULTS))
+    parser.add_argument("--out", default=None, help="results file (default: benchmarks/results/"
+                        f"{RESULTS.name}; a partial --only run writes none unless given)")
+    parser.add_argument("--only", default="", help="run only the scenes whose name contains this "
+                        "(e.g. parquet, -moderate); the 12 MP renders are skipped unless --big is given")
     args = parser.parse_args(argv)
+    if args.only and "--big" not in (argv if argv is not None else sys.argv):
+        args.big = 0
+    if args.out is None and not args.only:
+        args.out = str(RESULTS)
 
     rows = []
     print(f"{'scene':28s} {'visible':>7s} | {'floorcal':>30s} | {'cv2 SB':>22s} | {'cv2 + subpix':>22s}")
     for name, kwargs in scene_suite(args.scenes, seed=0):
+        if args.only not in name:
+            continue
         r = render(**kwargs)
         gray = cv2.cvtColor(r.image, cv2.COLOR_RGB2GRAY) if r.image.ndim == 3 else r.image
         # The geometric visibility (on the floor, unoccluded, lines 3 px apart), beside
@@ -360,6 +370,8 @@ def main(argv=None) -> int:
         "scenes": [{k: ({kk: vv for kk, vv in v.items() if kk != "errors_px"} if isinstance(v, dict) else v)
                     for k, v in row.items()} for row in rows],
     }
+    if args.out is None:
+        return 0
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1, default=lambda o: None if isinstance(o, float) and not np.isfinite(o) else o) + "\n")
     print(f"\nwrote {args.out}")
