@@ -236,6 +236,7 @@ class _Feature:
         self.channels = 2 if (kind == "orientation" and H is None) else 1
         self._images: dict[int, np.ndarray] = {}
         self._samplers: dict[int, np.ndarray] = {}
+        self._values: dict[int, np.ndarray] = {}
 
     def with_lattice(self, H: np.ndarray) -> _Feature:
         """The same feature, in the frame of lattice H where that matters."""
@@ -248,7 +249,7 @@ class _Feature:
         if model == self.model:
             return self
         other = _Feature(self.pyr, self.kind, self.H, self.base, model)
-        other._images, other._samplers = self._images, self._samplers
+        other._images, other._samplers, other._values = self._images, self._samplers, self._values
         return other
 
     def image(self, l: int) -> np.ndarray:
@@ -281,6 +282,7 @@ class _Feature:
         other = _Feature(self.pyr, self.kind, self.H, self.base, self.model)
         other._images, other._samplers = dict(self._images), dict(self._samplers)
         other._samplers.pop(l, None)
+        other._values = {k: v for k, v in self._values.items() if k != l}
         other._windows = (l, np.asarray(pq, float) * 2.0**-l, float(radius))
         return other
 
@@ -330,6 +332,13 @@ class _Feature:
             gq = [cv2.Scharr(F[:, :, c], cv2.CV_32F, 0, 1, scale=1.0 / 32.0) for c in range(self.channels)]
             self._samplers[l] = cv2.merge([F[:, :, c] for c in range(self.channels)] + gp + gq)
         return self._samplers[l]
+
+    def values(self, l: int) -> np.ndarray:
+        """(H, W) float32: the sampler's first channel alone, contiguous (sampling one
+        channel costs half of sampling three)."""
+        if l not in self._values:
+            self._values[l] = np.ascontiguousarray(self.sampler(l)[:, :, 0])
+        return self._values[l]
 
     def noise(self, l: int) -> float:
         """Noise of the feature at level l: gray units, or for the orientation the
@@ -553,6 +562,18 @@ def _level_for(J: np.ndarray, target: float, pyr) -> np.ndarray:
     with np.errstate(divide="ignore"):
         level = np.floor(np.log2(np.maximum(short, 1e-9) / target))
     return np.clip(level, 0, top).astype(int)
+
+
+def _project(H: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Images (N, K, 2) of lattice points x (N, K, 2) under per-corner homographies H
+    (N, 3, 3): _map without the Jacobians."""
+    h = H[:, None, :, :]
+    u, v = x[..., 0], x[..., 1]
+    w = h[..., 2, 0] * u + h[..., 2, 1] * v + h[..., 2, 2]
+    out = np.empty(x.shape)
+    out[..., 0] = (h[..., 0, 0] * u + h[..., 0, 1] * v + h[..., 0, 2]) / w
+    out[..., 1] = (h[..., 1, 0] * u + h[..., 1, 1] * v + h[..., 1, 2]) / w
+    return out
 
 
 def _map(H: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1062,20 +1083,20 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
 
 
 def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, reach_px: float,
-                   max_radius_px: float = np.inf):
+                   max_radius_px: float = np.inf, families=(0, 1)):
     """The response of each arm of each corner's two lines across +-`reach_px` (level-0
     px) of the line: the profile across it, averaged along the arm, filtered for a
     ridge (the scale-normalized second derivative at each of _SEARCH_SIGMAS_PX, signed)
     or an edge (|d/du| at the smallest scale). Returns the responses (N, 2 families,
     2 arms, scales, G), the offsets they are at (G,) in level px, and the line spacings
-    (N, 2) in level px."""
+    (N, 2) in level px. Only the `families` asked for are filled in."""
     import cv2
 
     n = len(x)
     ridge = feat.model == "ridge"
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
     scale = 2.0**-level
-    S = feat.sampler(level)
+    S = feat.values(level)
     Hl = H.copy()
     Hl[:, :2, :] *= scale
     _, J = _map(Hl, x[:, None, :])
@@ -1093,7 +1114,7 @@ def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, rea
     out = np.zeros((n, 2, 2, len(sigmas), 2 * nd + 1))
     structure = np.zeros_like(out)
     floor = np.zeros(len(sigmas))
-    for family in (0, 1):
+    for family in families:
         other = 1 - family
         end = np.minimum(_ARM_END_CELLS * along[:, family], max_radius_px * scale)
         t = (_ARM_GAP_PX + (end - _ARM_GAP_PX)[:, None] * frac_t) / along[:, family:family + 1]
@@ -1102,13 +1123,13 @@ def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, rea
         pts = np.empty((n, t.shape[1], len(grid), 2))
         pts[..., family] = x[:, family, None, None] + u[:, None, :]
         pts[..., other] = x[:, other, None, None] + t[:, :, None]
-        p, _ = _map(Hl, pts.reshape(n, -1, 2))
+        p = _project(Hl, pts.reshape(n, -1, 2))
         hgt, wid = S.shape[:2]
         inside = ((p[..., 0] >= 0) & (p[..., 0] <= wid - 1) & (p[..., 1] >= 0) & (p[..., 1] <= hgt - 1))
         inside = inside.reshape(n, 2, _ARM_ALONG, len(grid))
         # The profile along the part of the arm inside the frame; none where under half is.
         count = inside.sum(axis=2)
-        v = (_sample(S, p)[..., 0].reshape(n, 2, _ARM_ALONG, len(grid)) * inside).sum(axis=2) / np.maximum(count, 1)
+        v = (_sample(S, p).reshape(n, 2, _ARM_ALONG, len(grid)) * inside).sum(axis=2) / np.maximum(count, 1)
         outside = (count < _ARM_ALONG / 2).astype(np.float32)
         flat = v.reshape(2 * n, -1).astype(np.float32)
         for b, sigma in enumerate(sigmas):
@@ -1157,7 +1178,8 @@ def _search_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, level: int, rea
     if len(x) == 0:
         return x, width
     for family in (0, 1):
-        response, offsets, across, _, _ = _line_profiles(feat, H, x, level, reach_px, max_radius_px)
+        response, offsets, across, _, _ = _line_profiles(feat, H, x, level, reach_px, max_radius_px,
+                                                         families=(family,))
         total = np.abs(response[:, family].sum(axis=1))  # (n, scale, G)
         flat = total.reshape(len(x), -1).argmax(axis=1)
         best_scale, best_offset = np.unravel_index(flat, total.shape[1:])
