@@ -207,11 +207,11 @@ def well_spread_four(image_pq: np.ndarray) -> np.ndarray:
     corners, taken from a detected grid.
 
     The quadrilateral's vertices lie on the convex hull; with more than 12 hull vertices,
-    12 evenly spaced ones are tried (every quadruple of them).
+    12 evenly spaced ones are tried (every quadruple of them), counted from the hull
+    vertex listed first in `image_pq`: the choice depends on the hull alone, so leaving
+    out a point inside it changes nothing (cross_validate relies on that).
     """
-    from scipy.spatial import ConvexHull
-
-    hull = ConvexHull(image_pq).vertices  # counter-clockwise
+    hull = _hull(image_pq)
     if len(hull) < 4:
         raise DegenerateGeometryError("the corners do not span a quadrilateral", tuple(hull))
     if len(hull) > 12:
@@ -220,6 +220,14 @@ def well_spread_four(image_pq: np.ndarray) -> np.ndarray:
     x, y = image_pq[quads, 0], image_pq[quads, 1]  # vertices in hull order
     area = 0.5 * np.abs(np.sum(x * np.roll(y, -1, axis=1) - y * np.roll(x, -1, axis=1), axis=1))
     return quads[np.argmax(area)]
+
+
+def _hull(image_pq: np.ndarray) -> np.ndarray:
+    """Indices of the convex hull's vertices, counter-clockwise from the lowest index."""
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(image_pq).vertices
+    return np.roll(hull, -int(np.argmin(hull)))
 
 
 def _left_out(floor_xy: np.ndarray, candidates: np.ndarray) -> np.ndarray:
@@ -235,13 +243,21 @@ def cross_validate(floor_xy, image_pq, covariance, inliers) -> CrossValidation:
     """Leave each (of up to MAX_LEFT_OUT) inlier corner out in turn: see CrossValidation."""
     used = np.flatnonzero(inliers)
     chosen = _left_out(floor_xy, used)
+    # Leaving out a corner inside the hull leaves the four corners, and their exact map,
+    # as they are.
+    hull = set(used[_hull(image_pq[used])].tolist())
+    four_all = used[well_spread_four(image_pq[used])]
+    exact_all = four_point_map(floor_xy[four_all], image_pq[four_all])
     fit_error, exact_error = [], []
     for k in chosen:
         rest = used[used != k]
         fit = fit_points(floor_xy[rest], image_pq[rest], sigma_px=covariance[rest],
                          estimate_scale=True)
-        four = rest[well_spread_four(image_pq[rest])]
-        exact = four_point_map(floor_xy[four], image_pq[four])
+        if k in hull:
+            four = rest[well_spread_four(image_pq[rest])]
+            exact = four_point_map(floor_xy[four], image_pq[four])
+        else:
+            exact = exact_all
         fit_error.append(np.linalg.norm(fit.map.to_floor(image_pq[k]) - floor_xy[k]))
         exact_error.append(np.linalg.norm(exact.to_floor(image_pq[k]) - floor_xy[k]))
     return CrossValidation(np.asarray(chosen), np.asarray(fit_error), np.asarray(exact_error))
