@@ -298,6 +298,17 @@ def test_seeds_reproduce_bit_for_bit():
     assert np.array_equal(a.image, again.image)
 
 
+def test_noise_seed_photographs_the_same_scene_again():
+    a = render(CAMERA, "tiles", 20.0, difficulty="moderate", seed=11)
+    b = render(CAMERA, "tiles", 20.0, difficulty="moderate", seed=11, noise_seed=11)
+    c = render(CAMERA, "tiles", 20.0, difficulty="moderate", seed=11, noise_seed=12)
+    assert np.array_equal(a.image, b.image)
+    assert np.array_equal(a.corners_pq, c.corners_pq) and np.array_equal(a.visible, c.visible)
+    # New noise only: the images differ by about the noise, pixel by pixel.
+    diff = a.image.astype(float) - c.image.astype(float)
+    assert 0.3 < diff.std() < 10.0 and abs(diff.mean()) < 0.2
+
+
 def test_fixing_one_part_keeps_the_others():
     a = render(CAMERA, "tiles", 20.0, difficulty="hard", seed=3)
     b = render(CAMERA, "tiles", 20.0, difficulty="hard", seed=3, jpeg_quality=95)
@@ -389,6 +400,8 @@ def test_save_refuses_jpeg_without_compression(tmp_path):
         ({"slats": 4}, "unknown option"),  # a parquet option given to tiles
         ({"jpeg_quality": 0}, "jpeg_quality"),
         ({"supersample": 0}, "supersample"),
+        ({"noise_seed": -2}, "noise_seed"),
+        ({"noise_seed": 0.5}, "noise_seed"),
         ({"defocus_px": -1.0}, "defocus_px"),
         ({"tile_colour": [2, 0, 0]}, "tile_colour"),
         ({"wall": {"normal": [1, 0], "offset": -50.0}}, "behind the camera"),

@@ -240,7 +240,8 @@ _SCENE_PRESETS = {
     "hard": (0.5, 0.5, (1, 2)),
 }
 
-_GENERAL_OPTIONS = {"color": True, "supersample": 1, "min_step_px": 3.0, "resolvable_sigmas": 3.0}
+_GENERAL_OPTIONS = {"color": True, "supersample": 1, "min_step_px": 3.0, "resolvable_sigmas": 3.0,
+                    "noise_seed": None}
 _SCENE_OPTIONS = ("wall", "furniture", "rug", "lights")
 _MATERIAL_OPTIONS = {
     "tiles": (
@@ -1631,6 +1632,10 @@ def _check_options(opts: dict, pattern: str) -> None:
         or not 1 <= supersample <= 16
     ):
         raise InputError(f"supersample must be an integer from 1 to 16, got {supersample!r}")
+    noise_seed = opts["noise_seed"]
+    if noise_seed is not None and (isinstance(noise_seed, bool) or not isinstance(noise_seed, (int, np.integer))
+                                   or noise_seed < 0):
+        raise InputError(f"noise_seed must be None or an integer >= 0, got {noise_seed!r}")
     for name in (
         "min_step_px",
         "resolvable_sigmas",
@@ -2078,6 +2083,8 @@ def render(
 
         - ``color`` (True): RGB, or grey (H, W) if False.
         - ``supersample`` (1): k x k sub-pixel samples per pixel (slower reference).
+        - ``noise_seed`` (None: `seed`): the seed of the sensor noise alone; other values
+          photograph the same scene again, with new noise.
         - ``min_step_px`` (3.0): grid lines nearer than this make a corner not visible.
         - ``resolvable_sigmas`` (3.0): a corner is visible only where both its lines
           show at this many noise standard deviations (0: no such test; see
@@ -2135,7 +2142,8 @@ def render(
     opts = _resolve(camera, pattern, spacing, unit, difficulty, seed, options)
     scene = _Scene(camera, pattern, spacing, unit, seed, opts)
     truth = scene.truth()
-    image, encoded = _photograph(scene.radiance(), opts, _rng(seed, "noise"))
+    noise_seed = seed if opts["noise_seed"] is None else int(opts["noise_seed"])
+    image, encoded = _photograph(scene.radiance(), opts, _rng(noise_seed, "noise"))
     return Render(
         image=image,
         floor_map=camera.floor_map(),
