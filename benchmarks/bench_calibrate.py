@@ -6,17 +6,34 @@ robust fit, cross-validation) is run on the image alone and compared with the tr
 - the floor error of the fitted map: the distance between the floor point it sees and
   the true one, at 15 x 15 pixels over the lower 70% of the frame (those that see the
   floor plane), in floor units;
-- the Cramer-Rao bound for the same corners with the true corner noise: the detected
-  corners' errors against the true corners give an isotropic pixel sigma per render; the
-  bound for those true corners and that sigma (floorcal.cramer_rao_bound) gives the
-  smallest RMS floor error any unbiased fit could reach at the same pixels;
+- the Cramer-Rao bound for the same corners with the true corner noise: each render with
+  sensor noise is photographed --realizations times (the same scene, new noise:
+  render(..., noise_seed=...)) and calibrated each time. The corners' true errors set
+  the noise's level, their stated covariances its shape: each corner's covariance is
+  s^2 times its mean stated covariance, with s^2 the median squared Mahalanobis distance
+  of the true errors over all corners and photos, over that of a 2-D Gaussian (s is
+  reported: 1 for honest covariances). The bound for the true corners with those covariances
+  (floorcal.cramer_rao_bound) is the smallest RMS floor error an unbiased fit of such
+  corners could reach at the same pixels; the floor error is the RMS over the photos.
+  (Each corner's own second moment over a few photos is too noisy a weight: the few
+  corners that happen to land near the truth would make the bound far too small.)
+  Noise-free renders (easy) are photographed once. A corner's error is partly fixed by
+  the scene (texture, aliasing: on 06-checkerboard-moderate as much as its noise), and
+  the same in every photo, so one scene's ratio is one draw: beside it, "chance95" is
+  the 95th percentile of the ratio of --simulations fits (the same fit_points call) to
+  the true corners plus Gaussian noise of exactly those covariances, the spread a fit
+  that reaches the bound would show;
+- beside it, the bound for one photo with an isotropic sigma, the RMS of its corners'
+  true errors (the yardstick of earlier versions: it ignores that far corners are less
+  certain than near ones, and that the fit knows it);
 - the coverage of the reported 95% radius: how often the true floor point lies within
-  the calibration's stated 95% error radius at those pixels;
-- the time of detection + fit, and of the whole job (with cross-validation).
+  the calibration's stated 95% error radius at those pixels, over all photos;
+- the time of detection + fit, and of the whole job (with cross-validation), on the
+  first photo.
 
 The renders without a grid (planks) must be refused. Run from the repository root:
 
-    python benchmarks/bench_calibrate.py [--scenes 60] [--size 640x480]
+    python benchmarks/bench_calibrate.py [--scenes 60] [--size 640x480] [--realizations 6]
 
 Writes benchmarks/results/bench_calibrate.json.
 """
@@ -40,6 +57,8 @@ SYMMETRIES = [np.array(m) for m in ([[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0
 # lattice point its index names: far beyond the localization error of a right corner,
 # far below the spacing of resolvable corners (as in bench_detect.py).
 MATCH_PX = 3.0
+# The median of a chi-square with 2 degrees of freedom, 2 ln 2.
+CHI2_2_MEDIAN = 2.0 * np.log(2.0)
 
 
 def align(corners, truth):
@@ -76,9 +95,51 @@ def test_pixels(truth, n=15):
     return pq[keep], xy[keep]
 
 
-def run_scene(name, kwargs):
+def bound_rms(truth, floor_xy, sigma_px, pq):
+    """RMS over the pixels pq of the Cramer-Rao floor error (floor units)."""
+    C = cramer_rao_bound(truth.floor_map, floor_xy, sigma_px=sigma_px).floor_covariance(pq)
+    return float(np.sqrt(np.mean(C[:, 0, 0] + C[:, 1, 1])))
+
+
+def chance95(truth, floor_xy, covariance, stated, pq, xy_true, bound, simulations, seed):
+    """95th percentile of floor RMS / bound over fits of simulated corners: the true
+    corners plus Gaussian noise of `covariance`, fitted as calibrate_image does (Cauchy
+    loss, weighted by the `stated` covariances, scale estimated)."""
+    rng = np.random.default_rng(seed)
+    exact = truth.floor_map.to_image(floor_xy)
+    L = np.linalg.cholesky(covariance)
+    ratios = []
+    for _ in range(simulations):
+        noisy = exact + np.einsum("nab,nb->na", L, rng.standard_normal(exact.shape))
+        fit = fit_points(floor_xy, noisy, sigma_px=stated, loss="cauchy", estimate_scale=True, rng=rng)
+        error = np.linalg.norm(fit.map.to_floor(pq) - xy_true, axis=1)
+        ratios.append(np.sqrt(np.mean(error**2)) / bound)
+    return float(np.percentile(ratios, 95))
+
+
+def photograph(truth, corners, calibration, pq, xy_true):
+    """One calibrated photo against the truth: None for a wrong index, else its floor
+    errors at pq, their coverage by the stated 95% radius, and each corner's true
+    lattice index and pixel error."""
+    A, true_pq = align(corners, truth)
+    if A is None:
+        return None
+    ours = calibration.map.to_floor(pq) @ A[:2, :2].T + A[:2, 2]
+    error = np.linalg.norm(ours - xy_true, axis=1)
+    radius = calibration.fit.uncertainty_field(calibration.frame, step=1.0)
+    stated = radius.radius95[np.clip(np.round(pq[:, 1]).astype(int), 0, None),
+                             np.clip(np.round(pq[:, 0]).astype(int), 0, None)]
+    true_ij = np.rint((corners.floor_xy(truth.spacing) @ A[:2, :2].T + A[:2, 2]) / truth.spacing).astype(int)
+    e = corners.image_pq - true_pq
+    mahalanobis2 = np.einsum("na,nab,nb->n", e, np.linalg.inv(corners.covariance), e)
+    return {"error": error, "covered": error <= stated, "ij": true_ij, "pixel_error": e,
+            "covariance": corners.covariance, "mahalanobis2": mahalanobis2}
+
+
+def run_scene(name, kwargs, realizations, simulations):
     truth = render(**kwargs)
     record = {"scene": name, "pattern": truth.pattern, "difficulty": truth.difficulty}
+    grid = f"{truth.spacing}{truth.unit}"
     start = time.perf_counter()
     try:
         corners = detect_grid(truth.image)
@@ -90,31 +151,56 @@ def run_scene(name, kwargs):
     fit_points(floor_xy, corners.image_pq, sigma_px=corners.covariance, loss="cauchy", estimate_scale=True)
     record["time_detect_fit_s"] = time.perf_counter() - start
     start = time.perf_counter()
-    calibration = calibrate_image(truth.image, f"{truth.spacing}{truth.unit}")
+    calibration = calibrate_image(truth.image, grid)
     record["time_job_s"] = time.perf_counter() - start
-    A, true_pq = align(corners, truth)
-    if A is None:
-        record["wrong_indices"] = True
-        return record
-    record["wrong_indices"] = False
     pq, xy_true = test_pixels(truth)
-    ours = calibration.map.to_floor(pq) @ A[:2, :2].T + A[:2, 2]
-    error = np.linalg.norm(ours - xy_true, axis=1)
-    # The true corner noise of this render, and the bound it implies at the same pixels.
-    noise = corners.image_pq - true_pq
-    sigma = float(np.sqrt(np.mean(noise**2)))
-    true_floor = floor_xy @ A[:2, :2].T + A[:2, 2]
-    bound = cramer_rao_bound(truth.floor_map, true_floor, sigma_px=sigma)
-    C = bound.floor_covariance(pq)
-    radius = calibration.fit.uncertainty_field(calibration.frame, step=1.0)
-    stated = radius.radius95[np.clip(np.round(pq[:, 1]).astype(int), 0, None),
-                             np.clip(np.round(pq[:, 0]).astype(int), 0, None)]
+    first = photograph(truth, corners, calibration, pq, xy_true)
+    record["wrong_indices"] = first is None
+    if first is None:
+        return record
+    # The yardstick of one photo: an isotropic sigma, the RMS of its corners' true errors.
+    sigma = float(np.sqrt(np.mean(first["pixel_error"] ** 2)))
+    true_floor = first["ij"] * truth.spacing
+    record["corner_rms_px"] = sigma
+    record["bound_isotropic_rms"] = bound_rms(truth, true_floor, sigma, pq)
+    record["floor_rms_first"] = float(np.sqrt(np.mean(first["error"] ** 2)))
+    # More photos of the same scene, new noise each (none for a noise-free render).
+    photos = [first]
+    noisy = truth.options["full_well"] is not None
+    for r in range(1, realizations if noisy else 1):
+        image = render(**kwargs, noise_seed=1000 * int(kwargs["seed"]) + r).image
+        try:
+            c = detect_grid(image)
+            one = photograph(truth, c, calibrate_image(image, grid), pq, xy_true)
+        except CornerDetectionError:
+            record["refused_photos"] = record.get("refused_photos", 0) + 1
+            continue
+        if one is None:
+            record["wrong_index_photos"] = record.get("wrong_index_photos", 0) + 1
+            continue
+        photos.append(one)
+    # The corners found in at least half the photos, their mean stated covariance, scaled
+    # to the true errors' level.
+    stated = {}
+    for one in photos:
+        for ij, c in zip(map(tuple, one["ij"]), one["covariance"]):
+            stated.setdefault(ij, []).append(c)
+    keep = [ij for ij, c in stated.items() if len(c) >= max(1, len(photos) // 2)]
+    # (Robustly: the median over the median of a chi-square with 2 degrees of freedom.)
+    scale2 = float(np.median(np.concatenate([one["mahalanobis2"] for one in photos])) / CHI2_2_MEDIAN)
+    covariance = scale2 * np.array([np.mean(stated[ij], axis=0) for ij in keep])
+    error = np.concatenate([one["error"] for one in photos])
+    keep_xy = np.array(keep, float) * truth.spacing
+    bound = bound_rms(truth, keep_xy, covariance, pq)
     record.update({
         "corners": len(corners),
-        "corner_rms_px": sigma,
+        "photos": len(photos),
+        "covariance_scale": float(np.sqrt(scale2)),
         "floor_rms": float(np.sqrt(np.mean(error**2))),
-        "bound_rms": float(np.sqrt(np.mean(C[:, 0, 0] + C[:, 1, 1]))),
-        "covered": float(np.mean(error <= stated)),
+        "bound_rms": bound,
+        "chance95": chance95(truth, keep_xy, covariance, np.array([np.mean(stated[ij], axis=0) for ij in keep]),
+                             pq, xy_true, bound, simulations, seed=int(kwargs["seed"])),
+        "covered": float(np.mean(np.concatenate([one["covered"] for one in photos]))),
         "pixels": int(len(pq)),
         "unit": truth.unit,
     })
@@ -125,32 +211,55 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", type=int, default=60)
     parser.add_argument("--size", default="640x480")
+    parser.add_argument("--realizations", type=int, default=6,
+                        help="photos of each noisy render, with new noise (default 6)")
+    parser.add_argument("--simulations", type=int, default=100,
+                        help="simulated fits per scene for the ratio's chance spread (default 100)")
+    parser.add_argument("--out", default=str(RESULTS), help="results file (default: %(default)s)")
     args = parser.parse_args(argv)
     size = tuple(int(v) for v in args.size.split("x"))
-    rows = [run_scene(name, kwargs) for name, kwargs in scene_suite(args.scenes, seed=0, size=size)]
+    rows = []
+    for name, kwargs in scene_suite(args.scenes, seed=0, size=size):
+        rows.append(run_scene(name, kwargs, args.realizations, args.simulations))
+        print(name, "refused" if rows[-1]["refused"] else "", flush=True)
     grid = [r for r in rows if r["pattern"] != "planks"]
     done = [r for r in grid if not r["refused"] and not r.get("wrong_indices")]
-    print(f"{'scene':<28} {'corners':>7} {'noise px':>8} {'floor rms':>9} {'bound':>8} {'ratio':>6} {'cover':>6} {'t fit s':>7}")
+    print(f"{'scene':<28} {'corners':>7} {'photos':>6} {'noise px':>8} {'s':>5} {'floor rms':>9} {'bound':>8} "
+          f"{'ratio':>6} {'chance95':>8} {'isotropic':>9} {'cover':>6} {'t fit s':>7}")
     for r in done:
-        print(f"{r['scene']:<28} {r['corners']:>7} {r['corner_rms_px']:>8.3f} {r['floor_rms']:>9.4f} "
-              f"{r['bound_rms']:>8.4f} {r['floor_rms'] / r['bound_rms']:>6.2f} {r['covered']:>6.2f} "
+        r["ratio"] = r["floor_rms"] / r["bound_rms"]
+        r["ratio_isotropic"] = r["floor_rms_first"] / r["bound_isotropic_rms"]
+        print(f"{r['scene']:<28} {r['corners']:>7} {r['photos']:>6} {r['corner_rms_px']:>8.3f} "
+              f"{r['covariance_scale']:>5.2f} {r['floor_rms']:>9.4f} "
+              f"{r['bound_rms']:>8.4f} {r['ratio']:>6.2f} {r['chance95']:>8.2f} {r['ratio_isotropic']:>9.2f} {r['covered']:>6.2f} "
               f"{r['time_detect_fit_s']:>7.3f}")
-    ratio = np.sqrt(np.mean([r["floor_rms"] ** 2 for r in done]) / np.mean([r["bound_rms"] ** 2 for r in done]))
+    ratios = np.array([r["ratio"] for r in done])
     summary = {
         "grid_scenes": len(grid),
         "refused_grid_scenes": sum(r["refused"] for r in grid),
         "wrong_index_scenes": sum(bool(r.get("wrong_indices")) for r in grid),
         "planks_refused": sum(r["refused"] for r in rows if r["pattern"] == "planks"),
         "planks": sum(r["pattern"] == "planks" for r in rows),
-        "rms_floor_over_bound": float(ratio),
-        "median_ratio": float(np.median([r["floor_rms"] / r["bound_rms"] for r in done])),
+        # Each scene weighs the same (a pooled RMS would be the near-horizon scenes').
+        "rms_ratio": float(np.sqrt(np.mean(ratios**2))),
+        "median_ratio": float(np.median(ratios)),
+        "p90_ratio": float(np.percentile(ratios, 90)),
+        "max_ratio": float(ratios.max()),
+        "scenes_over_1_5": [r["scene"] for r in done if r["ratio"] > 1.5],
+        # Scenes whose ratio is beyond what chance gives a fit that reaches the bound.
+        "scenes_over_chance95": [r["scene"] for r in done if r["ratio"] > r["chance95"]],
+        "median_ratio_isotropic": float(np.median([r["ratio_isotropic"] for r in done])),
+        "max_ratio_isotropic": float(max(r["ratio_isotropic"] for r in done)),
+        "wrong_index_photos": sum(r.get("wrong_index_photos", 0) for r in done),
+        "refused_photos": sum(r.get("refused_photos", 0) for r in done),
         "coverage_95": float(np.mean([r["covered"] for r in done])),
         "median_time_detect_fit_s": float(np.median([r["time_detect_fit_s"] for r in done])),
         "median_time_job_s": float(np.median([r["time_job_s"] for r in done])),
     }
     print(json.dumps(summary, indent=2))
-    RESULTS.parent.mkdir(exist_ok=True)
-    RESULTS.write_text(json.dumps({"description": __doc__, "size": size, "summary": summary, "rows": rows},
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"description": __doc__, "size": size, "summary": summary, "rows": rows},
                                   indent=1) + "\n")
     return 0
 
