@@ -1702,19 +1702,20 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     combos = list(itertools.product(*options))
     five_ij = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], float)
     pts = np.array([np.vstack([cand.pq[c], *combo]) for combo in combos])  # (P, 5, 2)
-    P = len(pts)
-    Hs = np.array([_fit_homography(five_ij, q) for q in pts])
     # Too skewed or too unequal steps on the two sides: not a lattice.
     a1, a2 = pts[:, 1] - pts[:, 0], pts[:, 0] - pts[:, 2]
     b1, b2 = pts[:, 3] - pts[:, 0], pts[:, 0] - pts[:, 4]
     la1, la2, lb1, lb2 = (np.linalg.norm(v, axis=1) for v in (a1, a2, b1, b2))
     plausible = (np.maximum(la1, la2) < 2.0 * np.minimum(la1, la2)) & (np.maximum(lb1, lb2) < 2.0 * np.minimum(lb1, lb2))
     area = np.abs((a1 + a2)[:, 0] * (b1 + b2)[:, 1] - (a1 + a2)[:, 1] * (b1 + b2)[:, 0])
-    x5 = np.tile(five_ij, (P, 1))
-    ref = _refine(feat, np.repeat(Hs, 5, axis=0), x5, iterations=4, target=12.0)
-    ok5 = _local_tests(ref, x5, settings).reshape(P, 5).all(axis=1) & plausible
-    for h in np.flatnonzero(ok5)[np.argsort(area[ok5])]:
-        H = _fit_homography(five_ij, ref.pq.reshape(P, 5, 2)[h])
+    # Smallest cell first; each hypothesis is refined only when its turn comes (the
+    # first that verifies ends the search).
+    for h in np.flatnonzero(plausible)[np.argsort(area[plausible])]:
+        Hh = _fit_homography(five_ij, pts[h])
+        ref = _refine(feat, Hh, five_ij, iterations=4, target=12.0)
+        if not _local_tests(ref, five_ij, settings).all():
+            continue
+        H = _fit_homography(five_ij, ref.pq)
         if board_only and not _is_board(feat.pyr, H, _SEED_IJ):
             continue
         seed = _verify_seed(feat, H, settings, first_uncertainty_cells=0.06)
