@@ -14,6 +14,13 @@ cv2.findChessboardCorners followed by cv2.cornerSubPix. For every image and meth
   right index is a right correspondence, though the truth lists inner corners only);
   of them, wrong_index counts those nearer the image of another lattice point (a wrong
   index), the rest are right indices located more than MATCH_PX off;
+- found_integrated: the same share of the corners an ideal line detector resolves: on
+  the floor and unoccluded (the geometric test below), each line's contrast over the
+  noise per pixel (Render's contrast_sigmas) times the square root of the pixels along
+  one cell of it (a matched filter along the line, with independent pixel noise) at
+  least INTEGRATED_SIGMAS, and no occluder's or frame's edge within 3 PSF widths.
+  Render.visible asks 3 sigmas of every pixel: a detector that integrates along its lines
+  (floorcal does) resolves corners it calls unresolved;
 - found_geometric: the same share of the corners that pass the geometric test only
   (synthetic.ground_truth(...)["visible_geometric"]: on the floor, unoccluded, grid
   lines 3 px apart, whether or not the photo resolves them); right_not_visible: right
@@ -57,6 +64,17 @@ RESULTS = Path(__file__).with_name("results") / "bench_detect.json"
 # the spacing of resolvable corners.
 MATCH_PX = 3.0
 MATCH_WIDTH_PX = 640.0
+# An ideal detector sees a line whose contrast, integrated along one cell, stands this
+# many noise sigmas above the noise (Rose's criterion for a signal among many places).
+INTEGRATED_SIGMAS = 5.0
+
+
+def integrated_visible(truth: dict) -> np.ndarray:
+    """The corners an ideal line detector resolves (see found_integrated above)."""
+    length = np.maximum(truth["step_px"], 0.0)
+    snr = np.where(np.isfinite(truth["contrast_sigmas"]), truth["contrast_sigmas"], 0.0) * np.sqrt(length)
+    clear = truth["clearance_px"] >= 3.0 * np.nan_to_num(truth["psf_px"], nan=np.inf)
+    return truth["visible_geometric"] & (snr >= INTEGRATED_SIGMAS) & clear
 
 
 def match_px(render) -> float:
@@ -256,20 +274,25 @@ def main(argv=None) -> int:
         gray = cv2.cvtColor(r.image, cv2.COLOR_RGB2GRAY) if r.image.ndim == 3 else r.image
         # The geometric visibility (on the floor, unoccluded, lines 3 px apart), beside
         # Render.visible's "resolved by the photo".
-        geometric = ground_truth(**kwargs)["visible_geometric"] if r.has_lattice else r.visible
+        truth = ground_truth(**kwargs)
+        geometric = truth["visible_geometric"] if r.has_lattice else r.visible
+        integrated = integrated_visible(truth) if r.has_lattice else r.visible
         row = {"scene": name, "pattern": r.pattern, "difficulty": r.difficulty,
                "visible": int(r.visible.sum()), "visible_geometric": int(geometric.sum()),
+               "visible_integrated": int(integrated.sum()),
                "size": list(r.camera.size)}
         result, error, seconds = run_floorcal(r.image, args.repeats)
         if result is None:
             fc = {"found": 0.0 if r.has_lattice else None, "detected": 0, "wrong": 0, "wrong_index": 0,
                   "rms_px": None, "refused": True, "message": error,
-                  "found_geometric": 0.0 if r.has_lattice else None}
+                  "found_geometric": 0.0 if r.has_lattice else None,
+                  "found_integrated": 0.0 if r.has_lattice else None}
         else:
             fc = score(result.grid_ij, result.image_pq, r) if r.has_lattice else {
                 "found": None, "detected": len(result), "wrong": len(result), "rms_px": None}
             if r.has_lattice:
                 fc["found_geometric"] = score(result.grid_ij, result.image_pq, r, geometric)["found"]
+                fc["found_integrated"] = score(result.grid_ij, result.image_pq, r, integrated)["found"]
             fc["refused"] = False
             fc["kind"] = result.kind
             fc["residual_rms_px"] = result.residual_rms_px
@@ -318,11 +341,12 @@ def main(argv=None) -> int:
                     "wrong_index_total": int(sum(x[method].get("wrong_index", 0) for x in g)),
                     "right_not_visible_total": int(sum(x[method].get("right_not_visible", 0) for x in g)),
                     "refused": int(sum(bool(x[method].get("refused")) for x in g)),
-                    "found_total_geometric": (float(sum(x[method]["found_geometric"] * x["visible_geometric"] for x in g
-                                                        if x[method].get("found_geometric") is not None
-                                                        and x["visible_geometric"])
-                                                    / max(sum(x["visible_geometric"] for x in g), 1))
-                                              if method == "floorcal" and found else None),
+                    **{f"found_total_{v}": (float(sum(x[method][f"found_{v}"] * x[f"visible_{v}"] for x in g
+                                                      if x[method].get(f"found_{v}") is not None
+                                                      and x[f"visible_{v}"])
+                                                  / max(sum(x[f"visible_{v}"] for x in g), 1))
+                                            if method == "floorcal" and found else None)
+                       for v in ("geometric", "integrated")},
                     "rms_px": float(np.sqrt(np.mean(errs**2))) if len(errs) else None,
                     "median_time_s": float(np.median([x[method]["time_s"] for x in g])),
                 }
@@ -340,7 +364,8 @@ def main(argv=None) -> int:
                 rms = "-" if v["rms_px"] is None else f"{v['rms_px']:.3f}"
                 parts.append(f"{d}: {100 * (v['found_total'] or 0):5.1f}% w{v['wrong_total']} rms {rms}")
             line = " ".join(parts)
-            geo = "" if a.get("found_total_geometric") is None else f" (geometric {100 * a['found_total_geometric']:5.1f}%)"
+            geo = "" if a.get("found_total_geometric") is None else (
+                f" (integrated {100 * a['found_total_integrated']:5.1f}%, geometric {100 * a['found_total_geometric']:5.1f}%)")
             print(f"{pattern:12s} {method:10s} all {100 * (a['found_total'] or 0):5.1f}%{geo} wrong {a['wrong_total']:3d} (index {a['wrong_index_total']}) "
                   f"refused {a['refused']:2d}/{a['images']} median {a['median_time_s']:.3f}s | {line}")
 

@@ -1355,6 +1355,9 @@ class _Scene:
             "occluded": np.zeros(0, dtype=bool),
             "step_px": np.zeros(0),
             "clearance_px": np.zeros(0),
+            "visible_geometric": np.zeros(0, dtype=bool),
+            "contrast_sigmas": np.zeros(0),
+            "psf_px": np.zeros(0),
         }
         if self.pattern == "planks":
             return empty
@@ -1452,10 +1455,12 @@ class _Scene:
             visible &= drawn >= 2
         geometric = visible.copy()
         contrast = np.full(len(ij), np.inf)
+        psf_px = np.full(len(ij), np.nan)
         k = self.opts["resolvable_sigmas"]
         if k > 0 and visible.any():
             index = np.flatnonzero(visible)
             contrast[index], psf = self._resolvability(xy[index], pq[index])
+            psf_px[index] = psf
             contrast[~visible] = 0.0
             # Resolved: each of the two lines shows at k noise standard deviations, and
             # no occluder's or frame's edge comes within 3 PSF widths of the corner.
@@ -1469,6 +1474,7 @@ class _Scene:
             "occluded": occluded,
             "step_px": step,
             "clearance_px": clearance,
+            "psf_px": psf_px,
         }
 
     def _resolvability(self, xy: np.ndarray, pq: np.ndarray):
@@ -2172,7 +2178,10 @@ def ground_truth(
     """The corners :func:`render` would list, without drawing the image (fast).
 
     Returns a dict with "ij", "pq", "visible", "occluded", "step_px", "clearance_px"
-    (as in :class:`Render`) and "options" (resolved).
+    (as in :class:`Render`), "visible_geometric" (on the floor, unoccluded, lines
+    ``min_step_px`` apart), "contrast_sigmas" (the fainter line's contrast over the
+    noise, per pixel), "psf_px" (the blur's width at the corner; NaN where not
+    computed) and "options" (resolved).
     """
     spacing, unit, seed = _check_scene(camera, pattern, spacing, unit, difficulty, seed)
     opts = _resolve(camera, pattern, spacing, unit, difficulty, seed, options)
