@@ -1,5 +1,6 @@
 """The main job: calibration from one photo, against the renders' ground truth."""
 
+import itertools
 import json
 from functools import lru_cache
 
@@ -110,6 +111,20 @@ def test_well_spread_four_takes_the_extreme_corners():
     pq = np.column_stack([i.ravel() * 10.0, j.ravel() * 7.0]) + [[0.3, -0.2]]
     four = well_spread_four(pq)
     assert sorted(map(tuple, pq[four].round(1))) == [(0.3, -0.2), (0.3, 20.8), (50.3, -0.2), (50.3, 20.8)]
+
+
+def test_well_spread_four_keeps_off_a_line():
+    """A grid cut to a triangle (by the frame or a wall): not its three corners and a
+    point on an edge, whose exact map would be nearly degenerate."""
+    i, j = np.meshgrid(np.arange(12), np.arange(12))
+    keep = (i + j) <= 11
+    pq = np.column_stack([i[keep] * 20.0, j[keep] * 15.0])
+    pq += np.random.default_rng(0).normal(0.0, 0.05, pq.shape)
+    q = pq[well_spread_four(pq)]
+    hull_area = 0.5 * 11 * 20.0 * 11 * 15.0
+    smallest = min(0.5 * abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+                   for a, b, c in itertools.combinations(q, 3))
+    assert smallest > 0.2 * hull_area  # the largest-area choice had 0.0006
 
 
 def test_no_grid_is_refused():

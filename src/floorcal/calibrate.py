@@ -43,8 +43,8 @@ class CrossValidation:
     fit_error : (K,) ndarray, floor units
         The least-squares fit over all the other inlier corners.
     exact_error : (K,) ndarray, floor units
-        The paper's exact solution from four well-spread corners among the others (those
-        spanning the largest quadrilateral in the image).
+        The paper's exact solution from four well-spread corners among the others (see
+        :func:`well_spread_four`).
     """
 
     left_out: np.ndarray
@@ -203,23 +203,34 @@ class Calibration:
 
 
 def well_spread_four(image_pq: np.ndarray) -> np.ndarray:
-    """Indices of four points spanning the largest quadrilateral: the paper's calibration
-    corners, taken from a detected grid.
+    """Indices of four well-spread points: the paper's calibration corners, taken from a
+    detected grid.
 
-    The quadrilateral's vertices lie on the convex hull; with more than 12 hull vertices,
-    12 evenly spaced ones are tried (every quadruple of them), counted from the hull
-    vertex listed first in `image_pq`: the choice depends on the hull alone, so leaving
-    out a point inside it changes nothing (cross_validate relies on that).
+    Among quadruples of convex hull vertices, the one whose smallest triangle (of its
+    four) is largest: spread over the grid and no three near a line, which the exact
+    solution needs (for a grid seen as a rectangle, its four outer corners; for one cut
+    to a triangle by the frame or a wall, not three corners and a point on an edge).
+    With more than 24 hull vertices, 24 evenly spaced ones are tried, counted from the
+    hull vertex listed first in `image_pq`: the choice depends on the hull alone, so
+    leaving out a point inside it changes nothing (cross_validate relies on that).
     """
     hull = _hull(image_pq)
     if len(hull) < 4:
         raise DegenerateGeometryError("the corners do not span a quadrilateral", tuple(hull))
-    if len(hull) > 12:
-        hull = hull[np.linspace(0, len(hull), 12, endpoint=False).astype(int)]
+    if len(hull) > _HULL_TRIED:
+        hull = hull[np.linspace(0, len(hull), _HULL_TRIED, endpoint=False).astype(int)]
     quads = np.array(list(itertools.combinations(hull, 4)))
-    x, y = image_pq[quads, 0], image_pq[quads, 1]  # vertices in hull order
-    area = 0.5 * np.abs(np.sum(x * np.roll(y, -1, axis=1) - y * np.roll(x, -1, axis=1), axis=1))
-    return quads[np.argmax(area)]
+    p = image_pq[quads]  # (Q, 4, 2)
+
+    def area(a, b, c):
+        return 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+
+    smallest = np.min([area(p[:, a], p[:, b], p[:, c]) for a, b, c in itertools.combinations(range(4), 3)], axis=0)
+    return quads[np.argmax(smallest)]
+
+
+# Hull vertices tried by well_spread_four (every quadruple: 10626 of them).
+_HULL_TRIED = 24
 
 
 def _hull(image_pq: np.ndarray) -> np.ndarray:
