@@ -215,7 +215,11 @@ def test_fit_bad_images(capsys, tmp_path):
     for path, message in cases.items():
         status, out, err = run(capsys, "fit", str(path), "--grid", "30cm")
         assert status == 2 and out == "", path
-        assert err.count("\n") == 1 and message in err, (path, err)
+        # One line says what is wrong; on a slow machine a stage's progress line
+        # ("... ...") may come before it.
+        lines = err.splitlines()
+        said = [line for line in lines if not line.endswith(" ...")]
+        assert said == lines[-1:] and message in said[0], (path, err)
     # A failed run leaves no output folder behind.
     status, _, _ = run(capsys, "fit", str(blank), "--grid", "30cm", "--out", str(tmp_path / "never"))
     assert status == 2 and not (tmp_path / "never").exists()
