@@ -196,8 +196,10 @@ def suite():
     # second-best period gives the lattice.
     ("13-parquet-easy", 0.9),
     # A row of corners a few px from the skirting's foot, whose arms cross it: 0.676
-    # of the visible corners before the final refinement cut out foreign edges.
-    ("52-tiles-moderate", 0.7),
+    # of the visible corners before the final refinement cut out foreign edges, 0.716
+    # with the cut, 0.635 since the line search keeps the lattice's polarity (the 8
+    # corners it no longer accepts were 0.14-1.6 px off; see the test below).
+    ("52-tiles-moderate", 0.6),
 ])
 def test_suite_scenes_that_once_failed(suite, scene, min_found):
     r = render(**suite[scene])
@@ -205,6 +207,30 @@ def test_suite_scenes_that_once_failed(suite, scene, min_found):
     s = bench.score(corners.grid_ij, corners.image_pq, r)
     assert s["wrong"] == 0
     assert s["found"] >= min_found
+
+
+# Tile corners within this of the exact image of their lattice point (px): the row at
+# the skirting's foot of 52-tiles-moderate was up to 1.6 px off (RMS 0.44 px over all),
+# when the line search took the bright strip between the last grout line and the
+# skirting's foot for the grout line; the worst corner left is 0.65 px off, one of the
+# far corners whose receding lines the image barely resolves (RMS 0.24 px).
+WALL_FOOT_MAX_PX = 1.0
+WALL_FOOT_RMS_PX = 0.3
+
+
+@pytest.mark.parametrize("invert", [False, True])
+def test_line_search_keeps_the_grout_polarity_at_a_wall_foot(suite, invert):
+    # Inverted, the grout lines are bright: the polarity is the lattice's own, and the
+    # same corners are found.
+    r = render(**suite["52-tiles-moderate"])
+    image = 255 - r.image if invert else r.image
+    corners = detect_grid(image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0 and s["found"] >= 0.6
+    lattice = np.round(r.floor_map.to_floor(corners.image_pq) / r.spacing)
+    error = np.linalg.norm(corners.image_pq - r.floor_map.to_image(lattice * r.spacing), axis=1)
+    assert error.max() <= WALL_FOOT_MAX_PX
+    assert np.sqrt(np.mean(error**2)) <= WALL_FOOT_RMS_PX
 
 
 def test_board_border_corner_is_a_right_correspondence(suite):

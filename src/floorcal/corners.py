@@ -1146,24 +1146,48 @@ def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, rea
 
 
 def _search_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, level: int, reach_px: float,
-                  max_radius_px: float = np.inf) -> np.ndarray:
+                  max_radius_px: float = np.inf, polarity: float | None = None) -> np.ndarray:
     """Each corner's two lines found within +-`reach_px` (level-0 px) of their predicted
     positions: the offsets of the strongest responses over both arms (_line_profiles:
     a ridge keeps its sign along a line, an edge may not). Gauss-Newton's reach is about
     the width of a line; a search reaches as far as asked. Returns the corrected lattice
-    positions (N, 2) and each line's scale (N, 2), level-0 px."""
+    positions (N, 2) and each line's scale (N, 2), level-0 px.
+
+    Given the lattice's `polarity` (ridges: +1 dark lines, -1 bright ones; see
+    _ridge_polarity), only ridges of that sign count: a grout line keeps its sign. The
+    high-passed gray turns a skirting's foot into a ridge of each sign, one to three px
+    either side of its step, where the last grout line lies; the line's own response
+    there is cancelled by the step's slope. Of either sign, the search took the bright
+    one on the floor side (a row 1-3 px off, with sigmas of a tenth of that); of the
+    lattice's sign, it takes the dark one beyond the step, the corner moves more than
+    growth allows and the row is not accepted (docs/detection.md, Limits)."""
     x = np.array(x0, float)
     width = np.full((len(x), 2), _SEARCH_SIGMAS_PX[0] * 2.0**level)
     if len(x) == 0:
         return x, width
+    signed = polarity is not None and feat.model == "ridge"
     for family in (0, 1):
         response, offsets, across, _, _ = _line_profiles(feat, H, x, level, reach_px, max_radius_px)
-        total = np.abs(response[:, family].sum(axis=1))  # (n, scale, G)
+        total = response[:, family].sum(axis=1)  # (n, scale, G)
+        # A ridge of the lattice's sign, or (none given, or edges) of either.
+        total = np.maximum(polarity * total, 0.0) if signed else np.abs(total)
         flat = total.reshape(len(x), -1).argmax(axis=1)
         best_scale, best_offset = np.unravel_index(flat, total.shape[1:])
         x[:, family] += offsets[best_offset] / across[:, family]
         width[:, family] = np.asarray(_SEARCH_SIGMAS_PX)[best_scale] * 2.0**level
     return x, width
+
+
+def _ridge_polarity(feat: _Feature, H: np.ndarray, x: np.ndarray) -> float | None:
+    """The sign of the lattice's ridges (+1 dark grout lines, -1 bright ones) from the
+    corners `x` (N, 2) (lattice units) it has: the sign of the summed responses of their
+    lines at the corners (_line_profiles, at the finest level). None for other models
+    or without corners."""
+    if feat.model != "ridge" or len(x) == 0:
+        return None
+    response, offsets, _, _, _ = _line_profiles(feat, H, np.asarray(x, float), _final_level(feat), 1.0)
+    total = float(response[..., len(offsets) // 2].sum())
+    return None if total == 0.0 else float(np.sign(total))
 
 
 def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -1231,7 +1255,8 @@ _SEARCH_CELL_PX = 16.0
 
 def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
                  final_level: int = 0, radius: float = 8.0, samples: int = 24,
-                 iterations: int = 3, uncertainty_px=None, foreign_edges: bool = False) -> _Refined:
+                 iterations: int = 3, uncertainty_px=None, foreign_edges: bool = False,
+                 polarity: float | None = None) -> _Refined:
     """Coarse to fine: refine at a coarse level, then at every finer level down to
     `final_level`, in windows of at most `radius` px of that level.
 
@@ -1240,6 +1265,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     uncertainty is about a pixel. Thin lines (grout) carry their position in a pixel
     or two, and texture and clutter weigh more in a larger window: the coarse level
     brings each corner within reach, the fine ones use the lines where they are sharp.
+    `polarity` is the lattice's ridge sign for the line search (_search_lines).
     """
     n = len(x0)
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
@@ -1262,7 +1288,8 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             for l in np.unique(start):
                 idx = np.flatnonzero(start == l)
                 x0[idx], widths[idx] = _search_lines(feat, H[idx], x0[idx], int(l), float(reach[idx].max()),
-                                                     max_radius_px=radius * 2.0 ** (int(l) + 1))
+                                                     max_radius_px=radius * 2.0 ** (int(l) + 1),
+                                                     polarity=polarity)
     start = np.maximum(start, final_level)
     prior = {}
     if feat.model != "point" and uncertainty_px is not None and n:
@@ -2256,6 +2283,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         x_corners = passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP
     margin = settings.correlation_margin if x_corners else settings.correlation_margin_loose
     first = _refine(feat, seed.H, seed.ij.astype(float), iterations=0)
+    polarity = _ridge_polarity(feat, seed.H, first.x)
     contrasts, asymmetries = list(first.contrast), list(first.asymmetry)
     # How far refinement moved the predictions lately (px): sets the coarsest level.
     moves = [0.5]
@@ -2286,7 +2314,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         x0 = _to_lattice(H, pred)
         # Prediction uncertainty: twice the recent moves, and at least 3 % of a cell.
         uncertainty = np.maximum(2.0 * float(np.sqrt(np.mean(np.square(moves)))), 0.03 * _cell_px(J[inside]))
-        ref = _refine_fine(feat, H, x0, uncertainty_px=uncertainty,
+        ref = _refine_fine(feat, H, x0, uncertainty_px=uncertainty, polarity=polarity,
                            final_level=max(settings.growth_level, _final_level(feat)))
         # Look like the corners found so far: as symmetric (within a factor), as
         # contrasted (within a factor), as alike the template (within a margin).
@@ -2977,7 +3005,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
         final = feat.base - 1
         feat = feat.with_windows(final, best.pq, radius=_WINDOW_RADIUS_PX + 2.0)
     ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX,
-                       foreign_edges=True)
+                       foreign_edges=True, polarity=_ridge_polarity(feat, best.H, x0))
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
