@@ -24,9 +24,10 @@ _spec.loader.exec_module(bench)
 # symmetry fit then lands within a few hundredths of a pixel (interpolation, aliasing).
 RMS_CHECKERBOARD_PX = 0.05
 RMS_TILES_PX = 0.1
-# Parquet corners are located from the grain's change of direction, whose texture is
-# random: half a pixel to a pixel on these renders (docs/detection.md).
-RMS_PARQUET_PX = 1.5
+# Parquet corners are located where their two block edges cross, each edge a step whose
+# height changes slat by slat; the grain along the edge pulls it by a tenth or two of a
+# pixel (docs/detection.md): 0.205 px on this render (0.277 from the grain's field alone).
+RMS_PARQUET_PX = 0.25
 
 
 def _camera(pitch=50.0, yaw=5.0, height=120.0):
@@ -205,6 +206,60 @@ def test_suite_scenes_that_once_failed(suite, scene, min_found):
     s = bench.score(corners.grid_ij, corners.image_pq, r)
     assert s["wrong"] == 0
     assert s["found"] >= min_found
+
+
+def test_parquet_corners_on_their_block_edges(suite):
+    # 0.324 px from the grain's field alone; the block edges take it to 0.145.
+    r = render(**suite["25-parquet-easy"])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert corners.kind == "parquet"
+    assert s["wrong"] == 0 and s["found"] >= 0.97
+    assert s["rms_px"] <= 0.2
+    assert corners.diagnostics["edge_corners"] >= 0.9 * len(corners)
+
+
+def _block_corner(angle_deg, corner, rng, cell=30.0, slats=5, size=96, noise=0.004):
+    """A parquet corner (blocks of `slats` slats, each block and slat its own random tone,
+    the two grain directions a sheen apart), rendered at 4 x 4 samples a pixel and
+    blurred; returns the image and the lattice-to-pixel homography."""
+    import cv2
+
+    k = 4
+    q, p = (np.mgrid[0:size * k, 0:size * k] + 0.5) / k - 0.5
+    a = np.deg2rad(angle_deg)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) * cell
+    i, j = np.linalg.solve(R, np.stack([p.ravel() - corner[0], q.ravel() - corner[1]])).reshape(2, *p.shape)
+    bi, bj = np.floor(i).astype(int) + 4, np.floor(j).astype(int) + 4
+    along_i = (bi + bj) % 2 == 0
+    slat = np.floor(np.where(along_i, j % 1.0, i % 1.0) * slats).astype(int)
+    tone = (rng.uniform(-0.04, 0.04, (8, 8))[bi, bj] + rng.uniform(-0.03, 0.03, (8, 8, slats))[bi, bj, slat]
+            + np.where(along_i, 0.06, -0.06))
+    img = cv2.resize((0.5 * (1.0 + tone)).astype(np.float32), (size, size), interpolation=cv2.INTER_AREA)
+    img = cv2.GaussianBlur(img, (0, 0), 0.7) + rng.normal(0.0, noise, (size, size)).astype(np.float32)
+    H = np.array([[R[0, 0], R[0, 1], corner[0]], [R[1, 0], R[1, 1], corner[1]], [0.0, 0.0, 1.0]])
+    return img, H
+
+
+def test_block_edges_locate_a_corner_whatever_the_slat_tones():
+    from floorcal.corners import _edge_corners, _noise_sigma, _Pyramid
+
+    rng = np.random.default_rng(7)
+    errors, m2 = [], []
+    for _ in range(8):
+        corner = 48.0 + rng.uniform(-0.5, 0.5, 2)
+        img, H = _block_corner(rng.uniform(0.0, 90.0), corner, rng)
+        start = rng.uniform(-0.02, 0.02, (1, 2))  # up to 0.85 px off
+        pq, cov, ok = _edge_corners(_Pyramid(img, _noise_sigma(img)), H, start, 0)
+        assert ok.all()
+        e = pq[0] - corner
+        errors.append(e @ e)
+        m2.append(e @ np.linalg.solve(cov[0], e))
+    # A tenth of a pixel (0.082 px measured), and a covariance that is not too small
+    # (median 1.39 for an exact one; 0.21 measured: its scale is set for the grain of the
+    # benchmark's renders, which these blocks lack, so here it errs large).
+    assert np.sqrt(np.mean(errors)) <= 0.12
+    assert 0.1 <= np.median(m2) <= 4.0
 
 
 def test_board_border_corner_is_a_right_correspondence(suite):
