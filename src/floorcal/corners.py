@@ -2942,7 +2942,8 @@ def _edge_lines(image: np.ndarray, H: np.ndarray, x: np.ndarray, family: int, no
     base = c0[:, None, :] + tau[..., None] * tan[:, None, :]
     S = base[:, :, None, :] + u[None, None, :, None] * nrm[:, None, None, :]  # (n, T, U, 2)
     hgt, wid = image.shape[:2]
-    inside = ((S[..., 0] >= 0) & (S[..., 0] <= wid - 1) & (S[..., 1] >= 0) & (S[..., 1] <= hgt - 1)).all(axis=2)
+    inside = ((S[..., 0] >= 0) & (S[..., 0] <= wid - 1)
+              & (S[..., 1] >= 0) & (S[..., 1] <= hgt - 1)).all(axis=2)  # whole rows
     values = _sample(image, S)[..., 0].astype(float)  # (n, T, U)
     w0 = np.broadcast_to(inside[..., None], values.shape).astype(float)
     w = w0
@@ -2965,14 +2966,13 @@ def _edge_lines(image: np.ndarray, H: np.ndarray, x: np.ndarray, family: int, no
         if it > 0:
             # Tukey's biweight: rows crossing a skirting, a chair leg or another block's
             # edge lose their weight.
-            e2 = np.where(w0 > 0, e * e, np.nan)
-            with np.errstate(all="ignore"):
-                spread = np.sqrt(np.nan_to_num(np.nanmedian(e2.reshape(n, -1), axis=1)) / 0.455 + (2.0 * noise) ** 2)
+            e2 = _weighted_median((e * e).reshape(n, -1), w0.reshape(n, -1))
+            spread = np.sqrt(e2 / 0.455 + (2.0 * noise) ** 2)
             q = e / (_TUKEY_C * spread[:, None, None])
             w = w0 * np.where(np.abs(q) < 1.0, (1.0 - q * q) ** 2, 0.0)
         # d model / d z, then the model's derivatives in theta.
         dz = (b * g / _SQRT_2PI - c * z * g) / s
-        Jm = np.stack([-dz, -dz * tau[..., None], -0.5 * dz * sgn[..., None], -dz * z, g], axis=-1)  # (n, T, U, 5)
+        Jm = np.stack([-dz, -dz * tau[..., None], -0.5 * dz * sgn[..., None], -dz * z, g], axis=-1)
         L = np.stack([np.ones_like(Phi), Phi], axis=-1)  # (n, T, U, 2)
         Jw = Jm * w[..., None]
         Ntt = np.einsum("ntup,ntuq->npq", Jw, Jm)
@@ -2994,21 +2994,28 @@ def _edge_lines(image: np.ndarray, H: np.ndarray, x: np.ndarray, family: int, no
     # The residual variance per sample (the rows' two parameters and theta's five used up).
     dof = np.maximum(w.sum(axis=(1, 2)) - 2.0 * (w.sum(axis=2) > 0).sum(axis=1) - 5.0, 1.0)
     var = (w * e * e).sum(axis=(1, 2)) / dof
-    ok = ((inside.mean(axis=1) >= _EDGE_MIN_ROWS) & (np.abs(theta[:, 0]) <= _EDGE_MAX_SHIFT_PX)
-          & np.isfinite(theta).all(axis=1) & (np.linalg.eigvalsh(Sm[:, :3, :3])[:, 0] > 0))
+    finite = np.isfinite(theta).all(axis=1) & np.isfinite(Sm).all(axis=(1, 2))
+    smallest = np.zeros(n)
+    smallest[finite] = np.linalg.eigvalsh(Sm[finite, :3, :3])[:, 0]
+    ok = (finite & (inside.mean(axis=1) >= _EDGE_MIN_ROWS) & (np.abs(theta[:, 0]) <= _EDGE_MAX_SHIFT_PX)
+          & (smallest > 0))
     return {"d": theta[:, 0], "k": theta[:, 1], "delta": theta[:, 2], "blur": theta[:, 3],
             "cov": Sinv[:, :2, :2] * var[:, None, None], "var_delta": Sinv[:, 2, 2] * var,
             "normal": nrm, "tangent": tan, "corner": c0, "ok": ok}
 
 
-def _edge_corners(pyr: _Pyramid, H: np.ndarray, x: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _edge_corners(pyr: _Pyramid, H: np.ndarray, x: np.ndarray,
+                  level: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Parquet corners where their two block edges cross (_edge_lines on each), on
-    pyramid level `level` of the plain gray image.
+    pyramid level `level` of the plain gray image; H (N, 3, 3) or (3, 3) maps the
+    lattice to level-0 px, x (N, 2) are the starting lattice positions.
 
-    Returns pq (N, 2) and cov (N, 2, 2) in level-0 px, and ok (N,). The covariance is the
-    fit's, times the grain's share of the error in this image: the median over its lines
-    of delta^2 / var(delta) over the median of a chi-square of 1 dof (0.455), at least 1;
-    the grain along an edge pulls its two arms apart as much as it pulls the line.
+    Returns pq (N, 2) and cov (N, 2, 2) in level-0 px, and ok (N,). The grain along an
+    edge pulls its two arms apart about as much as it pulls the line, so the arms'
+    offset delta sets the covariance: the fit's, times the image's median of
+    delta^2 / var(delta) over the median of a chi-square of 1 dof (0.455, at least 1);
+    plus, for each line, a quarter of its own delta^2 beyond that (averaged with the
+    image's mean of the same), all times _EDGE_COVARIANCE_SCALE.
     """
     n = len(x)
     if n == 0:
@@ -3043,15 +3050,18 @@ def _choose_edges(pq_e, cov_e, ok_e, pq, cov, agree_px, max_sigma_px):
     """Each parquet corner's edge estimate (_edge_corners: pq_e (N, 2), cov_e (N, 2, 2),
     ok_e (N,), level-0 px) where it was fitted, states a standard deviation under
     `max_sigma_px` in every direction (an edge that fits worse has lost its step) and
-    agrees with the starting estimate (pq, cov): within _EDGE_AGREE_CHI2 of their combined covariance, or within
-    `agree_px` (the grain's covariance is too small by a factor of a few where the
-    grain is coarse, at 1 px what the growth's tests allow anyway); else the starting
-    estimate. Returns pq, cov and which corners took the edges' (N,)."""
+    agrees with the starting estimate (pq, cov): within _EDGE_AGREE_CHI2 of their
+    combined covariance, or within `agree_px` (the grain's covariance is too small by a
+    factor of a few where the grain is coarse). Else the starting estimate. Returns pq,
+    cov and which corners took the edges' (N,)."""
     diff = pq_e - pq
-    with np.errstate(all="ignore"):
-        chi2 = np.einsum("na,nab,nb->n", diff, _inverse(cov_e + cov), diff)
-    use = (ok_e & np.isfinite(diff).all(axis=1) & ((chi2 <= _EDGE_AGREE_CHI2) | (np.linalg.norm(diff, axis=1) <= agree_px))
-           & (np.linalg.eigvalsh(cov_e)[:, 1] <= max_sigma_px**2))
+    finite = ok_e & np.isfinite(diff).all(axis=1) & np.isfinite(cov_e).all(axis=(1, 2))
+    chi2 = np.full(len(pq), np.inf)
+    largest = np.full(len(pq), np.inf)
+    chi2[finite] = np.einsum("na,nab,nb->n", diff[finite], _inverse(cov_e[finite] + cov[finite]), diff[finite])
+    largest[finite] = np.linalg.eigvalsh(cov_e[finite])[:, 1]
+    use = (finite & ((chi2 <= _EDGE_AGREE_CHI2) | (np.linalg.norm(diff, axis=1) <= agree_px))
+           & (largest <= max_sigma_px**2))
     pq, cov = pq.copy(), cov.copy()
     pq[use], cov[use] = pq_e[use], cov_e[use]
     return pq, cov, use
