@@ -737,9 +737,10 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
                     v = v - v.mean(axis=1, keepdims=True)
                     cov = np.matmul(v.transpose(0, 2, 1), v)
                     project = np.linalg.eigh(cov)[1][:, :, -1]  # (m, C)
-                pr = project[:, None, :]
-                sp = np.stack([(sp[..., k * C:(k + 1) * C] * pr).sum(-1) for k in range(3)], axis=-1)
-                sm = np.stack([(sm[..., k * C:(k + 1) * C] * pr).sum(-1) for k in range(3)], axis=-1)
+                # (Value, d/dp, d/dq, each C channels: (m, K, 3 C) is (m, K, 3, C).)
+                pr = project[:, None, None, :]
+                sp = (sp.reshape(m, K, 3, C) * pr).sum(-1)
+                sm = (sm.reshape(m, K, 3, C) * pr).sum(-1)
             # d r / d x: image gradients pulled back through the homography.
             rows[..., 0] = (sp[..., 1] * Jp[..., 0, 0] + sp[..., 2] * Jp[..., 1, 0]
                             - sm[..., 1] * Jm[..., 0, 0] - sm[..., 2] * Jm[..., 1, 0])
@@ -1030,9 +1031,8 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
                 # An arm that reaches a wall's foot, a chair leg or a rug's edge is not
                 # symmetric about the line: when one arm of a line fits far worse than
                 # the other, the line is taken from the other (and the lattice's turn).
-                vals = np.stack([value[:, arm == a] for a in range(4)], axis=1)  # (m, 4, T*P)
-                ea = np.stack([e[:, arm == a] for a in range(4)], axis=1)
-                wa = np.stack([w[:, arm == a] for a in range(4)], axis=1)
+                # (The samples are laid out arm by arm: (m, K) is (m, 4 arms, T*P).)
+                vals, ea, wa = (v.reshape(m, 4, -1) for v in (value, e, w))
                 var_a = vals.var(axis=2) + (2.0 * noise_l) ** 2
                 fit_a = (wa * ea**2).sum(axis=2) / np.maximum(wa.sum(axis=2), 1e-12) / var_a
                 for a, b in ((0, 1), (2, 3)):
@@ -1278,7 +1278,7 @@ _SEARCH_CELL_PX = 16.0
 def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
                  final_level: int = 0, radius: float = 8.0, samples: int = 24,
                  iterations: int = 3, uncertainty_px=None, foreign_edges: bool = False,
-                 polarity: float | None = None) -> _Refined:
+                 polarity: float | None = None, presence: bool = True) -> _Refined:
     """Coarse to fine: refine at a coarse level, then at every finer level down to
     `final_level`, in windows of at most `radius` px of that level.
 
@@ -1287,7 +1287,8 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     uncertainty is about a pixel. Thin lines (grout) carry their position in a pixel
     or two, and texture and clutter weigh more in a larger window: the coarse level
     brings each corner within reach, the fine ones use the lines where they are sharp.
-    `polarity` is the lattice's ridge sign for the line search (_search_lines).
+    `polarity` is the lattice's ridge sign for the line search (_search_lines). Without
+    `presence`, the arms models leave `lines` (_line_presence) to the caller.
     """
     n = len(x0)
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
@@ -1343,7 +1344,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         for name in _REFINED_FIELDS:
             if getattr(sub, name) is not None:
                 getattr(ref, name)[idx] = getattr(sub, name)
-    if feat.model != "point" and n:
+    if feat.model != "point" and n and presence:
         # Both lines must show at the corner (a line crossed by nothing gives no corner).
         ref.lines = _line_presence(feat, H, ref.x).min(axis=1)
     return ref
@@ -1653,20 +1654,25 @@ def _same_lines(a: np.ndarray, b: np.ndarray, tol_deg: float) -> bool:
     return bool((cos[0, 0] > tol and cos[1, 1] > tol) or (cos[0, 1] > tol and cos[1, 0] > tol))
 
 
-def _cached_directions(feat: _Feature, cand: _Candidates, k: int) -> np.ndarray:
-    """The line directions at candidate k (see _directions_batch), computed for all the
-    candidates of its level at once, once per feature."""
-    cache = cand.__dict__.setdefault("_dirs", {})
-    key = (id(feat), int(cand.level[k]))
-    if key not in cache:
-        sel = np.flatnonzero(cand.level == cand.level[k])
-        dirs, share = _directions_batch(feat, cand.pq[sel], int(cand.level[k]), 8.0 * 2.0 ** cand.level[k])
-        full = np.full((len(cand.pq), 2, 2), np.nan)
-        full[sel] = dirs
-        cache[key] = full
-        shares = cand.__dict__.setdefault("_share", {}).setdefault(id(feat), np.zeros(len(cand.pq)))
-        shares[sel] = share
-    return cache[key][k]
+def _cached_directions(feat: _Feature, cand: _Candidates, ks, whole_level: bool = False) -> np.ndarray:
+    """The line directions at candidates `ks` (an index, or an array of them; see
+    _directions_batch), computed once per feature and candidate. Only those asked for
+    are computed (the board stage looks at 30 of a level's 200), in one batch per level;
+    with `whole_level`, all the candidates of their levels at once (the candidate stage
+    goes through them all). Each candidate's directions depend on it alone, so the
+    batching does not change them."""
+    dirs, done = cand.__dict__.setdefault("_dirs", {}).setdefault(
+        id(feat), (np.full((len(cand.pq), 2, 2), np.nan), np.zeros(len(cand.pq), bool)))
+    ks = np.asarray(ks, int)
+    want = np.unique(ks)
+    if whole_level:
+        want = np.flatnonzero(np.isin(cand.level, cand.level[want]))
+    want = want[~done[want]]
+    for l in np.unique(cand.level[want]):
+        sel = want[cand.level[want] == l]
+        dirs[sel], _ = _directions_batch(feat, cand.pq[sel], int(l), 8.0 * 2.0**l)
+        done[sel] = True
+    return dirs[ks]
 
 
 def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings: _Settings,
@@ -1699,7 +1705,8 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
             near = np.flatnonzero(ok)[np.argsort(dist[ok])][:6]
             if len(near) == 0:
                 return None
-            same = [m for m in near if _same_lines(dirs, _cached_directions(feat, cand, int(sel[m])), 10.0)]
+            near_dirs = _cached_directions(feat, cand, sel[near])
+            same = [m for m, nd in zip(near, near_dirs) if _same_lines(dirs, nd, 10.0)]
             if not same:
                 return None  # no corner of the same two lines along this line
             rays.append((axis, sign, cand.pq[sel[np.array(same[:3])]]))
@@ -1769,8 +1776,18 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     x1 = _SEED_IJ.copy()
     cell = _cell_px(_jacobian(H, x1))
     final = _final_level(feat)
-    ref2 = _refine_fine(feat, H, x1, uncertainty_px=first_uncertainty_cells * cell, final_level=final)
-    if not np.isfinite(ref2.pq).all() or _local_tests(ref2, x1, settings).sum() < 8:
+    ref2 = _refine_fine(feat, H, x1, uncertainty_px=first_uncertainty_cells * cell, final_level=final,
+                        presence=False)
+    if not np.isfinite(ref2.pq).all():
+        return None
+    if feat.model != "point":
+        # The lines' presence costs a fifth of the refinement and can only fail more
+        # nodes: it is measured only when the other tests leave eight (most failing
+        # hypotheses fail there already).
+        if _local_tests(replace(ref2, lines=np.full(len(x1), np.inf)), x1, settings).sum() < 8:
+            return None
+        ref2.lines = _line_presence(feat, H, ref2.x).min(axis=1)
+    if _local_tests(ref2, x1, settings).sum() < 8:
         return None
     H = _fit_homography(_SEED_IJ, ref2.pq)
     ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell, final_level=final)
@@ -2504,6 +2521,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
 
     cand, trees, ranked = candidates((0,))
     tried_candidates = set()
+    _cached_directions(features["gray"], cand, ranked[:_BOARD_CANDIDATES])  # in one batch
     for c in [int(k) for k in ranked][:_BOARD_CANDIDATES]:
         if search.done():
             break
@@ -2564,7 +2582,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             key = (feat.kind, int(cand.level[c]), *np.round(cand.pq[c]).astype(int))
             if key in tried_candidates or search.covered(cand.pq[c]):
                 continue
-            if np.isnan(_cached_directions(feat, cand, c)).any():
+            if np.isnan(_cached_directions(feat, cand, c, whole_level=True)).any():
                 continue  # no two line directions around it: not a corner
             search.tried += 1
             seed = _seed_rays(feat, cand, trees, c, settings)
