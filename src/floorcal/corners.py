@@ -1654,25 +1654,30 @@ def _same_lines(a: np.ndarray, b: np.ndarray, tol_deg: float) -> bool:
     return bool((cos[0, 0] > tol and cos[1, 1] > tol) or (cos[0, 1] > tol and cos[1, 0] > tol))
 
 
-def _cached_directions(feat: _Feature, cand: _Candidates, ks, whole_level: bool = False) -> np.ndarray:
+def _cached_directions(feat: _Feature, cand: _Candidates, ks, ahead=None) -> np.ndarray:
     """The line directions at candidates `ks` (an index, or an array of them; see
-    _directions_batch), computed once per feature and candidate. Only those asked for
-    are computed (the board stage looks at 30 of a level's 200), in one batch per level;
-    with `whole_level`, all the candidates of their levels at once (the candidate stage
-    goes through them all). Each candidate's directions depend on it alone, so the
-    batching does not change them."""
+    _directions_batch), computed once per feature and candidate, and only for those
+    asked for (the board stage looks at 30 of a level's 200), in one batch per level;
+    when some are missing, the candidates `ahead` (indices: those to be asked for next)
+    are computed in the same batch. Each candidate's directions depend on it alone, so
+    the batching does not change them."""
     dirs, done = cand.__dict__.setdefault("_dirs", {}).setdefault(
         id(feat), (np.full((len(cand.pq), 2, 2), np.nan), np.zeros(len(cand.pq), bool)))
     ks = np.asarray(ks, int)
-    want = np.unique(ks)
-    if whole_level:
-        want = np.flatnonzero(np.isin(cand.level, cand.level[want]))
+    if done[ks].all():
+        return dirs[ks]
+    want = np.unique(np.concatenate([np.ravel(ks), [] if ahead is None else np.ravel(ahead)]).astype(int))
     want = want[~done[want]]
     for l in np.unique(cand.level[want]):
         sel = want[cand.level[want] == l]
         dirs[sel], _ = _directions_batch(feat, cand.pq[sel], int(l), 8.0 * 2.0**l)
         done[sel] = True
     return dirs[ks]
+
+
+# The candidate stage computes candidates' line directions this many at a time, in the
+# order it tries them (it tries a few dozen of each feature's 1000).
+_DIRECTIONS_AHEAD = 32
 
 
 def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings: _Settings,
@@ -2574,6 +2579,8 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         cand, trees, ranked = candidates((0, 1))
         diagnostics["candidates"] = len(cand.pq)
         queues = [[(feat, int(k)) for k in ranked] for feat in features.values()]
+        position = np.empty(len(ranked), int)
+        position[ranked] = np.arange(len(ranked))
         attempts = [item for pair in zip(*queues) for item in pair]
         budget = search.tried + settings.max_seed_attempts
         for feat, c in attempts:
@@ -2582,7 +2589,8 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             key = (feat.kind, int(cand.level[c]), *np.round(cand.pq[c]).astype(int))
             if key in tried_candidates or search.covered(cand.pq[c]):
                 continue
-            if np.isnan(_cached_directions(feat, cand, c, whole_level=True)).any():
+            ahead = ranked[position[c]:position[c] + _DIRECTIONS_AHEAD]
+            if np.isnan(_cached_directions(feat, cand, c, ahead=ahead)).any():
                 continue  # no two line directions around it: not a corner
             search.tried += 1
             seed = _seed_rays(feat, cand, trees, c, settings)
