@@ -1278,7 +1278,8 @@ _SEARCH_CELL_PX = 16.0
 def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
                  final_level: int = 0, radius: float = 8.0, samples: int = 24,
                  iterations: int = 3, uncertainty_px=None, foreign_edges: bool = False,
-                 polarity: float | None = None, presence: bool = True) -> _Refined:
+                 polarity: float | None = None, presence: bool = True,
+                 coarse_test=None) -> _Refined | None:
     """Coarse to fine: refine at a coarse level, then at every finer level down to
     `final_level`, in windows of at most `radius` px of that level.
 
@@ -1288,7 +1289,9 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     or two, and texture and clutter weigh more in a larger window: the coarse level
     brings each corner within reach, the fine ones use the lines where they are sharp.
     `polarity` is the lattice's ridge sign for the line search (_search_lines). Without
-    `presence`, the arms models leave `lines` (_line_presence) to the caller.
+    `presence`, the arms models leave `lines` (_line_presence) to the caller. Given
+    `coarse_test` (a function of the _Refined at the coarsest level, before the finer
+    ones), the refinement stops there, returning None, if it says False.
     """
     n = len(x0)
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
@@ -1321,6 +1324,8 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     ref = _refine(feat, H, x0, iterations=iterations, samples=samples, foreign_edges=foreign_edges, **prior,
                   level=None if uncertainty_px is None else int(start.max()),
                   target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
+    if coarse_test is not None and not coarse_test(ref):
+        return None
     if uncertainty_px is not None:
         # Corners that start finer than the coarsest start are redone at their own level.
         for l in np.unique(start):
@@ -1781,9 +1786,20 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     x1 = _SEED_IJ.copy()
     cell = _cell_px(_jacobian(H, x1))
     final = _final_level(feat)
+
+    def hopeful(ref: _Refined) -> bool:
+        # Most hypotheses are no lattice (the gray image's lines on parquet, periods
+        # that are off): their nodes fail already at the coarsest level, and stop there.
+        # A node counts if it passes the tests but the lines' presence (measured at the
+        # finest level only), or is out of the frame; on the 60 suite scenes every
+        # seed that verifies has all nine, most that fail have under _SEED_COARSE_MIN.
+        passing = _local_tests(ref if feat.model == "point" else replace(ref, lines=np.full(len(x1), np.inf)),
+                               x1, settings)
+        return int((passing | (ref.valid < settings.min_valid)).sum()) >= _SEED_COARSE_MIN
+
     ref2 = _refine_fine(feat, H, x1, uncertainty_px=first_uncertainty_cells * cell, final_level=final,
-                        presence=False)
-    if not np.isfinite(ref2.pq).all():
+                        presence=False, coarse_test=hopeful)
+    if ref2 is None or not np.isfinite(ref2.pq).all():
         return None
     if feat.model != "point":
         # The lines' presence costs a fifth of the refinement and can only fail more
@@ -1840,6 +1856,9 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
 
 # A seed's ninth corner on a line hypothesis may be this faint (fraction of min_snr).
 _FAINT_SNR = 0.75
+# A seed's refinement goes on past its coarsest level only with this many of its nine
+# nodes passing there (or out of the frame): eight must pass at the end.
+_SEED_COARSE_MIN = 6
 # Lines midway between a seed's show at most this fraction of its own lines' presence
 # (a tile's own pattern may show there, faintly; another grout line shows as strongly).
 _MIDLINE_RATIO = 0.3
