@@ -195,25 +195,69 @@ def _lattice_orientation(F: np.ndarray, noise: float, H: np.ndarray, scale: floa
     """
     jpp, jpq, jqq = _structure_tensor(F, noise)
     hgt, wid = F.shape
-    q, p = np.mgrid[0:hgt, 0:wid].astype(np.float32)
+    # The pixels' level-0 coordinates as a row of p and a column of q: what depends on
+    # one of them alone is computed once per column or row. The rest is computed in
+    # place (float64 images, a few MB each: allocating them cost as much as the
+    # arithmetic), in the same order of operations as the formulas in the comments.
+    p = np.arange(wid, dtype=np.float32)[None, :]
+    q = np.arange(hgt, dtype=np.float32)[:, None]
     p += origin[0]
     q += origin[1]
     p *= scale
     q *= scale
     Hi = np.linalg.inv(H)
+    # (x, y) = Hi (p, q), and back: (pp, qq) = H (x, y).
     w = Hi[2, 0] * p + Hi[2, 1] * q + Hi[2, 2]
-    x = (Hi[0, 0] * p + Hi[0, 1] * q + Hi[0, 2]) / w
-    y = (Hi[1, 0] * p + Hi[1, 1] * q + Hi[1, 2]) / w
-    d = H[2, 0] * x + H[2, 1] * y + H[2, 2]
-    pp, qq = (H[0, 0] * x + H[0, 1] * y + H[0, 2]) / d, (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / d
+    x = Hi[0, 0] * p + Hi[0, 1] * q + Hi[0, 2]
+    x /= w
+    y = Hi[1, 0] * p + Hi[1, 1] * q + Hi[1, 2]
+    y /= w
+    d = H[2, 0] * x
+    d += H[2, 1] * y
+    d += H[2, 2]
+
+    def image_of(row):  # (H[row, 0] x + H[row, 1] y + H[row, 2]) / d
+        out = H[row, 0] * x
+        out += H[row, 1] * y
+        out += H[row, 2]
+        out /= d
+        return out
+
+    pp, qq = image_of(0), image_of(1)
+
+    def derivative(h_num, h_den, r):  # (h_num - r h_den) / d / scale
+        out = r * h_den
+        np.subtract(h_num, out, out=out)
+        out /= d
+        out /= scale
+        return out
+
     # d(p, q)/d(i, j) in level px: the gradient with respect to i is J[:, 0] . grad.
-    a, b = (H[0, 0] - pp * H[2, 0]) / d / scale, (H[0, 1] - pp * H[2, 1]) / d / scale
-    c, e = (H[1, 0] - qq * H[2, 0]) / d / scale, (H[1, 1] - qq * H[2, 1]) / d / scale
-    t_ii = a * a * jpp + 2 * a * c * jpq + c * c * jqq
-    t_jj = b * b * jpp + 2 * b * e * jpq + e * e * jqq
+    a, b = derivative(H[0, 0], H[2, 0], pp), derivative(H[0, 1], H[2, 1], pp)
+    c, e = derivative(H[1, 0], H[2, 0], qq), derivative(H[1, 1], H[2, 1], qq)
+
+    def along(u, v):  # u u jpp + 2 u v jpq + v v jqq
+        t = u * u
+        t *= jpp
+        uv = 2 * u
+        uv *= v
+        uv *= jpq
+        t += uv
+        vv = v * v
+        vv *= jqq
+        t += vv
+        return t
+
+    t_ii, t_jj = along(a, c), along(b, e)
     # The trace of the unit-gradient tensor is the fraction of textured pixels (<= 1):
     # normalizing by a constant keeps the field linear in the areas of the two grains.
-    return ((t_ii - t_jj) / (t_ii + t_jj + 1e-30) * (jpp + jqq)).astype(np.float32)
+    # (t_ii - t_jj) / (t_ii + t_jj + 1e-30) * (jpp + jqq):
+    out = t_ii - t_jj
+    t_ii += t_jj
+    t_ii += 1e-30
+    out /= t_ii
+    out *= jpp + jqq
+    return out.astype(np.float32)
 
 
 class _Feature:
