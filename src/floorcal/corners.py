@@ -2466,27 +2466,29 @@ class _Lattice:
     x_corners: bool = False
 
 
-def _orientation_image(pyr: _Pyramid, level: int) -> np.ndarray:
-    """The grain orientation at `level`, projected on its principal axis over the image:
-    the two kinds of parquet block come out light and dark, like a checkerboard."""
+def _orientation_image(feat: _Feature, level: int) -> np.ndarray:
+    """The grain orientation at `level` (of the orientation feature `feat`, whose field
+    at its base level the seeds use too), one level coarser, projected on its principal
+    axis over the image: the two kinds of parquet block come out light and dark, like a
+    checkerboard."""
     import cv2
 
-    F = pyr.level(level)
-    o1, o2 = _orientation_field(F, pyr.level_noise(level))
-    o1, o2 = cv2.pyrDown(o1), cv2.pyrDown(o2)
+    field = feat.image(level)
+    o1, o2 = (cv2.pyrDown(np.ascontiguousarray(field[:, :, c])) for c in (0, 1))
     v = np.stack([o1.ravel(), o2.ravel()], axis=1).astype(float)
     axis = np.linalg.eigh(v.T @ v)[1][:, -1]
     return (o1 * axis[0] + o2 * axis[1]).astype(np.float32)
 
 
-def _hypotheses(pyr: _Pyramid, first: int, kind: str, rng) -> list:
+def _hypotheses(pyr: _Pyramid, first: int, kind: str, rng, orientation: _Feature) -> list:
     """Lattice hypotheses from the segments of the gray image at level `first`
-    (kind "gray") or of the orientation image one level coarser ("orientation": the
-    grain is resolved at `first`, the blocks' edges are smoother one level up)."""
+    (kind "gray") or of the orientation image one level coarser ("orientation", of the
+    feature `orientation`: the grain is resolved at `first`, the blocks' edges are
+    smoother one level up)."""
     if kind == "gray":
         seg = _segments(pyr.level(first), 2.0**first)
     else:
-        seg = _segments(_orientation_image(pyr, first), 2.0 ** (first + 1))
+        seg = _segments(_orientation_image(orientation, first), 2.0 ** (first + 1))
     return _line_hypotheses(seg, pyr.shape(0), kind, rng)
 
 
@@ -2609,7 +2611,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         if search.done():
             break
         t = time.perf_counter()
-        hypotheses = _hypotheses(pyr, first, kind, rng)
+        hypotheses = _hypotheses(pyr, first, kind, rng, features["orientation"])
         diagnostics["hypotheses"] += len(hypotheses)
         for rank, hyp in enumerate(hypotheses[:_MAX_HYPOTHESES]):
             for node_rank, node in enumerate(hyp.nodes[:_SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES]):
