@@ -1256,15 +1256,18 @@ def _ridge_polarity(feat: _Feature, H: np.ndarray, x: np.ndarray) -> float | Non
     return None if total == 0.0 else float(np.sign(total))
 
 
-def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
+def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray, only: np.ndarray | None = None) -> np.ndarray:
     """(N, 2) how strongly each corner's two lines show: on the arm where it shows best,
     the response at the line over the median of the responses farther than
     _PRESENCE_AWAY_CELLS of a cell (and 3 px) away, within +-_PRESENCE_REACH_CELLS
-    (_line_profiles). A line that ends at the corner (a T junction) shows on one arm."""
+    (_line_profiles). A line that ends at the corner (a T junction) shows on one arm.
+    With `only` (N,) bool, only those corners are measured (the others get 0), each as
+    it would be among all N (the reach is set by all of its group)."""
     n = len(x)
     out = np.zeros((n, 2))
     if n == 0:
         return out
+    only = np.ones(n, bool) if only is None else np.asarray(only, bool)
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
     _, J = _map(H, x[:, None, :])
     # At the finest level the feature has (a thin line is faint at coarse ones), in
@@ -1275,6 +1278,10 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
     for l in np.unique(levels):
         idx = np.flatnonzero(levels == l)
         reach = min(_PRESENCE_REACH_CELLS * float(np.max(spacing[idx])), _PRESENCE_REACH_MAX_PX)
+        # (Each corner's profiles depend on it and the reach alone.)
+        idx = idx[only[idx]]
+        if len(idx) == 0:
+            continue
         response, offsets, across, structure, floor = _line_profiles(feat, H[idx], x[idx], finest, reach)
         response = np.abs(response)  # (m, family, arm, scale, G)
         c = len(offsets) // 2
@@ -2423,14 +2430,23 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         # Prediction uncertainty: twice the recent moves, and at least 3 % of a cell.
         uncertainty = np.maximum(2.0 * float(np.sqrt(np.mean(np.square(moves)))), 0.03 * _cell_px(J[inside]))
         ref = _refine_fine(feat, H, x0, uncertainty_px=uncertainty, polarity=polarity,
-                           final_level=max(settings.growth_level, _final_level(feat)))
+                           final_level=max(settings.growth_level, _final_level(feat)), presence=False)
         # Look like the corners found so far: as symmetric (within a factor), as
         # contrasted (within a factor), as alike the template (within a margin).
         local = replace(settings, max_asymmetry=float(np.clip(
             settings.asymmetry_factor * np.median(asymmetries), settings.min_asymmetry_bound,
             settings.max_asymmetry)), max_shift_cells=settings.max_growth_shift_cells)
-        ok = _local_tests(ref, x0, local)
-        ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
+        if feat.model != "point":
+            # The arms models' test of the lines' presence last, on the nodes that pass
+            # the others only (a fifth of the refinement's cost; a frontier has many
+            # nodes on no corner).
+            ok = _local_tests(replace(ref, lines=np.full(len(x0), np.inf)), x0, local)
+            ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
+            ref.lines = _line_presence(feat, H, ref.x, only=ok).min(axis=1)
+            ok &= ref.lines >= _MIN_PRESENCE
+        else:
+            ok = _local_tests(ref, x0, local)
+            ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
         parity = front.sum(axis=1) % 2
         corr, med = np.ones(len(front)), 1.0
         if feat.model == "point":
@@ -3321,8 +3337,9 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
         # finished one level finer, that level's field computed around them only.
         final = feat.base - 1
         feat = feat.with_windows(final, best.pq, radius=_WINDOW_RADIUS_PX + 2.0)
+    # (The lines' presence, a test of growth, is not asked for here.)
     ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX,
-                       foreign_edges=True, polarity=_ridge_polarity(feat, best.H, x0))
+                       foreign_edges=True, polarity=_ridge_polarity(feat, best.H, x0), presence=False)
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
