@@ -1038,15 +1038,19 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         pos_prior = (np.zeros(m) if prior_cells is None else
                      1.0 / np.maximum(np.broadcast_to(np.asarray(prior_cells, float), (n,))[idx], 1e-6) ** 2)
         spread = np.full(m, 2.0 * noise_l)
+        # What the iterations do not change: the pairs' offsets across their lines, and
+        # the nuisance terms' columns of the design.
+        shift = np.zeros((m, K, 2))
+        shift[..., 0] = np.where(f0[None], s, 0.0)
+        shift[..., 1] = np.where(f0[None], 0.0, s)
+        rows = np.zeros((m, K, npar))
+        rows[..., 4:] = -D
         for it in range(iterations + 1):
             # Lattice points: along family 0's arms, i = c_i + a_i t +- s, j = c_j + t.
             off = np.where(f0[None], turn[:, :1] * t, turn[:, 1:] * t)
             base = np.empty((m, K, 2))
             base[..., 0] = xl[:, :1] + np.where(f0[None], off, t)
             base[..., 1] = xl[:, 1:] + np.where(f0[None], t, off)
-            shift = np.zeros((m, K, 2))
-            shift[..., 0] = np.where(f0[None], s, 0.0)
-            shift[..., 1] = np.where(f0[None], 0.0, s)
             plus, Jp = _map(Hl, base + shift)
             minus, Jm = _map(Hl, base - shift)
             inside = ((plus[..., 0] >= 0) & (plus[..., 0] <= wid - 1) & (plus[..., 1] >= 0)
@@ -1060,12 +1064,10 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             gm = sm[..., 1:2] * Jm[..., 0, :] + sm[..., 2:3] * Jm[..., 1, :]
             g = gp - gm if symmetric else gp + gm
             value = sp[..., 0] - sm[..., 0] if symmetric else sp[..., 0] + sm[..., 0]
-            rows = np.zeros((m, K, npar))
             rows[..., 0] = g[..., 0]
             rows[..., 1] = g[..., 1]
             rows[..., 2] = np.where(f0[None], g[..., 0] * t, 0.0)
             rows[..., 3] = np.where(f0[None], 0.0, g[..., 1] * t)
-            rows[..., 4:] = -D
             e = value - np.matmul(D, nu[..., None])[..., 0]
             w = inside.astype(float)
             if it > 0:
@@ -1756,7 +1758,7 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     _, sel = trees[cand.level[c]]
     w = cand.pq[sel] - cand.pq[c]
     dist = np.linalg.norm(w, axis=1)
-    rays = []
+    nears = []
     for axis in (0, 1):
         d = dirs[axis]
         along = w @ d
@@ -1766,11 +1768,16 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
             near = np.flatnonzero(ok)[np.argsort(dist[ok])][:6]
             if len(near) == 0:
                 return None
-            near_dirs = _cached_directions(feat, cand, sel[near])
-            same = [m for m, nd in zip(near, near_dirs) if _same_lines(dirs, nd, 10.0)]
-            if not same:
-                return None  # no corner of the same two lines along this line
-            rays.append((axis, sign, cand.pq[sel[np.array(same[:3])]]))
+            nears.append((axis, sign, near))
+    # The neighbours' line directions in one batch (a batch costs about as much as one).
+    _cached_directions(feat, cand, sel[np.concatenate([near for _, _, near in nears])])
+    rays = []
+    for axis, sign, near in nears:
+        near_dirs = _cached_directions(feat, cand, sel[near])
+        same = [m for m, nd in zip(near, near_dirs) if _same_lines(dirs, nd, 10.0)]
+        if not same:
+            return None  # no corner of the same two lines along this line
+        rays.append((axis, sign, cand.pq[sel[np.array(same[:3])]]))
     # Refine every possible neighbour as a corner, in a window shaped by the two lines
     # and the hop's length: the candidates clustered around a corner all move onto it.
     hops = np.vstack([pts for _, _, pts in rays])
