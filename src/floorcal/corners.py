@@ -765,14 +765,16 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         rows[..., 4:] = -2.0 * delta
         theta = np.zeros((m, 6))
         for it in range(iterations + 1):
-            plus, Jp = _map(Hl, xl[:, None, :] + dl)
-            minus, Jm = _map(Hl, xl[:, None, :] - dl)
+            # Both ends of the pairs in one call (the calls' overhead is much of their cost).
+            ends, J_ends = _map(Hl, np.concatenate([xl[:, None, :] + dl, xl[:, None, :] - dl], axis=1))
+            plus, minus, Jp, Jm = ends[:, :K], ends[:, K:], J_ends[:, :K], J_ends[:, K:]
             inside = (
                 (plus[..., 0] >= 0) & (plus[..., 0] <= wid - 1) & (plus[..., 1] >= 0)
                 & (plus[..., 1] <= hgt - 1) & (minus[..., 0] >= 0) & (minus[..., 0] <= wid - 1)
                 & (minus[..., 1] >= 0) & (minus[..., 1] <= hgt - 1)
             )
-            sp, sm = _sample(S, plus), _sample(S, minus)
+            samples_pm = _sample(S, ends)
+            sp, sm = samples_pm[:, :K], samples_pm[:, K:]
             if C > 1:
                 if project is None:
                     # The feature's principal direction over the window (the axis
@@ -1051,12 +1053,14 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             base = np.empty((m, K, 2))
             base[..., 0] = xl[:, :1] + np.where(f0[None], off, t)
             base[..., 1] = xl[:, 1:] + np.where(f0[None], t, off)
-            plus, Jp = _map(Hl, base + shift)
-            minus, Jm = _map(Hl, base - shift)
+            # Both ends of the pairs in one call (the calls' overhead is much of their cost).
+            ends, J_ends = _map(Hl, np.concatenate([base + shift, base - shift], axis=1))
+            plus, minus, Jp, Jm = ends[:, :K], ends[:, K:], J_ends[:, :K], J_ends[:, K:]
             inside = ((plus[..., 0] >= 0) & (plus[..., 0] <= wid - 1) & (plus[..., 1] >= 0)
                       & (plus[..., 1] <= hgt - 1) & (minus[..., 0] >= 0) & (minus[..., 0] <= wid - 1)
                       & (minus[..., 1] >= 0) & (minus[..., 1] <= hgt - 1))
-            sp, sm = _sample(S, plus), _sample(S, minus)
+            samples_pm = _sample(S, ends)
+            sp, sm = samples_pm[:, :K], samples_pm[:, K:]
             if C > 1:
                 sp, sm = sp[..., ::C], sm[..., ::C]
             # Lattice gradients of F at both points: (grad F) . J[:, b].
