@@ -2519,11 +2519,12 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             diagnostics.setdefault("seeds", []).append("board among the strongest saddles")
     diagnostics["time_board_seeds_s"] = time.perf_counter() - t
 
+    line_hypotheses: dict = {}
     for kind in ("gray", "orientation"):
         if search.done():
             break
         t = time.perf_counter()
-        hypotheses = _hypotheses(pyr, first, kind, rng)
+        hypotheses = line_hypotheses[kind] = _hypotheses(pyr, first, kind, rng)
         diagnostics["hypotheses"] += len(hypotheses)
         for rank, hyp in enumerate(hypotheses[:_MAX_HYPOTHESES]):
             for node_rank, node in enumerate(hyp.nodes[:_SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES]):
@@ -2579,6 +2580,29 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                 search.grow(feat, seed)
                 diagnostics.setdefault("seeds", []).append(f"candidate corner, {feat.kind} {feat.model}")
         diagnostics["time_candidate_seeds_s"] = time.perf_counter() - t
+
+    if not search.done() and line_hypotheses.get("gray"):
+        # Last: the gray image's line hypotheses verified on the grain, a parquet whose
+        # block seams give the lattice in the gray image but whose block corners are
+        # neither grout crossings nor X-corners there, and whose orientation image's
+        # lines give half its period (29-parquet-moderate).
+        t = time.perf_counter()
+        for rank, hyp in enumerate(line_hypotheses["gray"][:_MAX_HYPOTHESES]):
+            for node_rank, node in enumerate(hyp.nodes[:_SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES]):
+                if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
+                    continue
+                search.tried += 1
+                seed = _verify_seed(features["orientation"], _translated(hyp.H, node), settings,
+                                    one_may_fail=True, first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
+                if seed is not None:
+                    search.grow(features["orientation"], seed)
+                    diagnostics.setdefault("seeds", []).append(
+                        f"gray lines on the grain: hypothesis {rank}{' (alternative period)' if hyp.alternative else ''}, "
+                        f"node {node_rank}")
+                    break
+            if search.done():
+                break
+        diagnostics["time_gray_lines_on_grain_s"] = time.perf_counter() - t
     diagnostics["seeds_tried"] = search.tried
     diagnostics["lattices_grown"] = search.grown
     return pyr, search.best
@@ -3118,6 +3142,28 @@ def _choose_edges(pq_e, cov_e, ok_e, pq, cov, agree_px, max_sigma_px):
     return pq, cov, use
 
 
+def _start_inflation(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> float:
+    """The factor (at least 1) that the corners' covariances (pq (N, 2), cov (N, 2, 2),
+    level-0 px, at lattice nodes ij (N, 2)) need for their distances from their
+    neighbours' predictions (_neighbour_predictions, off their own lines) to have the
+    median squared Mahalanobis distance of a 2-D Gaussian. On parquet the gray image's
+    symmetry is biased by the slats' random tones, which its fit's residuals do not show
+    (05-parquet-moderate: 20 times too confident); the parquet edges' covariances, set on
+    their own arms, replace most of them, and a corner that keeps the symmetry's must
+    not claim to be 20 times better than its neighbours."""
+    pred, pcov = _neighbour_predictions(ij, pq, cov, np.ones(len(ij), bool), _CHECK_RADIUS, own_lines=False)
+    checked = np.isfinite(pred).all(axis=1)
+    if checked.sum() < MIN_CORNERS:
+        return 1.0
+    r = pq[checked] - pred[checked]
+    z2 = np.einsum("na,nab,nb->n", r, _inverse(cov[checked] + pcov[checked]), r)
+    return max(1.0, float(np.median(z2)) / _CHI2_2_MEDIAN)
+
+
+# The median of a chi-square of 2 degrees of freedom.
+_CHI2_2_MEDIAN = 1.386
+
+
 # Covariances from the symmetry fit are scaled by this and get this floor (px^2) added:
 # interpolation and aliasing leave errors of about a hundredth of a pixel that no
 # residual shows, and the samples of the orientation field are far from independent
@@ -3153,14 +3199,18 @@ _PARQUET_ALTERNATION = 0.3
 
 def _kind(pyr, lattice: _Lattice, H, ij) -> str:
     """"checkerboard" for a printed board's X-corners, "parquet" where the grain turns
-    from cell to cell, "tiles" otherwise."""
+    from cell to cell or the cells alternate in tone without X-corners, "tiles"
+    otherwise."""
     if lattice.x_corners:
         return "checkerboard"
     if lattice.feature.kind == "orientation" or _grain_alternation(pyr, H, ij) > _PARQUET_ALTERNATION:
         return "parquet"
     if lattice.feature.model == "ridge":
         return "tiles"
-    return "checkerboard" if lattice.templates.alternating() else "tiles"
+    # Cells that alternate in tone without being a printed board's X-corners (_grow:
+    # their step under _BOARD_STEP, or not X-corners throughout): a parquet whose
+    # grain the image does not resolve but whose sheen alternates with it.
+    return "parquet" if lattice.templates.alternating() else "tiles"
 
 
 # Refinement windows reach at most this far (level px) at each level.
@@ -3248,8 +3298,10 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
         # (smoothed over a few px) or the gray image's symmetry (biased by the random
         # tones of the slats); the edges' estimate replaces the other where they agree.
         pq_e, cov_e, ok_e = _edge_corners(pyr, best.H, ref.x[keep], final)
+        cov_e = cov_e + _COVARIANCE_FLOOR_PX2 * np.eye(2)
+        cov = cov * _start_inflation(ij, pq, cov)
         start_pq, start_cov = pq, cov
-        pq, cov, chosen = _choose_edges(pq_e, cov_e + _COVARIANCE_FLOOR_PX2 * np.eye(2), ok_e, pq, cov,
+        pq, cov, chosen = _choose_edges(pq_e, cov_e, ok_e, pq, cov,
                                         _EDGE_AGREE_PX * 2.0**final, _EDGE_MAX_SIGMA_PX * 2.0**final)
     consistent = _consistent(ij, pq, cov)
     back = chosen & ~consistent
