@@ -201,6 +201,10 @@ def suite():
     # with the cut, 0.635 since the line search keeps the lattice's polarity (the 8
     # corners it no longer accepts were 0.14-1.6 px off; see the test below).
     ("52-tiles-moderate", 0.6),
+    # Parquet whose gray image's lines give the lattice, but whose block corners only
+    # the grain locates (the orientation image's lines give half its period): refused
+    # until the gray hypotheses were verified on the grain, last (0.815 found).
+    ("29-parquet-moderate", 0.75),
 ])
 def test_suite_scenes_that_once_failed(suite, scene, min_found):
     r = render(**suite[scene])
@@ -243,6 +247,30 @@ def test_parquet_corners_on_their_block_edges(suite):
     assert s["wrong"] == 0 and s["found"] >= 0.97
     assert s["rms_px"] <= 0.2
     assert corners.diagnostics["edge_corners"] >= 0.9 * len(corners)
+
+
+# The median squared Mahalanobis distance of an exact 2-D Gaussian covariance is 1.39;
+# the bounds allow a covariance up to 4 times too large or 3 times too small.
+MAHALANOBIS2_MEDIAN_RANGE = (1.39 / 4.0, 1.39 * 3.0)
+
+
+@pytest.mark.slow
+def test_parquet_whose_sheen_alone_alternates_is_parquet(suite):
+    # 11 px cells whose grain the image does not resolve: the lattice grows on the gray
+    # image's alternating tones, without X-corners. It was called a checkerboard, kept
+    # the symmetry's covariances (median squared Mahalanobis distance 27.7) and had no
+    # block-edge refinement.
+    r = render(**suite["05-parquet-moderate"])
+    corners = detect_grid(r.image)
+    assert corners.kind == "parquet"
+    assert not corners.diagnostics["x_corners"]
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0 and s["found"] >= 0.85
+    assert corners.diagnostics["edge_corners"] >= 0.8 * len(corners)
+    lattice = np.round(r.floor_map.to_floor(corners.image_pq) / r.spacing)
+    e = corners.image_pq - r.floor_map.to_image(lattice * r.spacing)
+    m2 = np.einsum("na,nab,nb->n", e, np.linalg.inv(corners.covariance), e)
+    assert MAHALANOBIS2_MEDIAN_RANGE[0] <= np.median(m2) <= MAHALANOBIS2_MEDIAN_RANGE[1]
 
 
 def _block_corner(angle_deg, corner, rng, cell=30.0, slats=5, size=96, noise=0.004):

@@ -2586,9 +2586,10 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         # block seams give the lattice in the gray image but whose block corners are
         # neither grout crossings nor X-corners there, and whose orientation image's
         # lines give half its period (29-parquet-moderate).
+        # Two seed centres each: a refused image pays for them too.
         t = time.perf_counter()
         for rank, hyp in enumerate(line_hypotheses["gray"][:_MAX_HYPOTHESES]):
-            for node_rank, node in enumerate(hyp.nodes[:_SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES]):
+            for node_rank, node in enumerate(hyp.nodes[:_SEED_CENTRES_ALTERNATIVE]):
                 if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
                     continue
                 search.tried += 1
