@@ -206,10 +206,12 @@ def well_spread_four(image_pq: np.ndarray) -> np.ndarray:
     """Indices of four well-spread points: the paper's calibration corners, taken from a
     detected grid.
 
-    Among quadruples of convex hull vertices, the one whose smallest triangle (of its
-    four) is largest: spread over the grid and no three near a line, which the exact
-    solution needs (for a grid seen as a rectangle, its four outer corners; for one cut
-    to a triangle by the frame or a wall, not three corners and a point on an edge).
+    Among quadruples of convex hull vertices, the largest whose every triangle (of its
+    four) has at least _MIN_TRIANGLE of its area: spread over the grid and no three near
+    a line, which the exact solution needs (for a grid seen as a rectangle, its four
+    outer corners; for one cut to a triangle by the frame or a wall, not three corners
+    and a point on an edge). If no quadruple is that even, the one whose smallest
+    triangle is largest.
     With more than 24 hull vertices, 24 evenly spaced ones are tried, counted from the
     hull vertex listed first in `image_pq`: the choice depends on the hull alone, so
     leaving out a point inside it changes nothing (cross_validate relies on that).
@@ -225,12 +227,21 @@ def well_spread_four(image_pq: np.ndarray) -> np.ndarray:
     def area(a, b, c):
         return 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
 
-    smallest = np.min([area(p[:, a], p[:, b], p[:, c]) for a, b, c in itertools.combinations(range(4), 3)], axis=0)
-    return quads[np.argmax(smallest)]
+    triangles = np.array([area(p[:, a], p[:, b], p[:, c]) for a, b, c in itertools.combinations(range(4), 3)])
+    smallest = triangles.min(axis=0)
+    # A convex quadrilateral's area is that of two of its triangles on either diagonal.
+    whole = 0.5 * triangles.sum(axis=0)
+    even = smallest >= _MIN_TRIANGLE * whole
+    if not even.any():
+        return quads[np.argmax(smallest)]
+    return quads[np.flatnonzero(even)[np.argmax(whole[even])]]
 
 
-# Hull vertices tried by well_spread_four (every quadruple: 10626 of them).
+# Hull vertices tried by well_spread_four (every quadruple: 10626 of them), and the
+# least share of the quadrilateral's area each of its triangles must have (a rectangle's
+# have half; three corners and a point a tenth of the way along an edge, a tenth).
 _HULL_TRIED = 24
+_MIN_TRIANGLE = 0.1
 
 
 def _hull(image_pq: np.ndarray) -> np.ndarray:
