@@ -2479,7 +2479,9 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     """Seeds, and the lattice grown from the best. In turn, until a lattice of
     MIN_CORNERS is grown: a printed board among the strongest saddles; the line
     hypotheses of the gray image (tiles, boards); those of the orientation image
-    (parquet); seeds around the other corner candidates."""
+    (parquet); seeds around the other corner candidates; the gray image's line
+    hypotheses verified on the grain (parquet whose corners the gray image does not
+    locate)."""
     from scipy.spatial import cKDTree
 
     pyr = _Pyramid(gray, _noise_sigma(gray))
@@ -2519,6 +2521,35 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             diagnostics.setdefault("seeds", []).append("board among the strongest saddles")
     diagnostics["time_board_seeds_s"] = time.perf_counter() - t
 
+    def seed_from_lines(hypotheses, label, feature_for, centres):
+        """The first hypotheses' seed centres (centres(hyp) of each) verified in turn on
+        feature_for(hyp, H); each seed found grows, and ends its hypothesis."""
+        for rank, hyp in enumerate(hypotheses[:_MAX_HYPOTHESES]):
+            for node_rank, node in enumerate(hyp.nodes[:centres(hyp)]):
+                if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
+                    continue
+                search.tried += 1
+                H = _translated(hyp.H, node)
+                feat = feature_for(hyp, H)
+                seed = _verify_seed(feat, H, settings, one_may_fail=True,
+                                    first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
+                if seed is not None:
+                    search.grow(feat, seed)
+                    diagnostics.setdefault("seeds", []).append(
+                        f"{label}: hypothesis {rank}{' (alternative period)' if hyp.alternative else ''}, "
+                        f"node {node_rank}, {feat.kind} {feat.model}")
+                    break
+            if search.done():
+                break
+
+    def own_feature(hyp, H):
+        feat = features[hyp.kind]
+        if feat.kind == "gray":
+            # X-corners (a printed board) are located by point symmetry; crossing lines
+            # (grout), each on its own arms.
+            feat = feat.with_model("point" if _is_board(pyr, H, _SEED_IJ) else "ridge")
+        return feat
+
     line_hypotheses: dict = {}
     for kind in ("gray", "orientation"):
         if search.done():
@@ -2526,27 +2557,8 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         t = time.perf_counter()
         hypotheses = line_hypotheses[kind] = _hypotheses(pyr, first, kind, rng)
         diagnostics["hypotheses"] += len(hypotheses)
-        for rank, hyp in enumerate(hypotheses[:_MAX_HYPOTHESES]):
-            for node_rank, node in enumerate(hyp.nodes[:_SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES]):
-                if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
-                    continue
-                search.tried += 1
-                H = _translated(hyp.H, node)
-                feat = features[hyp.kind]
-                if feat.kind == "gray":
-                    # X-corners (a printed board) are located by point symmetry;
-                    # crossing lines (grout), each on its own arms.
-                    feat = feat.with_model("point" if _is_board(pyr, H, _SEED_IJ) else "ridge")
-                seed = _verify_seed(feat, H, settings, one_may_fail=True,
-                                    first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
-                if seed is not None:
-                    search.grow(feat, seed)
-                    diagnostics.setdefault("seeds", []).append(
-                        f"{kind} lines: hypothesis {rank}{' (alternative period)' if hyp.alternative else ''}, "
-                        f"node {node_rank}, {feat.kind} {feat.model}")
-                    break
-            if search.done():
-                break
+        seed_from_lines(hypotheses, f"{kind} lines", own_feature,
+                        lambda hyp: _SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES)
         diagnostics[f"time_{kind}_lines_s"] = time.perf_counter() - t
 
     if not search.done():
@@ -2588,21 +2600,8 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         # lines give half its period (29-parquet-moderate).
         # Two seed centres each: a refused image pays for them too.
         t = time.perf_counter()
-        for rank, hyp in enumerate(line_hypotheses["gray"][:_MAX_HYPOTHESES]):
-            for node_rank, node in enumerate(hyp.nodes[:_SEED_CENTRES_ALTERNATIVE]):
-                if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
-                    continue
-                search.tried += 1
-                seed = _verify_seed(features["orientation"], _translated(hyp.H, node), settings,
-                                    one_may_fail=True, first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
-                if seed is not None:
-                    search.grow(features["orientation"], seed)
-                    diagnostics.setdefault("seeds", []).append(
-                        f"gray lines on the grain: hypothesis {rank}{' (alternative period)' if hyp.alternative else ''}, "
-                        f"node {node_rank}")
-                    break
-            if search.done():
-                break
+        seed_from_lines(line_hypotheses["gray"], "gray lines on the grain",
+                        lambda hyp, H: features["orientation"], lambda hyp: _SEED_CENTRES_ALTERNATIVE)
         diagnostics["time_gray_lines_on_grain_s"] = time.perf_counter() - t
     diagnostics["seeds_tried"] = search.tried
     diagnostics["lattices_grown"] = search.grown
