@@ -3168,17 +3168,21 @@ def _edge_lines(image: np.ndarray, H: np.ndarray, x: np.ndarray, family: int, no
         Jm = np.stack([-dz, -dz * tau[..., None], -0.5 * dz * sgn[..., None], -dz * z, g], axis=-1)
         L = np.stack([np.ones_like(Phi), Phi], axis=-1)  # (n, T, U, 2)
         Jw = Jm * w[..., None]
-        Ntt = np.einsum("ntup,ntuq->npq", Jw, Jm)
-        Ntl = np.einsum("ntup,ntuq->ntpq", Jw, L)
-        Nll = np.einsum("ntup,ntuq->ntpq", L * w[..., None], L)
+        # The normal equations' blocks as matrix products (einsum's own loops cost
+        # several times more here): Ntt sums over the rows t and offsets u, Ntl and
+        # Nll over u, per row.
+        Ntt = np.matmul(Jw.reshape(n, -1, 5).transpose(0, 2, 1), Jm.reshape(n, -1, 5))
+        Ntl = np.matmul(Jw.transpose(0, 1, 3, 2), L)  # (n, T, 5, 2)
+        Nll = np.matmul((L * w[..., None]).transpose(0, 1, 3, 2), L)  # (n, T, 2, 2)
         Nll += np.eye(2) * 1e-9
         Ninv = np.linalg.inv(Nll)
-        Sm = Ntt - np.einsum("ntpa,ntab,ntqb->npq", Ntl, Ninv, Ntl)
+        Sm = Ntt - np.matmul(np.matmul(Ntl, Ninv), Ntl.transpose(0, 1, 3, 2)).sum(axis=1)
         Sm += np.eye(5) * (1e-9 * np.trace(Sm, axis1=1, axis2=2)[:, None, None] + 1e-30)
         Sinv = _inverse(Sm)
         if it == _EDGE_ITERATIONS:
             break
-        delta = np.einsum("npq,nq->np", Sinv, np.einsum("ntup,ntu->np", Jw, e))
+        gradient = np.matmul(Jw.reshape(n, -1, 5).transpose(0, 2, 1), e.reshape(n, -1, 1))
+        delta = np.matmul(Sinv, gradient)[..., 0]
         delta[:, :3] = np.clip(delta[:, :3], -0.5, 0.5)
         delta[:, 1] = np.clip(delta[:, 1], -0.05, 0.05)
         delta[:, 3] = np.clip(delta[:, 3], -0.3, 0.3)
