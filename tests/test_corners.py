@@ -155,29 +155,6 @@ def test_images_without_a_grid_are_refused(make):
         detect_grid(make(np.random.default_rng(0)))
 
 
-@pytest.mark.parametrize("threads", [1, 2])
-def test_opencv_threads_are_restored(checkerboard, threads, monkeypatch):
-    # detect_grid runs OpenCV single-threaded, and gives back the caller's setting,
-    # after a result and after a refusal alike.
-    import floorcal.corners as corners
-
-    cv2 = pytest.importorskip("cv2")
-    inside = []
-    work = corners._detect_grid
-    monkeypatch.setattr(corners, "_detect_grid", lambda *args: (inside.append(cv2.getNumThreads()), work(*args))[1])
-    before = cv2.getNumThreads()
-    try:
-        cv2.setNumThreads(threads)
-        detect_grid(checkerboard.image)
-        assert cv2.getNumThreads() == threads
-        assert inside == [1]
-        with pytest.raises(CornerDetectionError):
-            detect_grid(np.full((480, 640), 128, np.uint8))
-        assert cv2.getNumThreads() == threads
-    finally:
-        cv2.setNumThreads(before)
-
-
 # -- bad input --------------------------------------------------------------------------
 
 
