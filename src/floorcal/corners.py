@@ -3375,23 +3375,6 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     >>> corners.kind, len(corners) > 20
     ('checkerboard', True)
     """
-    import cv2
-
-    # OpenCV's thread pool costs more than it brings here: thousands of small calls
-    # (remap of a few thousand points, 1-D filters), each paying to wake the pool. On
-    # the 60 suite scenes, with OpenCV single-threaded, detection took about 15 % less
-    # CPU and 5 % less wall time on a shared 2-core machine (outputs bit-identical). The
-    # setting is global to OpenCV: it is restored on return.
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        return _detect_grid(image, settings)
-    finally:
-        cv2.setNumThreads(threads)
-
-
-def _detect_grid(image, settings: _Settings | None) -> GridCorners:
-    """detect_grid's work (see there)."""
     settings = _Settings() if settings is None else settings
     start = time.perf_counter()
     gray, shape, source = _load_gray(image)
