@@ -589,6 +589,16 @@ def _cell_px(J: np.ndarray) -> np.ndarray:
     return np.minimum(np.linalg.norm(J[:, :, 0], axis=1), np.linalg.norm(J[:, :, 1], axis=1))
 
 
+def _crossing_ratio(J: np.ndarray) -> np.ndarray:
+    """(N,) the eigenvalue ratio of the structure of two crossing lines whose lattice
+    steps are J's columns (N, 2, 2): (1 - |cos|) / (1 + |cos|) of the angle between them,
+    what _fit_summary's ratio is at a true corner."""
+    di = J[:, :, 0] / np.linalg.norm(J[:, :, 0], axis=1, keepdims=True)
+    dj = J[:, :, 1] / np.linalg.norm(J[:, :, 1], axis=1, keepdims=True)
+    cos = np.abs((di * dj).sum(axis=1))
+    return (1.0 - cos) / (1.0 + cos)
+
+
 def _line_spacing_px(J: np.ndarray) -> np.ndarray:
     """Distance between neighbouring grid lines near each corner, the smaller of the
     two families (px): the cell's area over its longer side."""
@@ -742,10 +752,7 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     K = len(delta)
     weight = np.exp(-0.5 * (delta**2).sum(axis=1) / _WEIGHT_CELLS**2)
     quadrant = (delta[:, 0] * delta[:, 1] > 0).astype(float)
-    di = J0[:, :, 0] / np.linalg.norm(J0[:, :, 0], axis=1, keepdims=True)
-    dj = J0[:, :, 1] / np.linalg.norm(J0[:, :, 1], axis=1, keepdims=True)
-    cos = np.abs((di * dj).sum(axis=1))
-    expected_ratio = (1.0 - cos) / (1.0 + cos)
+    expected_ratio = _crossing_ratio(J0)
     for l in np.unique(levels):
         idx = np.flatnonzero(levels == l)
         m = len(idx)
@@ -987,10 +994,7 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     area = np.abs(J0[:, 0, 0] * J0[:, 1, 1] - J0[:, 0, 1] * J0[:, 1, 0])
     along = np.stack([np.linalg.norm(J0[:, :, 1], axis=1), np.linalg.norm(J0[:, :, 0], axis=1)], axis=1)
     across = area[:, None] / np.maximum(along, 1e-12)  # (n, family): px between lines
-    di = J0[:, :, 0] / np.linalg.norm(J0[:, :, 0], axis=1, keepdims=True)
-    dj = J0[:, :, 1] / np.linalg.norm(J0[:, :, 1], axis=1, keepdims=True)
-    cos = np.abs((di * dj).sum(axis=1))
-    expected_ratio = (1.0 - cos) / (1.0 + cos)
+    expected_ratio = _crossing_ratio(J0)
     frac_t = np.linspace(0.0, 1.0, _ARM_ALONG)
     frac_s = (np.arange(_ARM_PAIRS) + 0.5) / _ARM_PAIRS
     for l in np.unique(levels):
