@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from floorcal import CornerDetectionError, InputError, calibrate_image
-from floorcal.calibrate import MAX_LEFT_OUT, well_spread_four
+from floorcal.calibrate import MAX_LEFT_OUT, cross_validate, well_spread_four
+from floorcal.exact import four_point_map
+from floorcal.fit import fit_points
 from floorcal.cli import main
 from floorcal.datasets import data_path
 from floorcal.synthetic import Render
@@ -104,6 +106,49 @@ def test_cross_validation_shows_least_squares_beats_four_corners(tiles):
     summary = cv.summary()
     assert summary["least_squares"]["rms"] < summary["exact_four_corners"]["rms"]
     assert (cv.fit_error >= 0).all() and np.isfinite(cv.exact_error).all()
+
+
+def test_cross_validation_is_plain_leave_one_out():
+    """The shortcuts (the exact map made once per quadruple of corners) give the errors of
+    redoing both calibrations without each corner, to the bit."""
+    rng = np.random.default_rng(3)
+    i, j = np.meshgrid(np.arange(7), np.arange(5))
+    xy = np.column_stack([i.ravel(), j.ravel()]).astype(float)
+    w = 1.0 + 0.08 * xy[:, 0] + 0.03 * xy[:, 1]
+    pq = np.column_stack([40.0 * xy[:, 0] + 9.0 * xy[:, 1] + 15.0, 30.0 * xy[:, 1] + 20.0]) / w[:, None]
+    pq += rng.normal(0.0, 0.3, pq.shape)
+    cov = np.broadcast_to(0.09 * np.eye(2), (len(xy), 2, 2)).copy()
+    inliers = np.ones(len(xy), bool)
+    inliers[[3, 17]] = False
+    cv = cross_validate(xy, pq, cov, inliers)
+    used = np.flatnonzero(inliers)
+    assert np.array_equal(cv.left_out, used)
+    for k, fit_error, exact_error in zip(cv.left_out, cv.fit_error, cv.exact_error):
+        rest = used[used != k]
+        fit = fit_points(xy[rest], pq[rest], sigma_px=cov[rest], estimate_scale=True)
+        four = rest[well_spread_four(pq[rest])]
+        exact = four_point_map(xy[four], pq[four])
+        assert fit_error == np.linalg.norm(fit.map.to_floor(pq[k]) - xy[k])
+        assert exact_error == np.linalg.norm(exact.to_floor(pq[k]) - xy[k])
+    assert 0.0 < np.sqrt(np.mean(cv.fit_error**2)) < np.sqrt(np.mean(cv.exact_error**2))
+
+
+def test_well_spread_four_is_the_best_quadruple_of_the_hull():
+    """Against a plain search of every quadruple of hull vertices (in combinations'
+    order, so ties go the same way)."""
+    from scipy.spatial import ConvexHull
+
+    pq = np.random.default_rng(5).uniform(0.0, 100.0, (40, 2))
+    hull = ConvexHull(pq).vertices
+    hull = np.roll(hull, -int(np.argmin(hull)))
+    best = None
+    for quad in itertools.combinations(hull, 4):
+        tri = [0.5 * abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+               for a, b, c in itertools.combinations(pq[list(quad)], 3)]
+        whole = 0.5 * sum(tri)
+        if min(tri) >= 0.1 * whole and (best is None or whole > best[0]):
+            best = (whole, quad)
+    assert tuple(well_spread_four(pq)) == best[1]
 
 
 def test_well_spread_four_takes_the_extreme_corners():

@@ -9,6 +9,7 @@ against the paper's exact four-corner calibration from the same photo.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -221,7 +222,7 @@ def well_spread_four(image_pq: np.ndarray) -> np.ndarray:
         raise DegenerateGeometryError("the corners do not span a quadrilateral", tuple(hull))
     if len(hull) > _HULL_TRIED:
         hull = hull[np.linspace(0, len(hull), _HULL_TRIED, endpoint=False).astype(int)]
-    quads = np.array(list(itertools.combinations(hull, 4)))
+    quads = hull[_quadruples(len(hull))]
     p = image_pq[quads]  # (Q, 4, 2)
 
     def area(a, b, c):
@@ -242,6 +243,15 @@ def well_spread_four(image_pq: np.ndarray) -> np.ndarray:
 # have half; three corners and a point a tenth of the way along an edge, a tenth).
 _HULL_TRIED = 24
 _MIN_TRIANGLE = 0.1
+
+
+@functools.lru_cache(maxsize=_HULL_TRIED + 1)
+def _quadruples(m: int) -> np.ndarray:
+    """All quadruples (Q, 4) of range(m), in the order of itertools.combinations: made
+    once per hull size (building the 10626 of 24 vertices costs a millisecond)."""
+    quads = np.array(list(itertools.combinations(range(m), 4)), dtype=np.intp).reshape(-1, 4)
+    quads.flags.writeable = False
+    return quads
 
 
 def _hull(image_pq: np.ndarray) -> np.ndarray:
@@ -270,6 +280,9 @@ def cross_validate(floor_xy, image_pq, covariance, inliers) -> CrossValidation:
     hull = set(used[_hull(image_pq[used])].tolist())
     four_all = used[well_spread_four(image_pq[used])]
     exact_all = four_point_map(floor_xy[four_all], image_pq[four_all])
+    # Leaving out a hull vertex that is not one of the four most often leaves the same
+    # four: their exact map is made once per quadruple.
+    exact_of = {tuple(four_all.tolist()): exact_all}
     fit_error, exact_error = [], []
     for k in chosen:
         rest = used[used != k]
@@ -277,7 +290,9 @@ def cross_validate(floor_xy, image_pq, covariance, inliers) -> CrossValidation:
                          estimate_scale=True)
         if k in hull:
             four = rest[well_spread_four(image_pq[rest])]
-            exact = four_point_map(floor_xy[four], image_pq[four])
+            exact = exact_of.get(tuple(four.tolist()))
+            if exact is None:
+                exact = exact_of[tuple(four.tolist())] = four_point_map(floor_xy[four], image_pq[four])
         else:
             exact = exact_all
         fit_error.append(np.linalg.norm(fit.map.to_floor(image_pq[k]) - floor_xy[k]))
