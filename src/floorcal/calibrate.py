@@ -17,9 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .corners import GridCorners, detect_grid
+from .correspondences import Correspondences
 from .errors import DegenerateGeometryError, InputError
 from .exact import four_point_map
-from .fit import FitResult, fit_points
+from .fit import FitResult, fit_map, fit_points
 from .projective import ProjectiveMap
 from .units import Length, parse_length
 
@@ -283,11 +284,11 @@ def cross_validate(floor_xy, image_pq, covariance, inliers) -> CrossValidation:
     # Leaving out a hull vertex that is not one of the four most often leaves the same
     # four: their exact map is made once per quadruple.
     exact_of = {tuple(four_all.tolist()): exact_all}
+    pairs = Correspondences.from_sigmas(floor_xy[used], image_pq[used], covariance[used])
     fit_error, exact_error = [], []
     for k in chosen:
         rest = used[used != k]
-        fit = fit_points(floor_xy[rest], image_pq[rest], sigma_px=covariance[rest],
-                         estimate_scale=True)
+        fit = fit_map(pairs._rows(np.flatnonzero(used != k)), estimate_scale=True)
         if k in hull:
             four = rest[well_spread_four(image_pq[rest])]
             exact = exact_of.get(tuple(four.tolist()))
