@@ -653,12 +653,11 @@ _TUKEY_C = 4.685
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Row-wise weighted median of (N, K) values."""
     order = np.argsort(values, axis=1)
-    v = np.take_along_axis(values, order, axis=1)
-    w = np.take_along_axis(weights, order, axis=1)
-    c = np.cumsum(w, axis=1)
+    c = np.cumsum(np.take_along_axis(weights, order, axis=1), axis=1)
     half = 0.5 * c[:, -1:]
     k = np.minimum((c < half).sum(axis=1), values.shape[1] - 1)
-    return v[np.arange(len(v)), k]
+    rows = np.arange(len(values))
+    return values[rows, order[rows, k]]  # the value ranked k, not all of them sorted
 
 
 def _inverse(A: np.ndarray) -> np.ndarray:
