@@ -2203,12 +2203,16 @@ def _line_map_fit(U, W, S, T, phase):
     on = (np.abs(U - phase - k * T) < _PERIOD_TOL_PX * S + _PERIOD_SLACK * T) & support
     rows = None
     for _ in range(4):
-        ks = np.unique(k[on])
+        # The lines on each k, in their order (a stable sort of the k of those on).
+        sel = np.flatnonzero(on)
+        sel = sel[np.argsort(k[sel], kind="stable")]
+        ks, starts = np.unique(k[sel], return_index=True)
         if len(ks) < MIN_LINES:
             return None
-        Uk = np.array([np.average(U[on & (k == v)], weights=W[on & (k == v)]) for v in ks])
-        Wk = np.array([W[on & (k == v)].sum() for v in ks])
-        Sk = np.array([S[on & (k == v)].min() for v in ks])
+        groups = np.split(sel, starts[1:])
+        Uk = np.array([np.average(U[g], weights=W[g]) for g in groups])
+        Wk = np.array([W[g].sum() for g in groups])
+        Sk = np.array([S[g].min() for g in groups])
         rows = np.column_stack([ks, Uk])
         # Linear in (a1, c1, a): u (a k + 1) = a1 k + c1, weighted by length / px size.
         w = np.sqrt(Wk) / Sk
