@@ -459,3 +459,36 @@ def test_foreign_edge_cuts_the_arm_beyond_it_and_the_pairs_beside_the_line():
     assert (out[0, :2, :, 4:] == 0).all() and (out[0, :2, :, :4] == 1).all()
     assert _CUT_KEEP <= 5 and _CUT_KEEP_ACROSS <= 4
 
+
+
+def _grain_blocks(angle_deg, alternate=True, cell=24.0, size=160, period=5.0, noise=0.02, seed=0):
+    """Blocks of a lattice turned angle_deg in the image, each striped along one lattice
+    direction (the other one in the next block if `alternate`): chessboard parquet's
+    grain. Returns the image and the lattice's homography (cell, px)."""
+    q, p = np.mgrid[0:size, 0:size].astype(float)
+    a = np.deg2rad(angle_deg)
+    u, v = np.cos(a), np.sin(a)
+    i = ((p - size / 2) * u + (q - size / 2) * v) / cell
+    j = (-(p - size / 2) * v + (q - size / 2) * u) / cell
+    along_i = ((np.floor(i) + np.floor(j)) % 2 == 0) if alternate else np.ones_like(i, bool)
+    img = 0.5 + 0.1 * np.sin(2 * np.pi * np.where(along_i, j, i) * cell / period)
+    img = img + np.random.default_rng(seed).normal(0.0, noise, img.shape)
+    H = np.array([[u * cell, -v * cell, size / 2], [v * cell, u * cell, size / 2], [0.0, 0.0, 1.0]])
+    return img.astype(np.float32), H
+
+
+@pytest.mark.parametrize("angle_deg", [0.0, 22.5, 45.0, 80.0])
+def test_grain_alternation_whatever_the_lattice_angle(angle_deg):
+    # A lattice turned 45 degrees in the image has its grain's double angle all in the
+    # orientation field's second component: it once read -0.16 there, not parquet.
+    from floorcal.corners import _PARQUET_ALTERNATION, _grain_alternation, _noise_sigma, _Pyramid
+
+    ii, jj = np.meshgrid(np.arange(-2, 2), np.arange(-2, 2), indexing="ij")
+    ij = np.column_stack([ii.ravel(), jj.ravel()])
+    for alternate in (True, False):
+        img, H = _grain_blocks(angle_deg, alternate)
+        value = _grain_alternation(_Pyramid(img, _noise_sigma(img)), H, ij)
+        if alternate:
+            assert value > 0.9
+        else:
+            assert value < -0.9 < _PARQUET_ALTERNATION

@@ -3313,8 +3313,10 @@ def _grain_alternation(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> float:
     F = pyr.level(level)
     o = np.dstack(_orientation_field(F, pyr.level_noise(level)))
     scale = 2.0**-level
-    a = _sample(o, _apply(H, centres) * scale)[:, 0]
-    b = _sample(o, _apply(H, centres + [1.0, 0.0]) * scale)[:, 0]
+    # Both components of the double-angle field: a lattice turned 45 degrees in the
+    # image has its grain all in the second.
+    a = _sample(o, _apply(H, centres) * scale)
+    b = _sample(o, _apply(H, centres + [1.0, 0.0]) * scale)
     return float(-(a * b).sum() / max(0.5 * ((a * a).sum() + (b * b).sum()), 1e-12))
 
 
