@@ -257,17 +257,20 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default=None, help="results file (default: benchmarks/results/"
                         f"{RESULTS.name}; a partial --only run writes none unless given)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the scene suite: 0 is the suite the detector was tuned on; "
+                        "another seed is a held-out suite of new scenes (default: %(default)s)")
     parser.add_argument("--only", default="", help="run only the scenes whose name contains this "
                         "(e.g. parquet, -moderate); the 12 MP renders are skipped unless --big is given")
     args = parser.parse_args(argv)
     if args.only and "--big" not in (argv if argv is not None else sys.argv):
         args.big = 0
-    if args.out is None and not args.only:
+    if args.out is None and not args.only and args.seed == 0:
         args.out = str(RESULTS)
 
     rows = []
     print(f"{'scene':28s} {'visible':>7s} | {'floorcal':>30s} | {'cv2 SB':>22s} | {'cv2 + subpix':>22s}")
-    for name, kwargs in scene_suite(args.scenes, seed=0):
+    for name, kwargs in scene_suite(args.scenes, seed=args.seed):
         if args.only not in name:
             continue
         r = render(**kwargs)
@@ -388,6 +391,7 @@ def main(argv=None) -> int:
     small_times = [row["floorcal"]["time_s"] for row in rows]
     out = {
         "description": __doc__.split("\n\n")[0],
+        "suite_seed": args.seed,
         "match_px": MATCH_PX,
         "summary": summary,
         "median_time_640x480_s": float(np.median(small_times)) if small_times else None,
