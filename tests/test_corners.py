@@ -214,6 +214,25 @@ def test_suite_scenes_that_once_failed(suite, scene, min_found):
     assert s["found"] >= min_found
 
 
+@pytest.mark.parametrize("scene, min_found", [
+    # A grazing view (pitch 15 degrees) of a hall whose ceiling lights, nearly parallel
+    # to the receding cross lines but not of them, moved those lines' far vanishing
+    # point across infinity: the horizon was 4 degrees off, no period fitted, refused
+    # until each pair of vanishing points was re-estimated on the floor's side of the
+    # horizon through them (0.436 found).
+    ("56-tiles-hard", 0.4),
+])
+def test_held_out_scenes_that_once_failed(scene, min_found):
+    # The suite of seed 1: scenes the detector was not tuned on.
+    from floorcal.synthetic import scene_suite
+
+    r = render(**dict(scene_suite(60, seed=1))[scene])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0
+    assert s["found"] >= min_found
+
+
 # Tile corners within this of the exact image of their lattice point (px): the row at
 # the skirting's foot of 52-tiles-moderate was up to 1.6 px off (RMS 0.44 px over all),
 # when the line search took the bright strip between the last grout line and the

@@ -1952,6 +1952,9 @@ _VP_SAMPLES = 200
 # At most this many segments (the longest) take part.
 _MAX_SEGMENTS = 400
 _VP_COUNT = 3
+# A pair of families' vanishing points is re-estimated, at most this many times, from
+# their segments on the floor's side of the horizon through them.
+_HORIZON_ROUNDS = 2
 # The two lattice families must cross at 15 degrees or more at the image centre.
 _MIN_FAMILY_ANGLE_DEG = 15.0
 # Segments of a family closer than this (px, across the lines) are one line: the two
@@ -2054,8 +2057,7 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
             inl = alive & (_vp_angle(best[None], mid, d)[0] < 2.0 * tol)
             if inl.sum() < 2:
                 break
-            M = (lines[inl] * length_px[inl, None]).T @ lines[inl]
-            best = np.linalg.eigh(M)[1][:, 0]
+            best = _meeting_point(lines[inl], length_px[inl])
         inl = alive & (_vp_angle(best[None], mid, d)[0] < 2.0 * tol)
         if inl.sum() < 4:
             break
@@ -2064,10 +2066,16 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
     out = []
     for ka in range(len(points)):
         for kb in range(ka + 1, len(points)):
-            out.extend(_lattice_from_families(points[ka], points[kb], mid, length_px, f, centre, shape, kind))
+            out.extend(_lattice_from_families(points[ka], points[kb], lines, mid, length_px, f, centre, shape, kind))
     # The best periods first: the alternatives only where those fail.
     out.sort(key=lambda h: (h.alternative, -h.score))
     return out
+
+
+def _meeting_point(lines: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """The point (3,), homogeneous, unit norm, nearest to the lines (N, 3) in the
+    weighted least-squares sense: a family's vanishing point."""
+    return np.linalg.eigh((lines * weights[:, None]).T @ lines)[1][:, 0]
 
 
 def _family_direction(v: np.ndarray) -> np.ndarray:
@@ -2075,18 +2083,31 @@ def _family_direction(v: np.ndarray) -> np.ndarray:
     return v[:2] if abs(v[2]) < 1e-12 else v[:2] * np.sign(v[2])
 
 
-def _lattice_from_families(fa, fb, mid, length_px, f, centre, shape, kind) -> list:
+def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind) -> list:
     """The lattice hypotheses of two families of segments (vanishing point, inlier
-    mask): one per pair of the families' periodic fits (the best two periods of each)."""
+    mask; of all segments' lines (N, 3), midpoints (N, 2), lengths (N,)): one per pair
+    of the families' periodic fits (the best two periods of each)."""
     (va, ia), (vb, ib) = fa, fb
-    da, db = _family_direction(va), _family_direction(vb)
-    cos = abs(da @ db) / max(np.linalg.norm(da) * np.linalg.norm(db), 1e-300)
-    if cos > np.cos(np.radians(_MIN_FAMILY_ANGLE_DEG)):
-        return []
-    h = np.cross(va, vb)
-    # The floor is on the side of the horizon where its segments are.
-    side = np.sign(((mid @ h[:2] + h[2]) * length_px).sum())
-    h = h * side / np.linalg.norm(h)
+    for rounds in range(_HORIZON_ROUNDS + 1):
+        da, db = _family_direction(va), _family_direction(vb)
+        cos = abs(da @ db) / max(np.linalg.norm(da) * np.linalg.norm(db), 1e-300)
+        if cos > np.cos(np.radians(_MIN_FAMILY_ANGLE_DEG)):
+            return []
+        h = np.cross(va, vb)
+        # The floor is on the side of the horizon where its segments are.
+        side = np.sign(((mid @ h[:2] + h[2]) * length_px).sum())
+        h = h * side / np.linalg.norm(h)
+        floor = mid @ h[:2] + h[2] > 0
+        if rounds == _HORIZON_ROUNDS or (floor[ia].all() and floor[ib].all()):
+            break
+        # The vanishing points again from the segments on the floor's side of this
+        # horizon: a ceiling's lights or a wall beyond it, nearly parallel to a family
+        # but not of it, move a far vanishing point across infinity and turn the
+        # horizon by degrees (56-tiles-hard of the suite of seed 1: 4 degrees).
+        if (ia & floor).sum() < 4 or (ib & floor).sum() < 4:
+            break
+        va = _meeting_point(lines[ia & floor], length_px[ia & floor])
+        vb = _meeting_point(lines[ib & floor], length_px[ib & floor])
     fits = [_family_fit(v, h, mid[inl], length_px[inl], f) for v, inl in ((va, ia), (vb, ib))]
     out = []
     for ka, a in enumerate(fits[0]):
