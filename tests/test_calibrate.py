@@ -108,6 +108,18 @@ def test_cross_validation_shows_least_squares_beats_four_corners(tiles):
     assert (cv.fit_error >= 0).all() and np.isfinite(cv.exact_error).all()
 
 
+def test_cross_validation_is_made_when_asked_for(tiles):
+    calibration, _ = tiles
+    again = calibrate_image(example("tiles")[0], "30cm")
+    assert "cross_validation" not in vars(again)  # calibrate_image did not pay for it
+    direct = cross_validate(again.floor_xy, again.corners.image_pq, again.corners.covariance, again.fit.inliers)
+    cv = again.cross_validation
+    assert cv is again.cross_validation  # made once
+    for name in ("left_out", "fit_error", "exact_error"):
+        assert np.array_equal(getattr(cv, name), getattr(direct, name))
+        assert np.array_equal(getattr(cv, name), getattr(calibration.cross_validation, name))
+
+
 def test_cross_validation_is_plain_leave_one_out():
     """The shortcuts (the exact map made once per quadruple of corners) give the errors of
     redoing both calibrations without each corner, to the bit."""

@@ -92,6 +92,9 @@ class Calibration:
     exact_map : ProjectiveMap
         The paper's exact solution through those four corners.
     cross_validation : CrossValidation
+        Made when first asked for: its fits without each corner in turn cost most of
+        what calibrate_image spends after the detection (16 ms of 18 on the suite's
+        renders), which a caller of the map alone need not pay.
 
     The floor frame is the grid frame of :mod:`floorcal.corners`: x forward (the grid
     direction closest to the viewing direction), y to the left, origin at the detected
@@ -103,7 +106,11 @@ class Calibration:
     fit: FitResult
     exact_corners: np.ndarray
     exact_map: ProjectiveMap
-    cross_validation: CrossValidation
+
+    @functools.cached_property
+    def cross_validation(self) -> CrossValidation:
+        """Floor errors at the inlier corners left out in turn (:func:`cross_validate`)."""
+        return cross_validate(self.floor_xy, self.corners.image_pq, self.corners.covariance, self.fit.inliers)
 
     @property
     def map(self) -> ProjectiveMap:
@@ -351,6 +358,4 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
     inliers = np.flatnonzero(fit.inliers)
     four = inliers[well_spread_four(corners.image_pq[inliers])]
     exact = four_point_map(floor_xy[four], corners.image_pq[four])
-    say("cross-validating (corners left out in turn)")
-    validation = cross_validate(floor_xy, corners.image_pq, corners.covariance, fit.inliers)
-    return Calibration(corners, grid, fit, four, exact, validation)
+    return Calibration(corners, grid, fit, four, exact)

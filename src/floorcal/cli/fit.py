@@ -70,6 +70,7 @@ def run(args) -> int:
     try:
         calibration = calibrate_image(image, grid, loss=args.loss, rng=args.seed,
                                       progress=progress, source=args.image)
+        progress("cross-validating (corners left out in turn)")
         document = calibration.summary()
         if args.mcmc:
             from ..posterior import sample_posterior
