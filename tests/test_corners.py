@@ -254,6 +254,59 @@ def test_parquet_corners_on_their_block_edges(suite):
 MAHALANOBIS2_MEDIAN_RANGE = (1.39 / 4.0, 1.39 * 3.0)
 
 
+def test_turned_down_edges_come_back_where_the_lattice_prefers_them():
+    from floorcal.corners import _rescue_edges
+
+    H = np.array([[30.0, 4.0, 100.0], [2.0, 25.0, 80.0], [0.002, 0.004, 1.0]])
+    ii, jj = np.meshgrid(np.arange(9), np.arange(9), indexing="ij")
+    ij = np.column_stack([ii.ravel(), jj.ravel()])
+    hom = np.column_stack([ij, np.ones(len(ij))]) @ H.T
+    exact = hom[:, :2] / hom[:, 2:]
+    rng = np.random.default_rng(4)
+    sigma_px = 0.05
+    pq_e = exact + rng.normal(0.0, sigma_px, exact.shape)
+    cov_e = np.broadcast_to(sigma_px**2 * np.eye(2), (len(ij), 2, 2)).copy()
+    pq, cov = pq_e.copy(), cov_e.copy()
+    chosen = np.ones(len(ij), bool)
+    # (2, 3): the edges turned down (a large stated deviation), the start a pixel off;
+    # (6, 5): the edges 0.8 px off, the start right; (4, 7): the edges failed (not ok).
+    up, right, failed = (ij == (2, 3)).all(axis=1), (ij == (6, 5)).all(axis=1), (ij == (4, 7)).all(axis=1)
+    pq[up] = exact[up] + [1.0, 0.3]
+    cov_e[up] = 1.6**2 * np.eye(2)
+    pq[right] = exact[right]
+    pq_e[right] = exact[right] + [0.0, 0.8]
+    pq[failed] = exact[failed] + [1.0, 0.0]
+    start_cov = 0.2**2 * np.eye(2)
+    cov[up | right | failed] = start_cov
+    chosen[up | right | failed] = False
+    ok_e = ~failed
+    out_pq, out_cov, out_chosen = _rescue_edges(ij, pq, cov, chosen, pq_e, cov_e, ok_e, 3.0)
+    assert out_chosen[up] and not out_chosen[right] and not out_chosen[failed]
+    # Edges stated to more than the limit stay turned down.
+    assert not _rescue_edges(ij, pq, cov, chosen, pq_e, cov_e, ok_e, 1.5)[2][up]
+    assert np.allclose(out_pq[up], pq_e[up]) and np.allclose(out_cov[up], cov_e[up])
+    assert np.allclose(out_pq[right | failed], pq[right | failed])
+    assert np.allclose(out_cov[right | failed], start_cov)
+    others = ~(up | right | failed)
+    assert np.array_equal(out_pq[others], pq[others]) and out_chosen[others].all()
+
+
+def test_close_parquet_corners_whose_edges_were_turned_down(suite):
+    # 72 px cells: 3 of 34 corners kept the gray image's symmetry (1.4 px RMS, stated a
+    # few tenths); their neighbours' homography prefers the edges of 2 (0.3 px off).
+    # RMS 0.539 px before, 0.460 with them.
+    r = render(**suite["13-parquet-easy"])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0 and s["found"] >= 0.97
+    assert s["rms_px"] <= 0.5
+    assert corners.diagnostics["edge_corners"] >= len(corners) - 1
+    lattice = np.round(r.floor_map.to_floor(corners.image_pq) / r.spacing)
+    e = corners.image_pq - r.floor_map.to_image(lattice * r.spacing)
+    m2 = np.einsum("na,nab,nb->n", e, np.linalg.inv(corners.covariance), e)
+    assert MAHALANOBIS2_MEDIAN_RANGE[0] <= np.median(m2) <= MAHALANOBIS2_MEDIAN_RANGE[1]
+
+
 @pytest.mark.slow
 def test_parquet_whose_sheen_alone_alternates_is_parquet(suite):
     # 11 px cells whose grain the image does not resolve: the lattice grows on the gray

@@ -3268,6 +3268,39 @@ def _choose_edges(pq_e, cov_e, ok_e, pq, cov, agree_px, max_sigma_px):
     return pq, cov, use
 
 
+# An edge estimate turned down by _choose_edges may still come back (_rescue_edges)
+# if its standard deviation is at most this in every direction (px of the level used):
+# twice _EDGE_MAX_SIGMA_PX, where the arms disagree by a pixel or two; beyond, the
+# lines have lost their step (a corner at the frame's edge, one arm left), and an
+# estimate stated to tens of px would only take the corner out of the fit.
+_EDGE_RESCUE_MAX_SIGMA_PX = 3.0
+
+
+def _rescue_edges(ij, pq, cov, chosen, pq_e, cov_e, ok_e, max_sigma_px):
+    """The edge estimates _choose_edges turned down (standard deviation over its limit,
+    or too far from the starting estimate) that the lattice prefers: where the
+    homography of the neighbours that took theirs (_neighbour_predictions) predicts the
+    corner nearer the edges' estimate than the starting one, the edges' estimate and
+    its own covariance replace the starting ones. The starting estimate of a corner
+    whose edges were turned down is the gray image's symmetry or the grain's field,
+    often a pixel off on close views (the symmetry pulled by the slats' tones) while
+    its covariance says a few tenths; the edges' covariance there is the larger and
+    the honest one. ij (N, 2) lattice nodes; pq, cov, chosen as _choose_edges returns
+    them; pq_e, cov_e, ok_e as _edge_corners does (level-0 px); only edges whose standard
+    deviation is under `max_sigma_px` (level-0 px) in every direction come back.
+    Returns pq, cov, chosen."""
+    rest = ~chosen & ok_e & np.isfinite(pq_e).all(axis=1) & np.isfinite(cov_e).all(axis=(1, 2))
+    rest[rest] = np.linalg.eigvalsh(cov_e[rest])[:, 1] <= max_sigma_px**2
+    if not rest.any():
+        return pq, cov, chosen
+    pred, _ = _neighbour_predictions(ij, pq, cov, chosen, _CHECK_RADIUS, which=rest)
+    take = rest & np.isfinite(pred).all(axis=1)
+    take[take] = np.linalg.norm(pq_e[take] - pred[take], axis=1) < np.linalg.norm(pq[take] - pred[take], axis=1)
+    pq, cov = pq.copy(), cov.copy()
+    pq[take], cov[take] = pq_e[take], cov_e[take]
+    return pq, cov, chosen | take
+
+
 def _start_inflation(ij: np.ndarray, pq: np.ndarray, cov: np.ndarray) -> float:
     """The factor (at least 1) that the corners' covariances (pq (N, 2), cov (N, 2, 2),
     level-0 px, at lattice nodes ij (N, 2)) need for their distances from their
@@ -3430,6 +3463,8 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
         start_pq, start_cov = pq, cov
         pq, cov, chosen = _choose_edges(pq_e, cov_e, ok_e, pq, cov,
                                         _EDGE_AGREE_PX * 2.0**final, _EDGE_MAX_SIGMA_PX * 2.0**final)
+        pq, cov, chosen = _rescue_edges(ij, pq, cov, chosen, pq_e, cov_e, ok_e,
+                                        _EDGE_RESCUE_MAX_SIGMA_PX * 2.0**final)
     consistent = _consistent(ij, pq, cov)
     back = chosen & ~consistent
     if back.any():
