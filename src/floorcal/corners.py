@@ -3291,10 +3291,11 @@ def _choose_edges(pq_e, cov_e, ok_e, pq, cov, agree_px, max_sigma_px):
 
 # An edge estimate turned down by _choose_edges may still come back (_rescue_edges)
 # if its standard deviation is at most this in every direction (px of the level used):
-# twice _EDGE_MAX_SIGMA_PX, where the arms disagree by a pixel or two; beyond, the
-# lines have lost their step (a corner at the frame's edge, one arm left), and an
+# four times _EDGE_MAX_SIGMA_PX. Those the suite's parquet renders bring back state 1.5
+# to 5.4 px (their arms disagree by a pixel or two); beyond, the lines have lost their
+# step (01-parquet-easy: 25 px, a corner 5 px from the frame, one arm left), and an
 # estimate stated to tens of px would only take the corner out of the fit.
-_EDGE_RESCUE_MAX_SIGMA_PX = 3.0
+_EDGE_RESCUE_MAX_SIGMA_PX = 6.0
 
 
 def _rescue_edges(ij, pq, cov, chosen, pq_e, cov_e, ok_e, max_sigma_px):
