@@ -273,14 +273,20 @@ def test_parquet_corners_on_their_block_edges(suite):
 MAHALANOBIS2_MEDIAN_RANGE = (1.39 / 4.0, 1.39 * 3.0)
 
 
+def _lattice_image(size):
+    """The nodes ij (size^2, 2) of a size x size lattice and their exact pixels (px) under a
+    fixed homography."""
+    H = np.array([[30.0, 4.0, 100.0], [2.0, 25.0, 80.0], [0.002, 0.004, 1.0]])
+    ii, jj = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
+    ij = np.column_stack([ii.ravel(), jj.ravel()])
+    hom = np.column_stack([ij, np.ones(len(ij))]) @ H.T
+    return ij, hom[:, :2] / hom[:, 2:]
+
+
 def test_turned_down_edges_come_back_where_the_lattice_prefers_them():
     from floorcal.corners import _rescue_edges
 
-    H = np.array([[30.0, 4.0, 100.0], [2.0, 25.0, 80.0], [0.002, 0.004, 1.0]])
-    ii, jj = np.meshgrid(np.arange(9), np.arange(9), indexing="ij")
-    ij = np.column_stack([ii.ravel(), jj.ravel()])
-    hom = np.column_stack([ij, np.ones(len(ij))]) @ H.T
-    exact = hom[:, :2] / hom[:, 2:]
+    ij, exact = _lattice_image(9)
     rng = np.random.default_rng(4)
     sigma_px = 0.05
     pq_e = exact + rng.normal(0.0, sigma_px, exact.shape)
@@ -311,7 +317,7 @@ def test_turned_down_edges_come_back_where_the_lattice_prefers_them():
 
 
 def test_close_parquet_corners_whose_edges_were_turned_down(suite):
-    # 72 px cells: 3 of 34 corners kept the gray image's symmetry (1.4 px RMS, stated a
+    # 72 px cells: 3 of 34 corners kept the grain field's estimate (1.4 px RMS, stated a
     # few tenths); their neighbours' homography prefers the edges of 2 (0.3 px off).
     # RMS 0.539 px before, 0.460 with them.
     r = render(**suite["13-parquet-easy"])
@@ -401,11 +407,7 @@ def test_board_border_corner_is_a_right_correspondence(suite):
 def test_consistency_drops_bad_corners_and_keeps_their_neighbours():
     from floorcal.corners import _consistent
 
-    H = np.array([[30.0, 4.0, 100.0], [2.0, 25.0, 80.0], [0.002, 0.004, 1.0]])
-    ii, jj = np.meshgrid(np.arange(10), np.arange(10), indexing="ij")
-    ij = np.column_stack([ii.ravel(), jj.ravel()])
-    hom = np.column_stack([ij, np.ones(len(ij))]) @ H.T
-    pq = hom[:, :2] / hom[:, 2:]
+    ij, pq = _lattice_image(10)
     rng = np.random.default_rng(1)
     sigma_px = 0.03
     pq = pq + rng.normal(0.0, sigma_px, pq.shape)
