@@ -317,8 +317,8 @@ def test_turned_down_edges_come_back_where_the_lattice_prefers_them():
 
 
 def test_close_parquet_corners_whose_edges_were_turned_down(suite):
-    # 72 px cells: 3 of 34 corners kept the grain field's estimate (1.4 px RMS, stated a
-    # few tenths); their neighbours' homography prefers the edges of 2 (0.3 px off).
+    # 72 px cells: 3 of 34 corners kept the grain field's estimate (1.4 px RMS, stated to
+    # 0.5 to 1.5 px); their neighbours' homography prefers the edges of 2 (0.3 px off).
     # RMS 0.539 px before, 0.460 with them.
     r = render(**suite["13-parquet-easy"])
     corners = detect_grid(r.image)

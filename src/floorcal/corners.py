@@ -3303,11 +3303,12 @@ def _rescue_edges(ij, pq, cov, chosen, pq_e, cov_e, ok_e, max_sigma_px):
     or too far from the starting estimate) that the lattice prefers: where the
     homography of the neighbours that took theirs (_neighbour_predictions) predicts the
     corner nearer the edges' estimate than the starting one, the edges' estimate and
-    its own covariance replace the starting ones. The starting estimate of a corner
-    whose edges were turned down is the gray image's symmetry or the grain's field,
-    often a pixel off on close views (the symmetry pulled by the slats' tones) while
-    its covariance says a few tenths; the edges' covariance there is the larger and
-    the honest one. ij (N, 2) lattice nodes; pq, cov, chosen as _choose_edges returns
+    its own covariance replace the starting ones (a choice between the corner's own
+    two estimates: the neighbours' positions are not mixed into it). On
+    13-parquet-easy the two corners brought back had starting estimates (the grain's
+    field) 1.0 and 1.4 px off, stated to 0.5 and 1.5 px; their edges' are 0.3 px off,
+    stated to 1.6 and 2.7 px (the arms disagree). ij (N, 2) lattice nodes; pq, cov,
+    chosen as _choose_edges returns
     them; pq_e, cov_e, ok_e as _edge_corners does (level-0 px); only edges whose standard
     deviation is under `max_sigma_px` (level-0 px) in every direction come back.
     Returns pq, cov, chosen."""
