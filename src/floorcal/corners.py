@@ -3308,10 +3308,9 @@ def _rescue_edges(ij, pq, cov, chosen, pq_e, cov_e, ok_e, max_sigma_px):
     13-parquet-easy the two corners brought back had starting estimates (the grain's
     field) 1.0 and 1.4 px off, stated to 0.5 and 1.5 px; their edges' are 0.3 px off,
     stated to 1.6 and 2.7 px (the arms disagree). ij (N, 2) lattice nodes; pq, cov,
-    chosen as _choose_edges returns
-    them; pq_e, cov_e, ok_e as _edge_corners does (level-0 px); only edges whose standard
-    deviation is under `max_sigma_px` (level-0 px) in every direction come back.
-    Returns pq, cov, chosen."""
+    chosen as _choose_edges returns them; pq_e, cov_e, ok_e as _edge_corners does
+    (level-0 px); only edges whose standard deviation is under `max_sigma_px` (level-0
+    px) in every direction come back. Returns pq, cov, chosen."""
     rest = ~chosen & ok_e & np.isfinite(pq_e).all(axis=1) & np.isfinite(cov_e).all(axis=(1, 2))
     rest[rest] = np.linalg.eigvalsh(cov_e[rest])[:, 1] <= max_sigma_px**2
     if not rest.any():
