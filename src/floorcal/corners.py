@@ -31,6 +31,7 @@ Pixels follow OpenCV: integer coordinates are pixel centres, p to the right, q d
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from dataclasses import dataclass, field, replace
@@ -582,6 +583,8 @@ class _Refined:
     #                           on its lattice line over that half a cell away
     line_sigma: np.ndarray = None  # (N, 2) arms models: standard deviation of each
     #                                line's position across it, level-0 px
+    cov_pixels: np.ndarray = None  # (N, 2, 2) level-0 px^2, with pixel_noise: the
+    #                                covariance from the pixels' noise (_pixel_sandwich)
 
 
 def _cell_px(J: np.ndarray) -> np.ndarray:
@@ -672,7 +675,8 @@ def _inverse(A: np.ndarray) -> np.ndarray:
 def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
             target: float = 12.0, samples: int = 24, iterations: int = 4,
             level: int | None = None, max_radius_px: float = np.inf,
-            prior_cells=None, prior_x=None, line_scale_px=None, foreign_edges: bool = False) -> _Refined:
+            prior_cells=None, prior_x=None, line_scale_px=None, foreign_edges: bool = False,
+            pixel_noise: bool = False) -> _Refined:
     """Move each corner to the centre of symmetry of the floor pattern around it.
 
     The floor pattern is symmetric under a half turn about each lattice corner x: the
@@ -726,12 +730,14 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     if feat.model != "point":
         return _refine_arms(feat, H, x0, target=target, iterations=iterations, level=level,
                             max_radius_px=max_radius_px, prior_cells=prior_cells, prior_x=prior_x,
-                            line_scale_px=line_scale_px, foreign_edges=foreign_edges)
+                            line_scale_px=line_scale_px, foreign_edges=foreign_edges, pixel_noise=pixel_noise)
     n = len(x0)
     out = _Refined(np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full(n, np.inf),
                    np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool))
     out.x = np.array(x0, float)
     out.offsets = np.zeros(n)
+    if pixel_noise:
+        out.cov_pixels = np.full((n, 2, 2), np.nan)
     if n == 0:
         return out
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
@@ -822,8 +828,11 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
             step[:, :2] *= np.minimum(1.0, 0.1 / np.maximum(norm, 1e-12))[:, None]
             xl = xl + step[:, :2]
             theta[:, 2:] += step[:, 2:]
-        wsum, rss, var, cov_x, pq, cov, det, ratio = _fit_summary(
-            w, e, sp[..., 0], sm[..., 0], rows, Ainv, Hl, xl, 6)
+        wsum, rss, var, cov_x, pq, cov, det, ratio, *cov_pixels = _fit_summary(
+            w, e, sp[..., 0], sm[..., 0], rows, Ainv, Hl, xl, 6,
+            (plus, minus, 1.0, _pixel_correlation(int(l))) if pixel_noise else None)
+        if pixel_noise:
+            out.cov_pixels[idx] = cov_pixels[0] / scale**2
         out.x[idx] = xl
         out.offsets[idx] = np.abs(theta[:, 2:4]).max(axis=1) / np.maximum(np.sqrt(var), 1e-12)
         out.pq[idx] = pq / scale
@@ -837,7 +846,7 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     return out
 
 
-def _fit_summary(w, e, plus, minus, rows, Ainv, Hl, xl, npar):
+def _fit_summary(w, e, plus, minus, rows, Ainv, Hl, xl, npar, pixels=None):
     """What a corner's weighted least-squares refinement reports of its final fit.
 
     w, e (m, n): the pairs' weights and residuals; plus, minus (m, n): the feature at the
@@ -863,13 +872,107 @@ def _fit_summary(w, e, plus, minus, rows, Ainv, Hl, xl, npar):
     pq, Jc = _map(Hl, xl[:, None, :])
     pq, Jc = pq[:, 0], Jc[:, 0]
     cov = np.matmul(np.matmul(Jc, cov_x), Jc.transpose(0, 2, 1))
+    if pixels is not None:
+        # The covariance the caller states (see _pixel_sandwich); cov_x, the one the
+        # detector's own tests were tuned on, stays as it is.
+        cov_p = _pixel_sandwich(w, e, rows, Ainv, *pixels, npar)
+        cov_pixels = np.matmul(np.matmul(Jc, cov_p), Jc.transpose(0, 2, 1))
     info = _inverse(np.matmul(np.matmul(Jc, Ainv[:, :2, :2]), Jc.transpose(0, 2, 1))
                     + 1e-30 * np.eye(2))
     tr = info[:, 0, 0] + info[:, 1, 1]
     det = info[:, 0, 0] * info[:, 1, 1] - info[:, 0, 1] * info[:, 1, 0]
     disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
     ratio = (tr / 2 - disc) / np.maximum(tr / 2 + disc, 1e-30)
+    if pixels is not None:
+        return wsum, rss, var, cov_x, pq, cov, det, ratio, cov_pixels
     return wsum, rss, var, cov_x, pq, cov, det, ratio
+
+
+@functools.lru_cache(maxsize=None)
+def _pixel_correlation(level: int) -> tuple[float, float, float]:
+    """The correlation (3,) of the noise of pyramid level `level`'s pixels 0, 1 and 2
+    px apart along an axis, for independent noise in the image's pixels: pyrDown's
+    5-tap kernel, composed `level` times, against itself at steps of 2**level (level 1:
+    1, 0.4, 0.014; it tends to 1, 0.49, 0.05)."""
+    kernel = np.ones(1)
+    for l in range(level):
+        up = np.zeros(4 * 2**l + 1)
+        up[:: 2**l] = _PYRDOWN_TAPS
+        kernel = np.convolve(kernel, up)
+    step = 2**level
+    auto = [float(np.dot(kernel[: len(kernel) - lag * step], kernel[lag * step:])) for lag in range(3)]
+    return tuple(a / auto[0] for a in auto)
+
+
+# cv2.pyrDown's kernel along each axis.
+_PYRDOWN_TAPS = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+
+
+def _pixel_sandwich(w, e, rows, Ainv, plus, minus, sign, taps, npar):
+    """The sandwich covariance (m, 2, 2) of a corner's lattice position, lattice units^2,
+    for residuals e = F(plus) - sign F(minus) + ... whose noise is that of the pixels the
+    bilinear samples read, not of independent samples.
+
+    w, e (m, K): the pairs' weights and residuals; rows (m, K, npar), Ainv (m, npar,
+    npar): the fit's design and inverse normal matrix; plus, minus (m, K, 2): the pairs'
+    ends, level px; sign: +1 (a difference) or -1 (a sum); taps (3,): the noise's
+    correlation between pixels 0, 1 and 2 apart along each axis (separable). Each
+    sample's error is the bilinear blend of its four pixels' errors; the position's
+    error is then a linear function of the pixels' errors, Sum_i g_i n_i with g_i (2,)
+    each pixel's share of the weighted rows, and its covariance Sum_ij g_i c_ij g_j^T
+    s2, with s2 the pixel variance that explains the residuals: Sum w e^2 over
+    Sum w Var(e)/s2 (Var(e)/s2 the samples' own blend of the pixel correlations).
+    """
+    m, K = w.shape
+    taps = np.asarray(taps, float)
+    z = w[..., None] * np.matmul(rows, Ainv[:, :, :2])  # (m, K, 2): the samples' influence
+    pts = np.concatenate([plus, minus], axis=1)  # (m, 2K, 2)
+    hsign = np.concatenate([np.ones(K), -float(sign) * np.ones(K)])
+    base = np.floor(pts)
+    frac = pts - base
+    ib = base.astype(np.int64)
+    corner = np.floor(pts.reshape(m, -1, 2).min(axis=1)).astype(np.int64) - 2  # (m, 2) box origin
+    side = int((ib.max(axis=1) - corner).max()) + 4
+    loc = ib - corner[:, None, :]  # (m, 2K, 2), >= 2
+    # The four pixels of each sample: offsets (dx, dy) and bilinear weights.
+    offs = ((0, 0), (1, 0), (0, 1), (1, 1))
+    bw = [((1 - frac[..., 0]) if dx == 0 else frac[..., 0]) * ((1 - frac[..., 1]) if dy == 0 else frac[..., 1])
+          for dx, dy in offs]
+    zz = np.concatenate([z, z], axis=1) * hsign[None, :, None]
+    cell0 = (np.arange(m)[:, None] * side + loc[..., 1]) * side + loc[..., 0]  # (m, 2K) flat pixel
+    flat = np.concatenate([(cell0 + dy * side + dx).ravel() for dx, dy in offs])
+    G = np.stack([np.bincount(flat, np.concatenate([(zz[..., c] * b).ravel() for b in bw]),
+                              minlength=m * side * side) for c in range(2)], axis=-1).reshape(m, side, side, 2)
+    # c * G, separably.
+    def smooth(X, axis):
+        out = taps[0] * X
+        for lag in (1, 2):
+            if taps[lag] != 0.0:
+                sh = np.zeros_like(X)
+                sl_a = [slice(None)] * 4; sl_b = [slice(None)] * 4
+                sl_a[axis], sl_b[axis] = slice(lag, None), slice(None, -lag)
+                sh[tuple(sl_a)] += X[tuple(sl_b)]
+                sh[tuple(sl_b)] += X[tuple(sl_a)]
+                out = out + taps[lag] * sh
+        return out
+    CG = smooth(smooth(G, 1), 2)
+    meat = np.einsum("mxya,mxyb->mab", G, CG)
+    # Var(e_k)/s2: the 8 pixels of a pair, each pair of them correlated by their lags.
+    px = np.stack([loc[..., 0][..., None] + np.array([o[0] for o in offs]),
+                   loc[..., 1][..., None] + np.array([o[1] for o in offs])], axis=-1)  # (m, 2K, 4, 2)
+    hw = np.stack(bw, axis=-1) * hsign[None, :, None]  # (m, 2K, 4)
+    P8 = np.concatenate([px[:, :K], px[:, K:]], axis=2)  # (m, K, 8, 2)
+    W8 = np.concatenate([hw[:, :K], hw[:, K:]], axis=2)  # (m, K, 8)
+    tab = np.concatenate([taps, np.zeros(1)])
+    q = np.zeros((m, K))
+    for a in range(8):
+        for b in range(8):
+            lag = np.minimum(np.abs(P8[:, :, a] - P8[:, :, b]), 3)
+            q += W8[:, :, a] * W8[:, :, b] * tab[lag[..., 0]] * tab[lag[..., 1]]
+    wsum = w.sum(axis=1)
+    k_eff = wsum**2 / np.maximum((w**2).sum(axis=1), 1e-30)
+    s2 = (w * e**2).sum(axis=1) / np.maximum((w * q).sum(axis=1), 1e-30) * k_eff / np.maximum(k_eff - npar, 1.0)
+    return s2[:, None, None] * meat
 
 
 # -- refinement on the arms of a corner ----------------------------------------------
@@ -959,7 +1062,7 @@ def _cut_foreign_edges(w, e, value, inside, f0, var_a, noise_l):
 def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
                  iterations: int = 4, level: int | None = None,
                  max_radius_px: float = np.inf, prior_cells=None, prior_x=None,
-                 line_scale_px=None, foreign_edges: bool = False) -> _Refined:
+                 line_scale_px=None, foreign_edges: bool = False, pixel_noise: bool = False) -> _Refined:
     """Locate each corner as the crossing of its two lattice lines, each fitted to the
     profile across it on its arms (see _refine for the parameters and the result).
 
@@ -983,6 +1086,8 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     out.x = np.array(x0, float)
     out.offsets = np.zeros(n)
     out.line_sigma = np.full((n, 2), np.inf)
+    if pixel_noise:
+        out.cov_pixels = np.full((n, 2, 2), np.nan)
     if n == 0:
         return out
     symmetric = feat.model == "ridge"
@@ -1120,8 +1225,11 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             xl = xl + step[:, :2]
             turn = turn + step[:, 2:4]
             nu = nu + step[:, 4:]
-        wsum, rss, var, cov_x, pq, cov, det, ratio = _fit_summary(
-            w, e, sp[..., 0], sm[..., 0], rows, Ainv, Hl, xl, npar)
+        wsum, rss, var, cov_x, pq, cov, det, ratio, *cov_pixels = _fit_summary(
+            w, e, sp[..., 0], sm[..., 0], rows, Ainv, Hl, xl, npar,
+            (plus, minus, 1.0 if symmetric else -1.0, _pixel_correlation(int(l))) if pixel_noise else None)
+        if pixel_noise:
+            out.cov_pixels[idx] = cov_pixels[0] / scale**2
         out.x[idx] = xl
         out.line_sigma[idx] = np.sqrt(np.maximum(np.diagonal(cov_x, axis1=1, axis2=2), 0.0)) * acr_px / scale
         out.pq[idx] = pq / scale
@@ -1340,7 +1448,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
                  final_level: int = 0, radius: float = 8.0, samples: int = 24,
                  iterations: int = 3, uncertainty_px=None, foreign_edges: bool = False,
                  polarity: float | None = None, presence: bool = True,
-                 coarse_test=None) -> _Refined | None:
+                 coarse_test=None, pixel_noise: bool = False) -> _Refined | None:
     """Coarse to fine: refine at a coarse level, then at every finer level down to
     `final_level`, in windows of at most `radius` px of that level.
 
@@ -1383,6 +1491,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         prior = {"prior_cells": u / np.maximum(_cell_px(J[:, 0]), 1e-9), "prior_x": x_prior,
                  "line_scale_px": widths}
     ref = _refine(feat, H, x0, iterations=iterations, samples=samples, foreign_edges=foreign_edges, **prior,
+                  pixel_noise=pixel_noise,
                   level=None if uncertainty_px is None else int(start.max()),
                   target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
     if coarse_test is not None and not coarse_test(ref):
@@ -1394,7 +1503,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             if l == start.max() or len(idx) == 0:
                 continue
             sub = _refine(feat, H[idx], np.asarray(x0, float)[idx], iterations=iterations, level=int(l),
-                          foreign_edges=foreign_edges,
+                          foreign_edges=foreign_edges, pixel_noise=pixel_noise,
                           samples=samples, max_radius_px=radius * 2.0**l,
                           **{k: v[idx] for k, v in prior.items()})
             for name in _REFINED_FIELDS:
@@ -1405,7 +1514,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         if len(idx) == 0:
             continue
         sub = _refine(feat, H[idx], ref.x[idx], iterations=iterations, level=l, foreign_edges=foreign_edges,
-                      samples=samples, max_radius_px=radius * 2.0**l,
+                      pixel_noise=pixel_noise, samples=samples, max_radius_px=radius * 2.0**l,
                       **{k: v[idx] for k, v in prior.items()})
         for name in _REFINED_FIELDS:
             if getattr(sub, name) is not None:
@@ -1417,7 +1526,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
 
 
 _REFINED_FIELDS = ("pq", "cov", "asymmetry", "contrast", "snr", "crossing", "valid", "ok", "x", "offsets",
-                   "line_sigma")
+                   "line_sigma", "cov_pixels")
 
 
 _PATCH = 10  # rectified patches are _PATCH x _PATCH samples over one cell
@@ -3408,7 +3517,8 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
         feat = feat.with_windows(final, best.pq, radius=_WINDOW_RADIUS_PX + 2.0)
     # (The lines' presence, a test of growth, is not asked for here.)
     ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX,
-                       foreign_edges=True, polarity=_ridge_polarity(feat, best.H, x0), presence=False)
+                       foreign_edges=True, polarity=_ridge_polarity(feat, best.H, x0), presence=False,
+                       pixel_noise=True)
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
@@ -3419,8 +3529,15 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
              & (ref.pq[:, 1] >= _EDGE_PX) & (ref.pq[:, 1] <= height - 1 - _EDGE_PX))
     ij, pq, cov = best.ij[keep], ref.pq[keep], ref.cov[keep] * _COVARIANCE_SCALE[feat.kind]
     cov = cov + _COVARIANCE_FLOOR_PX2 * np.eye(2)
+    # The covariances stated: from the pixels' noise (_pixel_sandwich) for the gray
+    # feature's corners; the tests below keep the fit's own (they were tuned on it).
+    stated = None
+    if feat.kind == "gray":
+        stated = ref.cov_pixels[keep] + _COVARIANCE_FLOOR_PX2 * np.eye(2)
+        stated = np.where(np.isfinite(stated).all(axis=(1, 2))[:, None, None], stated, cov)
     chosen = np.zeros(len(ij), bool)
     if _kind(pyr, best, best.H, best.ij) == "parquet":
+        stated = None  # (the parquet's edge covariances and inflation are tuned as they are)
         # Parquet: its block edges locate the corners better than the grain's field
         # (smoothed over a few px) or the gray image's symmetry (biased by the random
         # tones of the slats); the edges' estimate replaces the other where they agree.
@@ -3441,7 +3558,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
         consistent = _consistent(ij, pq, cov)
     diagnostics["edge_corners"] = int((chosen & consistent).sum())
     diagnostics["dropped_inconsistent"] = int((~consistent).sum())
-    ij, pq, cov = ij[consistent], pq[consistent], cov[consistent]
+    ij, pq, cov = ij[consistent], pq[consistent], (cov if stated is None else stated)[consistent]
     diagnostics["time_refine_s"] = time.perf_counter() - t
     lines = min(len(np.unique(ij[:, 0])), len(np.unique(ij[:, 1]))) if len(ij) else 0
     if len(ij) < MIN_CORNERS or lines < MIN_LINES:
