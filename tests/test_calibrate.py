@@ -255,3 +255,21 @@ def test_compare_on_a_photo(capsys):
     assert result["worst_case"]["center_error"] > 10 * result["linearized"]["center_error"]
     status, _, err = run(capsys, "compare", "--image", str(path))
     assert status == 2 and "--grid" in err and err.count("\n") == 1
+
+
+def test_cross_validation_skips_a_corner_whose_absence_leaves_a_triangle():
+    """36-tiles-easy once crashed here: without one hull corner, the other inliers' hull
+    is a triangle with corners on its edges, and no four of them give an exact map."""
+    from floorcal.calibrate import cross_validate
+    from floorcal.projective import ProjectiveMap
+
+    ij = np.array([(i, j) for i in range(5) for j in range(5) if i + j <= 4] + [(3, 3)], float)
+    H = np.array([[40.0, 5.0, 100.0], [3.0, -30.0, 400.0], [0.0005, 0.004, 1.0]])
+    pq = ProjectiveMap.from_matrix(H).to_image(ij)
+    cov = np.tile(0.01 * np.eye(2), (len(ij), 1, 1))
+    cv = cross_validate(ij, pq, cov, np.ones(len(ij), bool))
+    apex = len(ij) - 1
+    assert apex not in cv.left_out
+    assert len(ij) <= MAX_LEFT_OUT and sorted(cv.left_out) == list(range(apex))  # all the others
+    # Noise-free corners: both maps predict each left-out corner exactly.
+    assert np.max(cv.exact_error) < 1e-6 and np.max(cv.fit_error) < 1e-6

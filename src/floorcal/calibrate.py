@@ -270,19 +270,25 @@ def cross_validate(floor_xy, image_pq, covariance, inliers) -> CrossValidation:
     hull = set(used[_hull(image_pq[used])].tolist())
     four_all = used[well_spread_four(image_pq[used])]
     exact_all = four_point_map(floor_xy[four_all], image_pq[four_all])
-    fit_error, exact_error = [], []
+    left_out, fit_error, exact_error = [], [], []
     for k in chosen:
         rest = used[used != k]
-        fit = fit_points(floor_xy[rest], image_pq[rest], sigma_px=covariance[rest],
-                         estimate_scale=True)
         if k in hull:
-            four = rest[well_spread_four(image_pq[rest])]
-            exact = four_point_map(floor_xy[four], image_pq[four])
+            try:
+                four = rest[well_spread_four(image_pq[rest])]
+                exact = four_point_map(floor_xy[four], image_pq[four])
+            except DegenerateGeometryError:
+                # Without it the others' hull is a triangle (a corner on an edge of it):
+                # no four of them give an exact map, and it is not left out.
+                continue
         else:
             exact = exact_all
+        fit = fit_points(floor_xy[rest], image_pq[rest], sigma_px=covariance[rest],
+                         estimate_scale=True)
+        left_out.append(k)
         fit_error.append(np.linalg.norm(fit.map.to_floor(image_pq[k]) - floor_xy[k]))
         exact_error.append(np.linalg.norm(exact.to_floor(image_pq[k]) - floor_xy[k]))
-    return CrossValidation(np.asarray(chosen), np.asarray(fit_error), np.asarray(exact_error))
+    return CrossValidation(np.asarray(left_out, int), np.asarray(fit_error), np.asarray(exact_error))
 
 
 def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
