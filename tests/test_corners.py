@@ -459,3 +459,46 @@ def test_foreign_edge_cuts_the_arm_beyond_it_and_the_pairs_beside_the_line():
     assert (out[0, :2, :, 4:] == 0).all() and (out[0, :2, :, :4] == 1).all()
     assert _CUT_KEEP <= 5 and _CUT_KEEP_ACROSS <= 4
 
+
+
+def test_pixel_correlation_of_the_pyramid_levels():
+    import cv2
+
+    from floorcal.corners import _pixel_correlation
+
+    assert _pixel_correlation(0) == (1.0, 0.0, 0.0)
+    # pyrDown's taps (1 4 6 4 1)/16 against themselves two apart: 28/70 and 1/70.
+    np.testing.assert_allclose(_pixel_correlation(1), (1.0, 0.4, 1.0 / 70.0), atol=1e-12)
+    # Against white noise taken down two levels (512 x 512 px: the estimate's standard
+    # deviation is about 1/128 = 0.008).
+    noise = np.random.default_rng(0).standard_normal((2048, 2048)).astype(np.float32)
+    level2 = cv2.pyrDown(cv2.pyrDown(noise))[8:-8, 8:-8].astype(float)
+    for lag in (1, 2):
+        measured = (level2[:, lag:] * level2[:, :-lag]).mean() / level2.var()
+        assert abs(measured - _pixel_correlation(2)[lag]) < 0.03
+
+
+# The median squared Mahalanobis distance of the true corner errors under the stated
+# covariances, for a 2-D Gaussian 2 ln 2 = 1.39; the bounds allow for 3 photos of ~46
+# corners (the median's spread) and the bias that no noise explains (interpolation,
+# blur; about a third of the total here). With the refinement's samples (0.25 px apart
+# on these 7 px cells) taken as independent, it was 27.
+M2_MEDIAN_BOUNDS = (0.7, 3.0)
+
+
+@pytest.mark.slow
+def test_stated_covariances_are_honest_on_a_hard_board_of_small_cells(suite):
+    kwargs = suite["10-checkerboard-hard"]
+    truth = render(**kwargs)
+    m2 = []
+    for k in range(3):
+        image = truth.image if k == 0 else render(**kwargs, noise_seed=1000 * kwargs["seed"] + k).image
+        corners = detect_grid(image)
+        S, t, _, _ = bench.align(corners.grid_ij, corners.image_pq, truth.corners_ij, truth.corners_pq)
+        # Against the exact image of the lattice point each index names (a board's
+        # border corner is one too, listed in the truth or not).
+        e = corners.image_pq - truth.floor_map.to_image((corners.grid_ij @ S.T + t) * truth.spacing)
+        assert (np.linalg.norm(e, axis=1) < bench.MATCH_PX).all()
+        m2.append(np.einsum("na,nab,nb->n", e, np.linalg.inv(corners.covariance), e))
+    median = float(np.median(np.concatenate(m2)))
+    assert M2_MEDIAN_BOUNDS[0] <= median <= M2_MEDIAN_BOUNDS[1], median
