@@ -927,6 +927,12 @@ def _pixel_sandwich(w, e, rows, Ainv, plus, minus, sign, taps, npar):
     taps = np.asarray(taps, float)
     z = w[..., None] * np.matmul(rows, Ainv[:, :, :2])  # (m, K, 2): the samples' influence
     pts = np.concatenate([plus, minus], axis=1)  # (m, 2K, 2)
+    # Samples of no weight (outside the image, cut, or not finite) are moved onto one
+    # that has weight, so that they do not widen the corner's box of pixels.
+    used = np.concatenate([w, w], axis=1)[..., None] > 0
+    used &= np.isfinite(pts).all(axis=-1, keepdims=True)
+    anchor = np.where(used, pts, 0.0)[np.arange(m), np.argmax(used[..., 0], axis=1)]  # (m, 2)
+    pts = np.where(used, pts, anchor[:, None, :])
     hsign = np.concatenate([np.ones(K), -float(sign) * np.ones(K)])
     base = np.floor(pts)
     frac = pts - base
@@ -957,18 +963,22 @@ def _pixel_sandwich(w, e, rows, Ainv, plus, minus, sign, taps, npar):
         return out
     CG = smooth(smooth(G, 1), 2)
     meat = np.einsum("mxya,mxyb->mab", G, CG)
-    # Var(e_k)/s2: the 8 pixels of a pair, each pair of them correlated by their lags.
-    px = np.stack([loc[..., 0][..., None] + np.array([o[0] for o in offs]),
-                   loc[..., 1][..., None] + np.array([o[1] for o in offs])], axis=-1)  # (m, 2K, 4, 2)
-    hw = np.stack(bw, axis=-1) * hsign[None, :, None]  # (m, 2K, 4)
-    P8 = np.concatenate([px[:, :K], px[:, K:]], axis=2)  # (m, K, 8, 2)
-    W8 = np.concatenate([hw[:, :K], hw[:, K:]], axis=2)  # (m, K, 8)
+    # Var(e_k)/s2: each end's blend of its four pixels (separable), less twice the
+    # covariance of the two ends where they are near enough to share correlated pixels.
     tab = np.concatenate([taps, np.zeros(1)])
-    q = np.zeros((m, K))
-    for a in range(8):
-        for b in range(8):
-            lag = np.minimum(np.abs(P8[:, :, a] - P8[:, :, b]), 3)
-            q += W8[:, :, a] * W8[:, :, b] * tab[lag[..., 0]] * tab[lag[..., 1]]
+    ends = ((1 - frac) ** 2 + frac**2 + 2 * frac * (1 - frac) * taps[1]).prod(axis=-1)  # (m, 2K)
+    q = ends[:, :K] + ends[:, K:]
+    near = np.flatnonzero((np.abs(ib[:, :K] - ib[:, K:]) <= 3).all(axis=-1).ravel())
+    if len(near):
+        ip, im_ = ib[:, :K].reshape(-1, 2)[near], ib[:, K:].reshape(-1, 2)[near]
+        wp = [b[:, :K].ravel()[near] for b in bw]
+        wm = [b[:, K:].ravel()[near] for b in bw]
+        cross = np.zeros(len(near))
+        for (ax, ay), ba in zip(offs, wp):
+            for (bx, by), bb in zip(offs, wm):
+                lag = np.minimum(np.abs(ip + (ax, ay) - im_ - (bx, by)), 3)
+                cross += ba * bb * tab[lag[:, 0]] * tab[lag[:, 1]]
+        q.reshape(-1)[near] -= 2.0 * float(sign) * cross
     wsum = w.sum(axis=1)
     k_eff = wsum**2 / np.maximum((w**2).sum(axis=1), 1e-30)
     s2 = (w * e**2).sum(axis=1) / np.maximum((w * q).sum(axis=1), 1e-30) * k_eff / np.maximum(k_eff - npar, 1.0)
@@ -3405,8 +3415,9 @@ _CHI2_2_MEDIAN = 1.386
 # (it is smoothed over a few px, the samples are half a px apart): its scale makes the
 # median squared Mahalanobis distance of parquet corners near that of a 2-D Gaussian on
 # the benchmark's renders (benchmarks/bench_detect.py; 1.39 expected, 30 to 200 before).
-# JPEG at quality 75 correlates the noise too: "hard" corners remain 2 to 4 times more
-# scattered than their covariance says (docs/detection.md).
+# The gray feature's scaled covariance is the one detect_grid's tests use; the one it
+# states counts the pixels the samples read (_pixel_sandwich): with the samples taken for
+# independent, "hard" corners were 2 to 4 times more scattered than it said.
 _COVARIANCE_SCALE = {"gray": 1.0, "orientation": 100.0}
 _COVARIANCE_FLOOR_PX2 = 0.01**2
 
@@ -3518,7 +3529,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     # (The lines' presence, a test of growth, is not asked for here.)
     ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX,
                        foreign_edges=True, polarity=_ridge_polarity(feat, best.H, x0), presence=False,
-                       pixel_noise=True)
+                       pixel_noise=feat.kind == "gray")
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
