@@ -215,11 +215,17 @@ def main(argv=None) -> int:
                         help="photos of each noisy render, with new noise (default 6)")
     parser.add_argument("--simulations", type=int, default=100,
                         help="simulated fits per scene for the ratio's chance spread (default 100)")
-    parser.add_argument("--out", default=str(RESULTS), help="results file (default: %(default)s)")
+    parser.add_argument("--out", default=None, help=f"results file (default: {RESULTS}; a partial --only "
+                        "run writes none unless given)")
+    parser.add_argument("--only", default="", help="run only the scenes whose name contains this (e.g. tiles)")
     args = parser.parse_args(argv)
+    if args.out is None and not args.only:
+        args.out = str(RESULTS)
     size = tuple(int(v) for v in args.size.split("x"))
     rows = []
     for name, kwargs in scene_suite(args.scenes, seed=0, size=size):
+        if args.only not in name:
+            continue
         rows.append(run_scene(name, kwargs, args.realizations, args.simulations))
         print(name, "refused" if rows[-1]["refused"] else "", flush=True)
     grid = [r for r in rows if r["pattern"] != "planks"]
@@ -257,6 +263,8 @@ def main(argv=None) -> int:
         "median_time_job_s": float(np.median([r["time_job_s"] for r in done])),
     }
     print(json.dumps(summary, indent=2))
+    if args.out is None:
+        return 0
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"description": __doc__, "size": size, "summary": summary, "rows": rows},
