@@ -273,6 +273,65 @@ def test_parquet_corners_on_their_block_edges(suite):
 MAHALANOBIS2_MEDIAN_RANGE = (1.39 / 4.0, 1.39 * 3.0)
 
 
+def _lattice_image(size):
+    """The nodes ij (size^2, 2) of a size x size lattice and their exact pixels (px) under a
+    fixed homography."""
+    H = np.array([[30.0, 4.0, 100.0], [2.0, 25.0, 80.0], [0.002, 0.004, 1.0]])
+    ii, jj = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
+    ij = np.column_stack([ii.ravel(), jj.ravel()])
+    hom = np.column_stack([ij, np.ones(len(ij))]) @ H.T
+    return ij, hom[:, :2] / hom[:, 2:]
+
+
+def test_turned_down_edges_come_back_where_the_lattice_prefers_them():
+    from floorcal.corners import _rescue_edges
+
+    ij, exact = _lattice_image(9)
+    rng = np.random.default_rng(4)
+    sigma_px = 0.05
+    pq_e = exact + rng.normal(0.0, sigma_px, exact.shape)
+    cov_e = np.broadcast_to(sigma_px**2 * np.eye(2), (len(ij), 2, 2)).copy()
+    pq, cov = pq_e.copy(), cov_e.copy()
+    chosen = np.ones(len(ij), bool)
+    # (2, 3): the edges turned down (a large stated deviation), the start a pixel off;
+    # (6, 5): the edges 0.8 px off, the start right; (4, 7): the edges failed (not ok).
+    up, right, failed = (ij == (2, 3)).all(axis=1), (ij == (6, 5)).all(axis=1), (ij == (4, 7)).all(axis=1)
+    pq[up] = exact[up] + [1.0, 0.3]
+    cov_e[up] = 1.6**2 * np.eye(2)
+    pq[right] = exact[right]
+    pq_e[right] = exact[right] + [0.0, 0.8]
+    pq[failed] = exact[failed] + [1.0, 0.0]
+    start_cov = 0.2**2 * np.eye(2)
+    cov[up | right | failed] = start_cov
+    chosen[up | right | failed] = False
+    ok_e = ~failed
+    out_pq, out_cov, out_chosen = _rescue_edges(ij, pq, cov, chosen, pq_e, cov_e, ok_e, 3.0)
+    assert out_chosen[up] and not out_chosen[right] and not out_chosen[failed]
+    # Edges stated to more than the limit stay turned down.
+    assert not _rescue_edges(ij, pq, cov, chosen, pq_e, cov_e, ok_e, 1.5)[2][up]
+    assert np.allclose(out_pq[up], pq_e[up]) and np.allclose(out_cov[up], cov_e[up])
+    assert np.allclose(out_pq[right | failed], pq[right | failed])
+    assert np.allclose(out_cov[right | failed], start_cov)
+    others = ~(up | right | failed)
+    assert np.array_equal(out_pq[others], pq[others]) and out_chosen[others].all()
+
+
+def test_close_parquet_corners_whose_edges_were_turned_down(suite):
+    # 72 px cells: 3 of 34 corners kept the grain field's estimate (1.4 px RMS, stated to
+    # 0.5 to 1.5 px); their neighbours' homography prefers the edges of 2 (0.3 px off).
+    # RMS 0.539 px before, 0.460 with them.
+    r = render(**suite["13-parquet-easy"])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0 and s["found"] >= 0.97
+    assert s["rms_px"] <= 0.5
+    assert corners.diagnostics["edge_corners"] >= len(corners) - 1
+    lattice = np.round(r.floor_map.to_floor(corners.image_pq) / r.spacing)
+    e = corners.image_pq - r.floor_map.to_image(lattice * r.spacing)
+    m2 = np.einsum("na,nab,nb->n", e, np.linalg.inv(corners.covariance), e)
+    assert MAHALANOBIS2_MEDIAN_RANGE[0] <= np.median(m2) <= MAHALANOBIS2_MEDIAN_RANGE[1]
+
+
 @pytest.mark.slow
 def test_parquet_whose_sheen_alone_alternates_is_parquet(suite):
     # 11 px cells whose grain the image does not resolve: the lattice grows on the gray
@@ -348,11 +407,7 @@ def test_board_border_corner_is_a_right_correspondence(suite):
 def test_consistency_drops_bad_corners_and_keeps_their_neighbours():
     from floorcal.corners import _consistent
 
-    H = np.array([[30.0, 4.0, 100.0], [2.0, 25.0, 80.0], [0.002, 0.004, 1.0]])
-    ii, jj = np.meshgrid(np.arange(10), np.arange(10), indexing="ij")
-    ij = np.column_stack([ii.ravel(), jj.ravel()])
-    hom = np.column_stack([ij, np.ones(len(ij))]) @ H.T
-    pq = hom[:, :2] / hom[:, 2:]
+    ij, pq = _lattice_image(10)
     rng = np.random.default_rng(1)
     sigma_px = 0.03
     pq = pq + rng.normal(0.0, sigma_px, pq.shape)
@@ -478,6 +533,49 @@ def test_foreign_edge_cuts_the_arm_beyond_it_and_the_pairs_beside_the_line():
     assert (out[0, :2, :, 4:] == 0).all() and (out[0, :2, :, :4] == 1).all()
     assert _CUT_KEEP <= 5 and _CUT_KEEP_ACROSS <= 4
 
+
+
+def test_pixel_correlation_of_the_pyramid_levels():
+    import cv2
+
+    from floorcal.corners import _pixel_correlation
+
+    assert _pixel_correlation(0) == (1.0, 0.0, 0.0)
+    # pyrDown's taps (1 4 6 4 1)/16 against themselves two apart: 28/70 and 1/70.
+    np.testing.assert_allclose(_pixel_correlation(1), (1.0, 0.4, 1.0 / 70.0), atol=1e-12)
+    # Against white noise taken down two levels (512 x 512 px: the estimate's standard
+    # deviation is about 1/128 = 0.008).
+    noise = np.random.default_rng(0).standard_normal((2048, 2048)).astype(np.float32)
+    level2 = cv2.pyrDown(cv2.pyrDown(noise))[8:-8, 8:-8].astype(float)
+    for lag in (1, 2):
+        measured = (level2[:, lag:] * level2[:, :-lag]).mean() / level2.var()
+        assert abs(measured - _pixel_correlation(2)[lag]) < 0.03
+
+
+# The median squared Mahalanobis distance of the true corner errors under the stated
+# covariances, for a 2-D Gaussian 2 ln 2 = 1.39; the bounds allow for 3 photos of ~46
+# corners (the median's spread) and the bias that no noise explains (interpolation,
+# blur; about a third of the total here). With the refinement's samples (0.25 px apart
+# on these 7 px cells) taken as independent, it was 27.
+M2_MEDIAN_BOUNDS = (0.7, 3.0)
+
+
+@pytest.mark.slow
+def test_stated_covariances_are_honest_on_a_hard_board_of_small_cells(suite):
+    kwargs = suite["10-checkerboard-hard"]
+    truth = render(**kwargs)
+    m2 = []
+    for k in range(3):
+        image = truth.image if k == 0 else render(**kwargs, noise_seed=1000 * kwargs["seed"] + k).image
+        corners = detect_grid(image)
+        S, t, _, _ = bench.align(corners.grid_ij, corners.image_pq, truth.corners_ij, truth.corners_pq)
+        # Against the exact image of the lattice point each index names (a board's
+        # border corner is one too, listed in the truth or not).
+        e = corners.image_pq - truth.floor_map.to_image((corners.grid_ij @ S.T + t) * truth.spacing)
+        assert (np.linalg.norm(e, axis=1) < bench.MATCH_PX).all()
+        m2.append(np.einsum("na,nab,nb->n", e, np.linalg.inv(corners.covariance), e))
+    median = float(np.median(np.concatenate(m2)))
+    assert M2_MEDIAN_BOUNDS[0] <= median <= M2_MEDIAN_BOUNDS[1], median
 
 
 def _grain_blocks(angle_deg, alternate=True, cell=24.0, size=160, period=5.0, noise=0.02, seed=0):
