@@ -284,7 +284,7 @@ def _lattice_image(size):
 
 
 def test_turned_down_edges_come_back_where_the_lattice_prefers_them():
-    from floorcal.corners import _rescue_edges
+    from floorcal._detect.parquet import _rescue_edges
 
     ij, exact = _lattice_image(9)
     rng = np.random.default_rng(4)
@@ -374,7 +374,8 @@ def _block_corner(angle_deg, corner, rng, cell=30.0, slats=5, size=96, noise=0.0
 
 
 def test_block_edges_locate_a_corner_whatever_the_slat_tones():
-    from floorcal.corners import _edge_corners, _noise_sigma, _Pyramid
+    from floorcal._detect.image import _Pyramid, _noise_sigma
+    from floorcal._detect.parquet import _edge_corners
 
     rng = np.random.default_rng(7)
     errors, m2 = [], []
@@ -405,7 +406,7 @@ def test_board_border_corner_is_a_right_correspondence(suite):
 
 
 def test_consistency_drops_bad_corners_and_keeps_their_neighbours():
-    from floorcal.corners import _consistent
+    from floorcal._detect.consistency import _consistent
 
     ij, pq = _lattice_image(10)
     rng = np.random.default_rng(1)
@@ -424,19 +425,22 @@ def test_consistency_drops_bad_corners_and_keeps_their_neighbours():
 def test_a_lattice_of_every_other_grout_line_is_no_seed(tiles):
     # Every node of the lattice of every other line is a true grout crossing: the
     # arms' tests pass at each, and its indices would be half the floor's.
-    from floorcal import corners as C
+    from floorcal._detect.corner_tests import _Settings
+    from floorcal._detect.image import _Feature, _Pyramid, _load_gray, _noise_sigma
+    from floorcal._detect.lattice_map import _translated
+    from floorcal._detect.seeds import _verify_seed
 
-    gray, _, _ = C._load_gray(tiles.image)
-    pyr = C._Pyramid(gray, C._noise_sigma(gray))
-    feat = C._Feature(pyr, "gray").with_model("ridge")
+    gray, _, _ = _load_gray(tiles.image)
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    feat = _Feature(pyr, "gray").with_model("ridge")
     Ht = tiles.floor_map.as_matrix() @ np.diag([tiles.spacing, tiles.spacing, 1.0])
     centre = np.array([320.0, 300.0])
     node = tiles.corners_ij[np.argmin(np.linalg.norm(tiles.corners_pq - centre, axis=1))]
-    H1 = C._translated(Ht, node)
+    H1 = _translated(Ht, node)
     H2 = H1 @ np.diag([2.0, 2.0, 1.0])
-    settings = C._Settings()
-    assert C._verify_seed(feat, H1, settings, first_uncertainty_cells=0.04) is not None
-    assert C._verify_seed(feat, H2, settings, first_uncertainty_cells=0.04) is None
+    settings = _Settings()
+    assert _verify_seed(feat, H1, settings, first_uncertainty_cells=0.04) is not None
+    assert _verify_seed(feat, H2, settings, first_uncertainty_cells=0.04) is None
 
 
 def _bent_board(seed):
@@ -463,7 +467,7 @@ def test_consistency_keeps_a_bent_board_with_heavy_tailed_errors(seed):
     # The photos IMG_0214/0215/0217 (a printed 12 x 12 board): the check once dropped
     # 5-7 right corners of each, rim corners 1-1.5 px off the homography of all and
     # corners 0.4-0.6 px off their neighbours' prediction.
-    from floorcal.corners import _consistent
+    from floorcal._detect.consistency import _consistent
 
     ij, pq, cov = _bent_board(seed)
     assert _consistent(ij, pq, cov).all()
@@ -471,7 +475,7 @@ def test_consistency_keeps_a_bent_board_with_heavy_tailed_errors(seed):
 
 def test_consistency_drops_a_rim_row_slid_a_fifth_of_a_cell():
     # A row slid onto a wall's foot: on the same bent, noisy board it still goes.
-    from floorcal.corners import _consistent
+    from floorcal._detect.consistency import _consistent
 
     ij, pq, cov = _bent_board(2)
     row = ij[:, 0] == 0
@@ -487,7 +491,7 @@ def test_consistency_drops_a_slid_edge_row_alone(shift_px, good_lost):
     # good corner of that row goes too: the slid corners go one at a time (each is the
     # worst only among its own neighbours), and the good one they bend most, predicted
     # by interpolation, is for a moment the worst of all.
-    from floorcal.corners import _consistent
+    from floorcal._detect.consistency import _consistent
 
     H = np.array([[30.0, 4.0, 100.0], [2.0, 25.0, 80.0], [0.002, 0.004, 1.0]])
     ii, jj = np.meshgrid(np.arange(10), np.arange(10), indexing="ij")
@@ -504,7 +508,7 @@ def test_consistency_drops_a_slid_edge_row_alone(shift_px, good_lost):
 
 
 def test_foreign_edge_cuts_the_arm_beyond_it_and_the_pairs_beside_the_line():
-    from floorcal.corners import _ARM_ALONG, _ARM_PAIRS, _CUT_KEEP, _CUT_KEEP_ACROSS, _cut_foreign_edges
+    from floorcal._detect.arms import _ARM_ALONG, _ARM_PAIRS, _CUT_KEEP, _CUT_KEEP_ACROSS, _cut_foreign_edges
 
     T, P = _ARM_ALONG, _ARM_PAIRS
     rng = np.random.default_rng(4)
@@ -538,7 +542,7 @@ def test_foreign_edge_cuts_the_arm_beyond_it_and_the_pairs_beside_the_line():
 def test_pixel_correlation_of_the_pyramid_levels():
     import cv2
 
-    from floorcal.corners import _pixel_correlation
+    from floorcal._detect.refined import _pixel_correlation
 
     assert _pixel_correlation(0) == (1.0, 0.0, 0.0)
     # pyrDown's taps (1 4 6 4 1)/16 against themselves two apart: 28/70 and 1/70.
@@ -598,7 +602,9 @@ def _grain_blocks(angle_deg, alternate=True, cell=24.0, size=160, period=5.0, no
 def test_grain_alternation_whatever_the_lattice_angle(angle_deg):
     # A lattice turned 45 degrees in the image has its grain's double angle all in the
     # orientation field's second component: it once read -0.16 there, not parquet.
-    from floorcal.corners import _PARQUET_ALTERNATION, _grain_alternation, _noise_sigma, _Pyramid
+    from floorcal.corners import _PARQUET_ALTERNATION
+    from floorcal._detect.image import _Pyramid, _noise_sigma
+    from floorcal._detect.parquet import _grain_alternation
 
     ii, jj = np.meshgrid(np.arange(-2, 2), np.arange(-2, 2), indexing="ij")
     ij = np.column_stack([ii.ravel(), jj.ravel()])

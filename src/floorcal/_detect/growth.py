@@ -1,0 +1,426 @@
+"""Growing a lattice from a seed, and the search over seeds and hypotheses that finds
+the image's lattice (_find_lattice).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from . import MIN_CORNERS
+from .arms import _MIN_PRESENCE, _line_presence, _ridge_polarity
+from .corner_tests import (
+    _BOARD_STEP,
+    _correlate,
+    _is_board,
+    _local_tests,
+    _patches,
+    _Settings,
+    _Templates,
+    _x_corners,
+)
+from .image import _Feature, _final_level, _first_level, _noise_sigma, _Pyramid
+from .lattice_map import _apply, _cell_px, _fit_lattice, _jacobian, _line_spacing_px, _to_lattice, _translated
+from .line_families import _SEED_CENTRES, _SEED_CENTRES_ALTERNATIVE, _line_hypotheses, _segments
+from .refine import _refine, _refine_fine
+from .seeds import (
+    _DIRECTIONS_AHEAD,
+    _SEED_IJ,
+    _cached_directions,
+    _Candidates,
+    _candidates,
+    _Seed,
+    _seed_rays,
+    _verify_seed,
+)
+
+_UNSEEN, _ACCEPTED, _REJECTED, _OUT = 0, 1, 2, 3
+
+
+class _Grid:
+    """Dense storage of lattice nodes (i, j), growing as needed."""
+
+    def __init__(self, radius: int = 32):
+        self.offset = np.array([radius, radius])
+        size = 2 * radius + 1
+        self.state = np.zeros((size, size), np.int8)
+        self.pq = np.full((size, size, 2), np.nan)
+
+    def ensure(self, ij: np.ndarray) -> None:
+        while True:
+            lo = (ij + self.offset).min(axis=0)
+            hi = (ij + self.offset).max(axis=0)
+            size = np.array(self.state.shape)
+            if (lo >= 3).all() and (hi < size - 3).all():
+                return
+            grow = int(max(size.max() // 2, 16))
+            state = np.zeros(tuple(size + 2 * grow), np.int8)
+            pq = np.full(tuple(size + 2 * grow) + (2,), np.nan)
+            state[grow:grow + size[0], grow:grow + size[1]] = self.state
+            pq[grow:grow + size[0], grow:grow + size[1]] = self.pq
+            self.state, self.pq, self.offset = state, pq, self.offset + grow
+
+    def set(self, ij: np.ndarray, state: int, pq: np.ndarray | None = None) -> None:
+        if len(ij) == 0:
+            return
+        self.ensure(ij)
+        k = ij + self.offset
+        self.state[k[:, 0], k[:, 1]] = state
+        if pq is not None:
+            self.pq[k[:, 0], k[:, 1]] = pq
+
+    def get(self, ij: np.ndarray) -> np.ndarray:
+        """State of nodes (N, 2); nodes outside the storage are unseen."""
+        k = ij + self.offset
+        inside = (k >= 0).all(axis=1) & (k < np.array(self.state.shape)).all(axis=1)
+        out = np.full(len(ij), _UNSEEN, np.int8)
+        out[inside] = self.state[k[inside, 0], k[inside, 1]]
+        return out
+
+    def accepted(self) -> tuple[np.ndarray, np.ndarray]:
+        k = np.argwhere(self.state == _ACCEPTED)
+        return k - self.offset, self.pq[k[:, 0], k[:, 1]]
+
+    def frontier(self) -> np.ndarray:
+        import cv2
+
+        acc = (self.state == _ACCEPTED).astype(np.uint8)
+        near = cv2.dilate(acc, np.ones((3, 3), np.uint8)).astype(bool)
+        return np.argwhere(near & (self.state == _UNSEEN)) - self.offset
+
+    def correction(self, H: np.ndarray, ij: np.ndarray) -> np.ndarray:
+        """Mean residual pq - H(ij) of the accepted nodes in the 5 x 5 around each node."""
+        import cv2
+
+        acc = self.state == _ACCEPTED
+        k = np.argwhere(acc)
+        res = np.zeros(self.pq.shape, np.float32)
+        res[acc] = self.pq[acc] - _apply(H, k - self.offset)
+        cnt = cv2.boxFilter(acc.astype(np.float32), -1, (5, 5), normalize=False,
+                            borderType=cv2.BORDER_CONSTANT)
+        s = cv2.boxFilter(res, -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        q = ij + self.offset
+        c = cnt[q[:, 0], q[:, 1]]
+        return s[q[:, 0], q[:, 1]] / np.maximum(c, 1.0)[:, None]
+
+
+def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: int = 100_000):
+    """Grow the lattice ring by ring from a seed; returns the grid and the round count."""
+    grid = _Grid()
+    grid.set(seed.ij, _ACCEPTED, seed.pq)
+    templates = seed.templates
+    height, width = shape[:2]
+    # X-corners (a checkerboard: the two parities are negatives of each other) all look
+    # alike; line crossings and grain changes vary with texture and distance.
+    # Printed boards: X-corners in the plain gray image too (parquet whose sheen
+    # alternates looks alike in the high-passed image, but its cells vary in tone).
+    x_corners = False
+    if templates.alternating() and feat.kind == "gray":
+        passing, step = _x_corners(feat.pyr, seed.H, seed.ij.astype(float), with_step=True)
+        x_corners = passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP
+    margin = settings.correlation_margin if x_corners else settings.correlation_margin_loose
+    first = _refine(feat, seed.H, seed.ij.astype(float), iterations=0)
+    polarity = _ridge_polarity(feat, seed.H, first.x)
+    contrasts, asymmetries = list(first.contrast), list(first.asymmetry)
+    # How far refinement moved the predictions lately (px): sets the coarsest level.
+    moves = [0.5]
+    patches, mask = _patches(feat, seed.H, seed.ij.astype(float))
+    correlations = list(_correlate(patches, mask, templates.get(seed.ij.sum(axis=1) % 2)))
+    rounds = 0
+    while rounds < max_rounds:
+        rounds += 1
+        acc_ij, acc_pq = grid.accepted()
+        H = _fit_lattice(acc_ij, acc_pq)
+        front = grid.frontier()
+        if len(front) == 0:
+            break
+        sign = np.sign(np.median(acc_ij @ H[2, :2] + H[2, 2]))
+        infront = sign * (front @ H[2, :2] + H[2, 2]) > 0
+        pred = _apply(H, front) + grid.correction(H, front)
+        J = _jacobian(H, front)
+        inside = (
+            infront & np.isfinite(pred).all(axis=1)
+            & (pred[:, 0] >= -0.5) & (pred[:, 0] <= width - 0.5)
+            & (pred[:, 1] >= -0.5) & (pred[:, 1] <= height - 0.5)
+            & (_line_spacing_px(J) >= settings.min_spacing_px)
+        )
+        grid.set(front[~inside], _OUT)
+        front, pred = front[inside], pred[inside]
+        if len(front) == 0:
+            continue
+        x0 = _to_lattice(H, pred)
+        # Prediction uncertainty: twice the recent moves, and at least 3 % of a cell.
+        uncertainty = np.maximum(2.0 * float(np.sqrt(np.mean(np.square(moves)))), 0.03 * _cell_px(J[inside]))
+        ref = _refine_fine(feat, H, x0, uncertainty_px=uncertainty, polarity=polarity,
+                           final_level=max(settings.growth_level, _final_level(feat)), presence=False)
+        # Look like the corners found so far: as symmetric (within a factor), as
+        # contrasted (within a factor), as alike the template (within a margin).
+        local = replace(settings, max_asymmetry=float(np.clip(
+            settings.asymmetry_factor * np.median(asymmetries), settings.min_asymmetry_bound,
+            settings.max_asymmetry)), max_shift_cells=settings.max_growth_shift_cells)
+        if feat.model != "point":
+            # The arms models' test of the lines' presence last, on the nodes that pass
+            # the others only (a fifth of the refinement's cost; a frontier has many
+            # nodes on no corner).
+            ok = _local_tests(replace(ref, lines=np.full(len(x0), np.inf)), x0, local)
+            ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
+            ref.lines = _line_presence(feat, H, ref.x, only=ok).min(axis=1)
+            ok &= ref.lines >= _MIN_PRESENCE
+        else:
+            ok = _local_tests(ref, x0, local)
+            ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
+        parity = front.sum(axis=1) % 2
+        corr, med = np.ones(len(front)), 1.0
+        if feat.model == "point":
+            # Like the corners found so far. (Crossings of grout lines, seen on their
+            # arms, vary too much for a template: a T junction, a tile's texture.)
+            patches, mask = _patches(feat, H, ref.x)
+            corr = _correlate(patches, mask, templates.get(parity))
+            med = float(np.median(correlations))
+            ok &= corr >= max(settings.min_correlation, med - margin)
+        if x_corners and ok.any():
+            ok[ok] = _x_corners(feat.pyr, H, ref.x[ok])
+        grid.set(front[ok], _ACCEPTED, ref.pq[ok])
+        grid.set(front[~ok], _REJECTED)
+        if feat.model == "point":
+            templates.add(patches[ok], parity[ok])
+        contrasts.extend(ref.contrast[ok][:100])
+        correlations.extend(corr[ok][:100])
+        asymmetries.extend(ref.asymmetry[ok][:100])
+        if ok.any():
+            moves = list(np.linalg.norm(ref.pq[ok] - pred[ok], axis=1)[:200]) + moves[:200]
+    grid.x_corners = x_corners
+    return grid, rounds
+
+
+@dataclass
+class _Lattice:
+    feature: _Feature
+    ij: np.ndarray
+    pq: np.ndarray
+    H: np.ndarray
+    rounds: int
+    templates: _Templates
+    x_corners: bool = False
+
+
+def _orientation_image(feat: _Feature, level: int) -> np.ndarray:
+    """The grain orientation at `level` (of the orientation feature `feat`, whose field
+    at its base level the seeds use too), one level coarser, projected on its principal
+    axis over the image: the two kinds of parquet block come out light and dark, like a
+    checkerboard."""
+    import cv2
+
+    field = feat.image(level)
+    o1, o2 = (cv2.pyrDown(np.ascontiguousarray(field[:, :, c])) for c in (0, 1))
+    v = np.stack([o1.ravel(), o2.ravel()], axis=1).astype(float)
+    axis = np.linalg.eigh(v.T @ v)[1][:, -1]
+    return (o1 * axis[0] + o2 * axis[1]).astype(np.float32)
+
+
+def _hypotheses(pyr: _Pyramid, first: int, kind: str, rng, orientation: _Feature) -> list:
+    """Lattice hypotheses from the segments of the gray image at level `first`
+    (kind "gray") or of the orientation image one level coarser ("orientation", of the
+    feature `orientation`: the grain is resolved at `first`, the blocks' edges are
+    smoother one level up)."""
+    if kind == "gray":
+        seg = _segments(pyr.level(first), 2.0**first)
+    else:
+        seg = _segments(_orientation_image(orientation, first), 2.0 ** (first + 1))
+    return _line_hypotheses(seg, pyr.shape(0), kind, rng)
+
+
+class _Search:
+    """The lattices grown so far, and the best."""
+
+    def __init__(self, pyr, shape, settings):
+        self.pyr, self.shape, self.settings = pyr, shape, settings
+        self.best: _Lattice | None = None
+        self.grown = 0
+        self.tried = 0
+
+    def covered(self, pq: np.ndarray) -> bool:
+        """Whether image point pq (2,) is within a node of the best lattice's corners."""
+        if self.best is None:
+            return False
+        u = np.round(_to_lattice(self.best.H, np.asarray(pq, float)[None])).astype(int)
+        return bool((np.abs(u - self.best.ij).sum(axis=1) <= 1).any())
+
+    def grow(self, feat: _Feature, seed: _Seed) -> None:
+        growing = feat.with_lattice(seed.H)
+        if growing is not feat:
+            # Re-measure the seed in the lattice frame it defines.
+            patches, _ = _patches(growing, seed.H, seed.ij.astype(float))
+            seed.templates = _Templates()
+            seed.templates.add(patches, seed.ij.sum(axis=1) % 2)
+        grid, rounds = _grow(growing, self.shape, seed, self.settings)
+        self.grown += 1
+        ij, pq = grid.accepted()
+        if self.best is None or len(ij) > len(self.best.ij):
+            self.best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates,
+                                 grid.x_corners)
+
+    def done(self) -> bool:
+        return (self.best is not None and len(self.best.ij) >= MIN_CORNERS) or self.grown >= 3
+
+
+# Line hypotheses tried, and the uncertainty of their nodes (cells) when refined as seeds.
+_MAX_HYPOTHESES = 4
+_HYPOTHESIS_UNCERTAINTY_CELLS = 0.04
+
+
+def _x_corner_candidate(pyr: _Pyramid, cand: _Candidates, c: int, dirs: np.ndarray) -> bool:
+    """Whether candidate c is an X-corner of a printed board in the plain gray image
+    (_x_corners, on a cell of _BOARD_PROBE_PX level px along its two line directions)."""
+    H = np.eye(3)
+    size = _BOARD_PROBE_PX * 2.0 ** cand.level[c]
+    H[:2, 0], H[:2, 1], H[:2, 2] = dirs[0] * size, dirs[1] * size, cand.pq[c]
+    passing, step = _x_corners(pyr, H, np.zeros((1, 2)), with_step=True)
+    return bool(passing[0] and step[0] >= _BOARD_STEP)
+
+
+# A candidate is probed for a board's X-corner over cells of this size (px of its level).
+_BOARD_PROBE_PX = 12.0
+# Printed boards are sought first among this many of the strongest saddles of the gray
+# image (their X-corners are the strongest there); a board among other lines (a floor's
+# own) seldom makes line hypotheses of its own.
+_BOARD_CANDIDATES = 30
+
+
+def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> tuple[_Pyramid, _Lattice | None]:
+    """Seeds, and the lattice grown from the best. In turn, until a lattice of
+    MIN_CORNERS is grown: a printed board among the strongest saddles; the line
+    hypotheses of the gray image (tiles, boards); those of the orientation image
+    (parquet); seeds around the other corner candidates; the gray image's line
+    hypotheses verified on the grain (parquet whose corners the gray image does not
+    locate)."""
+    from scipy.spatial import cKDTree
+
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    first = _first_level(pyr)
+    # The grain is measured at the candidates' finest level: finer levels of a 12 MP photo
+    # would cost more than they show.
+    features = {"gray": _Feature(pyr, "gray"), "orientation": _Feature(pyr, "orientation", base=first)}
+    search = _Search(pyr, gray.shape, settings)
+    rng = np.random.default_rng(0)
+    diagnostics["hypotheses"] = 0
+    diagnostics["candidates"] = 0
+
+    t = time.perf_counter()
+
+    def candidates(kinds):
+        cand = _candidates(pyr, first, first + 4, per_level=200, kinds=kinds)
+        trees = {}
+        for l in np.unique(cand.level):
+            sel = np.flatnonzero(cand.level == l)
+            trees[l] = (cKDTree(cand.pq[sel]), sel)
+        return cand, trees, np.lexsort((-cand.level, cand.rank))
+
+    cand, trees, ranked = candidates((0,))
+    tried_candidates = set()
+    _cached_directions(features["gray"], cand, ranked[:_BOARD_CANDIDATES])  # in one batch
+    for c in [int(k) for k in ranked][:_BOARD_CANDIDATES]:
+        if search.done():
+            break
+        tried_candidates.add(("gray", int(cand.level[c]), *np.round(cand.pq[c]).astype(int)))
+        if search.covered(cand.pq[c]) or np.isnan(_cached_directions(features["gray"], cand, c)).any():
+            continue
+        if not _x_corner_candidate(pyr, cand, c, _cached_directions(features["gray"], cand, c)):
+            continue  # not a board's X-corner itself: no board seed around it
+        search.tried += 1
+        seed = _seed_rays(features["gray"], cand, trees, c, settings, board_only=True)
+        if seed is not None and _is_board(pyr, seed.H, seed.ij):
+            search.grow(features["gray"], seed)
+            diagnostics.setdefault("seeds", []).append("board among the strongest saddles")
+    diagnostics["time_board_seeds_s"] = time.perf_counter() - t
+
+    def seed_from_lines(hypotheses, label, feature_for, centres):
+        """The first hypotheses' seed centres (centres(hyp) of each) verified in turn on
+        feature_for(hyp, H); each seed found grows, and ends its hypothesis."""
+        for rank, hyp in enumerate(hypotheses[:_MAX_HYPOTHESES]):
+            for node_rank, node in enumerate(hyp.nodes[:centres(hyp)]):
+                if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
+                    continue
+                search.tried += 1
+                H = _translated(hyp.H, node)
+                feat = feature_for(hyp, H)
+                seed = _verify_seed(feat, H, settings, one_may_fail=True,
+                                    first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
+                if seed is not None:
+                    search.grow(feat, seed)
+                    diagnostics.setdefault("seeds", []).append(
+                        f"{label}: hypothesis {rank}{' (alternative period)' if hyp.alternative else ''}, "
+                        f"node {node_rank}, {feat.kind} {feat.model}")
+                    break
+            if search.done():
+                break
+
+    def own_feature(hyp, H):
+        feat = features[hyp.kind]
+        if feat.kind == "gray":
+            # X-corners (a printed board) are located by point symmetry; crossing lines
+            # (grout), each on its own arms.
+            feat = feat.with_model("point" if _is_board(pyr, H, _SEED_IJ) else "ridge")
+        return feat
+
+    line_hypotheses: dict = {}
+    for kind in ("gray", "orientation"):
+        if search.done():
+            break
+        t = time.perf_counter()
+        hypotheses = line_hypotheses[kind] = _hypotheses(pyr, first, kind, rng, features["orientation"])
+        diagnostics["hypotheses"] += len(hypotheses)
+        seed_from_lines(hypotheses, f"{kind} lines", own_feature,
+                        lambda hyp: _SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES)
+        diagnostics[f"time_{kind}_lines_s"] = time.perf_counter() - t
+
+    if not search.done():
+        # Seeds around the other corner candidates: a floor whose lines LSD does not
+        # find. The strongest of each level first, coarse levels first, the two
+        # features taking turns.
+        t = time.perf_counter()
+        cand, trees, ranked = candidates((0, 1))
+        diagnostics["candidates"] = len(cand.pq)
+        queues = [[(feat, int(k)) for k in ranked] for feat in features.values()]
+        position = np.empty(len(ranked), int)
+        position[ranked] = np.arange(len(ranked))
+        attempts = [item for pair in zip(*queues) for item in pair]
+        budget = search.tried + settings.max_seed_attempts
+        for feat, c in attempts:
+            if search.tried >= budget or search.done():
+                break
+            key = (feat.kind, int(cand.level[c]), *np.round(cand.pq[c]).astype(int))
+            if key in tried_candidates or search.covered(cand.pq[c]):
+                continue
+            ahead = ranked[position[c]:position[c] + _DIRECTIONS_AHEAD]
+            if np.isnan(_cached_directions(feat, cand, c, ahead=ahead)).any():
+                continue  # no two line directions around it: not a corner
+            search.tried += 1
+            seed = _seed_rays(feat, cand, trees, c, settings)
+            if seed is not None and feat.kind == "gray" and not _is_board(pyr, seed.H, seed.ij):
+                # Not a printed board: crossing lines are located on their arms (a
+                # parquet's block corners, by their symmetry, if they are not lines).
+                ridge = _verify_seed(feat.with_model("ridge"), seed.H, settings,
+                                     first_uncertainty_cells=0.02)
+                if ridge is not None:
+                    feat, seed = feat.with_model("ridge"), ridge
+            if seed is not None:
+                search.grow(feat, seed)
+                diagnostics.setdefault("seeds", []).append(f"candidate corner, {feat.kind} {feat.model}")
+        diagnostics["time_candidate_seeds_s"] = time.perf_counter() - t
+
+    if not search.done() and line_hypotheses.get("gray"):
+        # Last: the gray image's line hypotheses verified on the grain, a parquet whose
+        # block seams give the lattice in the gray image but whose block corners are
+        # neither grout crossings nor X-corners there, and whose orientation image's
+        # lines give half its period (29-parquet-moderate).
+        # Two seed centres each: a refused image pays for them too.
+        t = time.perf_counter()
+        seed_from_lines(line_hypotheses["gray"], "gray lines on the grain",
+                        lambda hyp, H: features["orientation"], lambda hyp: _SEED_CENTRES_ALTERNATIVE)
+        diagnostics["time_gray_lines_on_grain_s"] = time.perf_counter() - t
+    diagnostics["seeds_tried"] = search.tried
+    diagnostics["lattices_grown"] = search.grown
+    return pyr, search.best

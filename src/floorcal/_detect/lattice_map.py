@@ -1,0 +1,157 @@
+"""The lattice's homography: fitting it to corners, applying it, its Jacobian, and the
+cell sizes and pyramid levels it implies.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _fit_homography(ij: np.ndarray, pq: np.ndarray, weights=None) -> np.ndarray:
+    """Least-squares H (3 x 3) with pq ~ H(ij): normalized DLT, then Gauss-Newton."""
+    ij = np.asarray(ij, float)
+    pq = np.asarray(pq, float)
+
+    def normalizer(x):
+        m = x.mean(axis=0)
+        s = np.sqrt(2.0) / max(np.sqrt(((x - m) ** 2).sum(axis=1).mean()), 1e-12)
+        return np.array([[s, 0, -s * m[0]], [0, s, -s * m[1]], [0, 0, 1.0]])
+
+    Ta, Tb = normalizer(ij), normalizer(pq)
+    a = ij * Ta[0, 0] + Ta[:2, 2]
+    b = pq * Tb[0, 0] + Tb[:2, 2]
+    n = len(a)
+    w = np.ones(n) if weights is None else np.sqrt(np.asarray(weights, float))
+    A = np.zeros((2 * n, 9))
+    A[0::2, 0:2], A[0::2, 2] = a, 1
+    A[0::2, 6:8] = -b[:, :1] * a
+    A[0::2, 8] = -b[:, 0]
+    A[1::2, 3:5], A[1::2, 5] = a, 1
+    A[1::2, 6:8] = -b[:, 1:] * a
+    A[1::2, 8] = -b[:, 1]
+    A *= np.repeat(w, 2)[:, None]
+    h = np.linalg.svd(A, full_matrices=False)[2][-1]
+    Hn = h.reshape(3, 3)
+    # A few Gauss-Newton steps on the geometric (pixel) error, in normalized coordinates.
+    for _ in range(3):
+        x = np.column_stack([a, np.ones(n)]) @ Hn.T
+        if not (np.abs(x[:, 2]) > 1e-12).all():
+            break  # a point on the line at infinity: keep the algebraic solution
+        proj = x[:, :2] / x[:, 2:]
+        r = (proj - b) * w[:, None]
+        J = np.zeros((n, 2, 9))
+        inv = 1.0 / x[:, 2]
+        J[:, 0, 0:2], J[:, 0, 2] = a * inv[:, None], inv
+        J[:, 1, 3:5], J[:, 1, 5] = a * inv[:, None], inv
+        J[:, 0, 6:8] = -(proj[:, :1] * a) * inv[:, None]
+        J[:, 0, 8] = -proj[:, 0] * inv
+        J[:, 1, 6:8] = -(proj[:, 1:] * a) * inv[:, None]
+        J[:, 1, 8] = -proj[:, 1] * inv
+        J = (J * w[:, None, None]).reshape(2 * n, 9)
+        try:
+            step = np.linalg.lstsq(J, -r.reshape(-1), rcond=None)[0]
+        except np.linalg.LinAlgError:
+            break
+        if not np.isfinite(step).all():
+            break
+        Hn = Hn + step.reshape(3, 3)
+        Hn /= np.linalg.norm(Hn)
+    H = np.linalg.inv(Tb) @ Hn @ Ta
+    return H / np.linalg.norm(H)
+
+
+def _apply(H: np.ndarray, ij: np.ndarray) -> np.ndarray:
+    x = np.asarray(ij, float) @ H[:, :2].T + H[:, 2]
+    return x[..., :2] / x[..., 2:]
+
+
+def _jacobian(H: np.ndarray, ij: np.ndarray) -> np.ndarray:
+    """(N, 2, 2): column 0 is d(pq)/di, column 1 d(pq)/dj, in px per cell."""
+    x = np.asarray(ij, float) @ H[:, :2].T + H[:, 2]
+    w = x[..., 2:3]
+    pq = x[..., :2] / w
+    # d(pq)/d(ij) = (H[:2, :2] - pq * H[2, :2]) / w
+    return (H[None, :2, :2] - pq[..., :, None] * H[None, 2:3, :2]) / w[..., None]
+    #                                covariance from the pixels' noise (_pixel_sandwich)
+
+
+def _cell_px(J: np.ndarray) -> np.ndarray:
+    """Smaller of the two lattice steps, px."""
+    return np.minimum(np.linalg.norm(J[:, :, 0], axis=1), np.linalg.norm(J[:, :, 1], axis=1))
+
+
+def _crossing_ratio(J: np.ndarray) -> np.ndarray:
+    """(N,) the eigenvalue ratio of the structure of two crossing lines whose lattice
+    steps are J's columns (N, 2, 2): (1 - |cos|) / (1 + |cos|) of the angle between them,
+    what _fit_summary's ratio is at a true corner."""
+    di = J[:, :, 0] / np.linalg.norm(J[:, :, 0], axis=1, keepdims=True)
+    dj = J[:, :, 1] / np.linalg.norm(J[:, :, 1], axis=1, keepdims=True)
+    cos = np.abs((di * dj).sum(axis=1))
+    return (1.0 - cos) / (1.0 + cos)
+
+
+def _line_spacing_px(J: np.ndarray) -> np.ndarray:
+    """Distance between neighbouring grid lines near each corner, the smaller of the
+    two families (px): the cell's area over its longer side."""
+    area = np.abs(J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0])
+    longest = np.maximum(np.linalg.norm(J[:, :, 0], axis=1), np.linalg.norm(J[:, :, 1], axis=1))
+    return area / np.maximum(longest, 1e-12)
+
+
+def _level_for(J: np.ndarray, target: float, pyr) -> np.ndarray:
+    """Pyramid level where the shorter lattice step (level-0 px) spans target..2*target
+    px (or level 0 if it is shorter)."""
+    short = _cell_px(J)
+    pyr = getattr(pyr, "pyr", pyr)
+    top = max(0, int(np.log2(max(min(pyr.shape(0)), 2) / 16.0)))
+    with np.errstate(divide="ignore"):
+        level = np.floor(np.log2(np.maximum(short, 1e-9) / target))
+    return np.clip(level, 0, top).astype(int)
+
+
+def _project(H: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Images (N, K, 2) of lattice points x (N, K, 2) under per-corner homographies H
+    (N, 3, 3): _map without the Jacobians."""
+    h = H[:, None, :, :]
+    u, v = x[..., 0], x[..., 1]
+    w = h[..., 2, 0] * u + h[..., 2, 1] * v + h[..., 2, 2]
+    out = np.empty(x.shape)
+    out[..., 0] = (h[..., 0, 0] * u + h[..., 0, 1] * v + h[..., 0, 2]) / w
+    out[..., 1] = (h[..., 1, 0] * u + h[..., 1, 1] * v + h[..., 1, 2]) / w
+    return out
+
+
+def _map(H: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Images (N, K, 2) and Jacobians (N, K, 2, 2) of lattice points x (N, K, 2) under
+    per-corner homographies H (N, 3, 3); the Jacobian's column b is d(pq)/d(x_b)."""
+    h = H[:, None, :, :]
+    u, v = x[..., 0], x[..., 1]
+    w = h[..., 2, 0] * u + h[..., 2, 1] * v + h[..., 2, 2]
+    p = (h[..., 0, 0] * u + h[..., 0, 1] * v + h[..., 0, 2]) / w
+    q = (h[..., 1, 0] * u + h[..., 1, 1] * v + h[..., 1, 2]) / w
+    J = np.empty(x.shape[:-1] + (2, 2))
+    J[..., 0, 0] = (h[..., 0, 0] - p * h[..., 2, 0]) / w
+    J[..., 0, 1] = (h[..., 0, 1] - p * h[..., 2, 1]) / w
+    J[..., 1, 0] = (h[..., 1, 0] - q * h[..., 2, 0]) / w
+    J[..., 1, 1] = (h[..., 1, 1] - q * h[..., 2, 1]) / w
+    return np.stack([p, q], axis=-1), J
+
+
+def _subsample(n: int, limit: int = 200) -> np.ndarray:
+    return np.arange(n) if n <= limit else np.linspace(0, n - 1, limit).round().astype(int)
+
+
+def _fit_lattice(ij: np.ndarray, pq: np.ndarray) -> np.ndarray:
+    sub = _subsample(len(ij))
+    return _fit_homography(ij[sub], pq[sub])
+
+
+def _to_lattice(H: np.ndarray, pq: np.ndarray) -> np.ndarray:
+    return _apply(np.linalg.inv(H), pq)
+
+
+def _translated(H: np.ndarray, node) -> np.ndarray:
+    """H with its lattice origin moved to `node`."""
+    T = np.eye(3)
+    T[:2, 2] = node
+    return H @ T

@@ -1,0 +1,277 @@
+"""Corner refinement by point symmetry (one level), and coarse to fine over the
+pyramid for both corner models (symmetry, and arms: arms.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .arms import _SEARCH_CELL_PX, _SEARCH_REACH_PX, _line_presence, _refine_arms, _search_lines
+from .image import _Feature, _sample
+from .lattice_map import _cell_px, _crossing_ratio, _level_for, _map
+from .refined import (
+    _REFINED_FIELDS,
+    _TUKEY_C,
+    _WEIGHT_CELLS,
+    _WINDOW_CELLS,
+    _fit_summary,
+    _inverse,
+    _pixel_correlation,
+    _Refined,
+    _weighted_median,
+)
+
+
+def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
+            target: float = 12.0, samples: int = 24, iterations: int = 4,
+            level: int | None = None, max_radius_px: float = np.inf,
+            prior_cells=None, prior_x=None, line_scale_px=None, foreign_edges: bool = False,
+            pixel_noise: bool = False) -> _Refined:
+    """Move each corner to the centre of symmetry of the floor pattern around it.
+
+    The floor pattern is symmetric under a half turn about each lattice corner x: the
+    image at H(x + delta) equals the image at H(x - delta). Pairs of such points over a
+    window of the lattice, mapped by the homography of the lattice, give residuals whose
+    least-squares zero is the corner (Gauss-Newton in lattice coordinates).
+
+    Parameters
+    ----------
+    feat : _Feature
+        The image feature to make symmetric (its channels are projected, per corner, on
+        their principal direction over the window).
+    H : (N, 3, 3) or (3, 3) array
+        Lattice (i, j) to level-0 pixels, per corner or shared.
+    x0 : (N, 2) array, lattice units
+        Starting positions.
+    target : float
+        Longer lattice step, level px, at the pyramid level used (target..2*target).
+    samples : int
+        Sample points per side of the window (even); with the default target they are
+        0.4 to 0.8 px apart, dense enough for a sharp edge.
+    level : int, optional
+        Pyramid level to use for all corners, instead of one chosen by `target`.
+    max_radius_px : float
+        The window spans at most this (level-0 px) from the corner along either
+        lattice direction.
+    prior_cells, prior_x : (N,) and (N, 2) arrays, optional
+        For the arms models: a Gaussian prior on the corner, centred on prior_x (default
+        x0) with this standard deviation (cells).
+    line_scale_px : (N, 2) array, optional
+        For the arms models: each line's scale (level-0 px), which sets the profile's
+        extent across it.
+    foreign_edges : bool
+        For the arms models: leave out the samples beyond an edge that is not one of
+        the corner's lines (_cut_foreign_edges). The final refinement only: during
+        growth the predictions are a cell's tenth off, and a stretch that fits badly
+        is as often the line not yet found as an occluder.
+
+    Notes
+    -----
+    The residual of a pair is ``I(H(x + d)) - I(H(x - d)) - beta[quadrant] - 2 gamma.d``:
+    the two offsets beta absorb a difference in brightness between opposite cells
+    (tiles of two shades), gamma a linear gradient of the lighting. The pairs follow the
+    homography, not a point reflection in the image: under perspective a grout line of
+    constant width narrows with distance, and only the projective pairing keeps it
+    symmetric. Gauss-Newton solves for x, beta and gamma together; the covariance of x
+    is the 2 x 2 block of the inverse normal matrix (the nuisance parameters
+    marginalized), scaled by the residual variance, in sandwich form for the window's
+    weights, and mapped to pixels by the Jacobian of H.
+    """
+    if feat.model != "point":
+        return _refine_arms(feat, H, x0, target=target, iterations=iterations, level=level,
+                            max_radius_px=max_radius_px, prior_cells=prior_cells, prior_x=prior_x,
+                            line_scale_px=line_scale_px, foreign_edges=foreign_edges, pixel_noise=pixel_noise)
+    n = len(x0)
+    out = _Refined(np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.full(n, np.inf),
+                   np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool))
+    out.x = np.array(x0, float)
+    out.offsets = np.zeros(n)
+    if pixel_noise:
+        out.cov_pixels = np.full((n, 2, 2), np.nan)
+    if n == 0:
+        return out
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    x = np.array(x0, float)
+    pq0, J0 = _map(H, x[:, None, :])
+    pq0, J0 = pq0[:, 0], J0[:, 0]
+    levels = _level_for(J0, target, feat) if level is None else np.full(n, level)
+    # The window spans +-_WINDOW_CELLS cells along each lattice direction, but at most
+    # max_radius_px and at most twice the extent along the shorter step: the samples
+    # then stay about as dense along both directions.
+    steps = np.stack([np.linalg.norm(J0[:, :, 0], axis=1), np.linalg.norm(J0[:, :, 1], axis=1)], axis=1)
+    reach = np.minimum(max_radius_px, 2.0 * steps.min(axis=1, keepdims=True) * _WINDOW_CELLS)
+    shrink = np.minimum(1.0, reach / (_WINDOW_CELLS * steps))  # (n, 2)
+    u = (np.arange(samples) + 0.5) / samples * 2 * _WINDOW_CELLS - _WINDOW_CELLS
+    du, dv = np.meshgrid(u, u, indexing="ij")
+    half = du > 0  # one of each symmetric pair
+    delta = np.column_stack([du[half], dv[half]])  # (K, 2) cells
+    K = len(delta)
+    weight = np.exp(-0.5 * (delta**2).sum(axis=1) / _WEIGHT_CELLS**2)
+    quadrant = (delta[:, 0] * delta[:, 1] > 0).astype(float)
+    expected_ratio = _crossing_ratio(J0)
+    for l in np.unique(levels):
+        idx = np.flatnonzero(levels == l)
+        m = len(idx)
+        S = feat.sampler(int(l))
+        C = feat.channels
+        hgt, wid = S.shape[:2]
+        project = None
+        noise_l = feat.noise(int(l))
+        scale = 2.0**-l
+        Hl = H[idx].copy()
+        Hl[:, :2, :] *= scale
+        xl = x[idx]
+        dl = delta[None, :, :] * shrink[idx, None, :]  # (m, K, 2) cells
+        rows = np.empty((m, K, 6))
+        rows[..., 2] = -quadrant
+        rows[..., 3] = quadrant - 1.0
+        rows[..., 4:] = -2.0 * delta
+        theta = np.zeros((m, 6))
+        for it in range(iterations + 1):
+            # Both ends of the pairs in one call (the calls' overhead is much of their cost).
+            ends, J_ends = _map(Hl, np.concatenate([xl[:, None, :] + dl, xl[:, None, :] - dl], axis=1))
+            plus, minus, Jp, Jm = ends[:, :K], ends[:, K:], J_ends[:, :K], J_ends[:, K:]
+            inside = (
+                (plus[..., 0] >= 0) & (plus[..., 0] <= wid - 1) & (plus[..., 1] >= 0)
+                & (plus[..., 1] <= hgt - 1) & (minus[..., 0] >= 0) & (minus[..., 0] <= wid - 1)
+                & (minus[..., 1] >= 0) & (minus[..., 1] <= hgt - 1)
+            )
+            samples_pm = _sample(S, ends)
+            sp, sm = samples_pm[:, :K], samples_pm[:, K:]
+            if C > 1:
+                if project is None:
+                    # The feature's principal direction over the window (the axis
+                    # between the two kinds of parquet block, for the orientation).
+                    v = np.concatenate([sp[..., :C], sm[..., :C]], axis=1)
+                    v = v - v.mean(axis=1, keepdims=True)
+                    cov = np.matmul(v.transpose(0, 2, 1), v)
+                    project = np.linalg.eigh(cov)[1][:, :, -1]  # (m, C)
+                # (Value, d/dp, d/dq, each C channels: (m, K, 3 C) is (m, K, 3, C).)
+                pr = project[:, None, None, :]
+                sp = (sp.reshape(m, K, 3, C) * pr).sum(-1)
+                sm = (sm.reshape(m, K, 3, C) * pr).sum(-1)
+            # d r / d x: image gradients pulled back through the homography.
+            rows[..., 0] = (sp[..., 1] * Jp[..., 0, 0] + sp[..., 2] * Jp[..., 1, 0]
+                            - sm[..., 1] * Jm[..., 0, 0] - sm[..., 2] * Jm[..., 1, 0])
+            rows[..., 1] = (sp[..., 1] * Jp[..., 0, 1] + sp[..., 2] * Jp[..., 1, 1]
+                            - sm[..., 1] * Jm[..., 0, 1] - sm[..., 2] * Jm[..., 1, 1])
+            e = sp[..., 0] - sm[..., 0] + (rows[..., 2:] * theta[:, None, 2:]).sum(axis=2)
+            w = weight[None, :] * inside
+            if it > 0:
+                # Tukey's biweight on the residuals, scaled by their robust spread and
+                # the noise: pairs that reach a wall, a chair leg or a highlight lose
+                # their weight instead of pulling the corner.
+                spread = np.sqrt(_weighted_median(e**2, w) / 0.455 + (2.0 * noise_l) ** 2)
+                u = e / (_TUKEY_C * spread[:, None])
+                w = w * np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
+            Rw = rows * w[..., None]
+            A = np.matmul(Rw.transpose(0, 2, 1), rows)  # (m, 6, 6)
+            A += np.eye(6) * (1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] + 1e-30)
+            Ainv = _inverse(A)
+            if it == iterations:
+                break
+            step = -np.matmul(Ainv, np.matmul(Rw.transpose(0, 2, 1), e[..., None]))[..., 0]
+            step[inside.mean(axis=1) < 0.15] = 0.0  # too little of the window in the image
+            # Half turns about the corner also map cell centres and edge midpoints onto
+            # themselves; a step longer than a tenth of a cell would head there.
+            norm = np.linalg.norm(step[:, :2], axis=1)
+            step[:, :2] *= np.minimum(1.0, 0.1 / np.maximum(norm, 1e-12))[:, None]
+            xl = xl + step[:, :2]
+            theta[:, 2:] += step[:, 2:]
+        wsum, rss, var, cov_x, pq, cov, det, ratio, *cov_pixels = _fit_summary(
+            w, e, sp[..., 0], sm[..., 0], rows, Ainv, Hl, xl, 6,
+            (plus, minus, 1.0, _pixel_correlation(int(l))) if pixel_noise else None)
+        if pixel_noise:
+            out.cov_pixels[idx] = cov_pixels[0] / scale**2
+        out.x[idx] = xl
+        out.offsets[idx] = np.abs(theta[:, 2:4]).max(axis=1) / np.maximum(np.sqrt(var), 1e-12)
+        out.pq[idx] = pq / scale
+        out.cov[idx] = cov / scale**2
+        out.asymmetry[idx] = rss / np.maximum(wsum * 2.0 * var, 1e-30)
+        out.contrast[idx] = np.sqrt(var)
+        out.snr[idx] = np.sqrt(var) / max(feat.noise(int(l)), 1e-6)
+        out.crossing[idx] = ratio / np.maximum(expected_ratio[idx], 1e-3)
+        out.valid[idx] = inside.mean(axis=1)
+        out.ok[idx] = np.isfinite(xl).all(axis=1) & (det > 0) & np.isfinite(cov).all(axis=(1, 2))
+    return out
+
+
+def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
+                 final_level: int = 0, radius: float = 8.0, samples: int = 24,
+                 iterations: int = 3, uncertainty_px=None, foreign_edges: bool = False,
+                 polarity: float | None = None, presence: bool = True,
+                 coarse_test=None, pixel_noise: bool = False) -> _Refined | None:
+    """Coarse to fine: refine at a coarse level, then at every finer level down to
+    `final_level`, in windows of at most `radius` px of that level.
+
+    The coarse level is where the cells span target..2*target px, or, given the
+    uncertainty of the starting positions (level-0 px), the finest level where that
+    uncertainty is about a pixel. Thin lines (grout) carry their position in a pixel
+    or two, and texture and clutter weigh more in a larger window: the coarse level
+    brings each corner within reach, the fine ones use the lines where they are sharp.
+    `polarity` is the lattice's ridge sign for the line search (_search_lines). Without
+    `presence`, the arms models leave `lines` (_line_presence) to the caller. Given
+    `coarse_test` (a function of the _Refined at the coarsest level, before the finer
+    ones), the refinement stops there, returning None, if it says False.
+    """
+    n = len(x0)
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    x0 = np.asarray(x0, float)
+    x_prior = x0
+    _, J = _map(H, x0[:, None, :])
+    start = _level_for(J[:, 0], target, feat)
+    if uncertainty_px is not None:
+        u = np.broadcast_to(np.asarray(uncertainty_px, float), (n,))
+        start = np.minimum(start, np.maximum(0, np.ceil(np.log2(np.maximum(u, 1e-9)))).astype(int))
+        if feat.model != "point" and n:
+            # Lines are first found by a search over +-2 uncertainties, at the finest
+            # level where that is at most _SEARCH_REACH_PX level px (and the cells at
+            # least _SEARCH_CELL_PX): Gauss-Newton reaches only about a line's width.
+            reach = 2.0 * u
+            start = np.ceil(np.log2(np.maximum(reach / _SEARCH_REACH_PX, 1.0))).astype(int)
+            start = np.maximum(np.minimum(start, _level_for(J[:, 0], _SEARCH_CELL_PX, feat)), final_level)
+            x0 = x0.copy()
+            widths = np.zeros((n, 2))
+            for l in np.unique(start):
+                idx = np.flatnonzero(start == l)
+                x0[idx], widths[idx] = _search_lines(feat, H[idx], x0[idx], int(l), float(reach[idx].max()),
+                                                     max_radius_px=radius * 2.0 ** (int(l) + 1),
+                                                     polarity=polarity)
+    start = np.maximum(start, final_level)
+    prior = {}
+    if feat.model != "point" and uncertainty_px is not None and n:
+        prior = {"prior_cells": u / np.maximum(_cell_px(J[:, 0]), 1e-9), "prior_x": x_prior,
+                 "line_scale_px": widths}
+    ref = _refine(feat, H, x0, iterations=iterations, samples=samples, foreign_edges=foreign_edges, **prior,
+                  pixel_noise=pixel_noise,
+                  level=None if uncertainty_px is None else int(start.max()),
+                  target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
+    if coarse_test is not None and not coarse_test(ref):
+        return None
+    if uncertainty_px is not None:
+        # Corners that start finer than the coarsest start are redone at their own level.
+        for l in np.unique(start):
+            idx = np.flatnonzero(start == l)
+            if l == start.max() or len(idx) == 0:
+                continue
+            sub = _refine(feat, H[idx], np.asarray(x0, float)[idx], iterations=iterations, level=int(l),
+                          foreign_edges=foreign_edges, pixel_noise=pixel_noise,
+                          samples=samples, max_radius_px=radius * 2.0**l,
+                          **{k: v[idx] for k, v in prior.items()})
+            for name in _REFINED_FIELDS:
+                if getattr(sub, name) is not None:
+                    getattr(ref, name)[idx] = getattr(sub, name)
+    for l in range(int(start.max()) - 1, final_level - 1, -1):
+        idx = np.flatnonzero(start > l)
+        if len(idx) == 0:
+            continue
+        sub = _refine(feat, H[idx], ref.x[idx], iterations=iterations, level=l, foreign_edges=foreign_edges,
+                      pixel_noise=pixel_noise, samples=samples, max_radius_px=radius * 2.0**l,
+                      **{k: v[idx] for k, v in prior.items()})
+        for name in _REFINED_FIELDS:
+            if getattr(sub, name) is not None:
+                getattr(ref, name)[idx] = getattr(sub, name)
+    if feat.model != "point" and n and presence:
+        # Both lines must show at the corner (a line crossed by nothing gives no corner).
+        ref.lines = _line_presence(feat, H, ref.x).min(axis=1)
+    return ref
