@@ -94,36 +94,3 @@ def test_read_csv_refuses_ambiguous_noise(tmp_path, text, message):
     path.write_text(text)
     with pytest.raises(InputError, match=message):
         read_csv(path)
-
-
-@pytest.mark.parametrize("sigma_px", [None, 0.5, "per point"])
-def test_rows_are_the_subset_made_anew(sigma_px):
-    """A subset of checked pairs holds the numbers a new set of those pairs would, and
-    fits to the same map, to the bit."""
-    from floorcal.fit import fit_map
-
-    rng = np.random.default_rng(4)
-    xy = rng.uniform(0.0, 100.0, (30, 2))
-    pq = xy * [3.0, 2.5] + rng.normal(0.0, 0.2, (30, 2)) + 40.0
-    if sigma_px == "per point":
-        L = rng.normal(0.0, 0.3, (30, 2, 2))
-        sigma_px = L @ L.transpose(0, 2, 1) + 0.05 * np.eye(2)
-    every = Correspondences.from_sigmas(xy, pq, sigma_px)
-    keep = np.flatnonzero(np.arange(30) % 7 != 3)
-    subset = every._rows(keep)
-    anew = Correspondences.from_sigmas(xy[keep], pq[keep], None if sigma_px is None else
-                                       (sigma_px if np.ndim(sigma_px) == 0 else sigma_px[keep]))
-    for name in ("floor_xy", "image_pq", "cov_px", "cov_floor"):
-        a, b = getattr(subset, name), getattr(anew, name)
-        assert (a is None and b is None) or (np.array_equal(a, b) and not a.flags.writeable)
-    assert subset._spread[0][:2] == anew._spread[0][:2] and subset._spread[1][:2] == anew._spread[1][:2]
-    assert np.array_equal(fit_map(subset).map.as_vector(), fit_map(anew).map.as_vector())
-
-
-def test_rows_refuse_what_a_subset_can_lose():
-    xy = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
-    pairs = Correspondences(xy, xy * 10.0)
-    with pytest.raises(DegenerateGeometryError, match="one line"):
-        pairs._rows(np.arange(4))
-    with pytest.raises(InputError, match="at least 4"):
-        pairs._rows(np.array([0, 4, 5]))

@@ -17,10 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .corners import GridCorners, detect_grid
-from .correspondences import Correspondences
 from .errors import DegenerateGeometryError, InputError
 from .exact import four_point_map
-from .fit import FitResult, fit_map, fit_points
+from .fit import FitResult, fit_points
 from .projective import ProjectiveMap
 from .units import Length, parse_length
 
@@ -291,7 +290,6 @@ def cross_validate(floor_xy, image_pq, covariance, inliers) -> CrossValidation:
     # Leaving out a hull vertex that is not one of the four most often leaves the same
     # four: their exact map is made once per quadruple.
     exact_of = {tuple(four_all.tolist()): exact_all}
-    pairs = Correspondences.from_sigmas(floor_xy[used], image_pq[used], covariance[used])
     left_out, fit_error, exact_error = [], [], []
     for k in chosen:
         rest = used[used != k]
@@ -307,7 +305,7 @@ def cross_validate(floor_xy, image_pq, covariance, inliers) -> CrossValidation:
                 continue
         else:
             exact = exact_all
-        fit = fit_map(pairs._rows(np.flatnonzero(used != k)), estimate_scale=True)
+        fit = fit_points(floor_xy[rest], image_pq[rest], sigma_px=covariance[rest], estimate_scale=True)
         left_out.append(k)
         fit_error.append(np.linalg.norm(fit.map.to_floor(image_pq[k]) - floor_xy[k]))
         exact_error.append(np.linalg.norm(exact.to_floor(image_pq[k]) - floor_xy[k]))

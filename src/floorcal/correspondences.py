@@ -289,29 +289,6 @@ class Correspondences:
         """Number of pairs."""
         return len(self.floor_xy)
 
-    def _rows(self, keep: np.ndarray) -> Correspondences:
-        """The pairs `keep` (indices into these, no repeats) as Correspondences of their
-        own, checked as a new set would be for what a subset can lose (points enough,
-        spread over an area) but not again for what it keeps (finite numbers, distinct
-        points, valid covariances): the cross-validation's sets without one corner each
-        cost a fifth less to make. The same numbers as :meth:`from_sigmas` gives them."""
-        floor_xy, image_pq = self.floor_xy[keep], self.image_pq[keep]
-        n = len(floor_xy)
-        if n < MIN_POINTS:
-            raise InputError(f"a fit needs at least {MIN_POINTS} point pairs, got {n}")
-        other = object.__new__(Correspondences)
-        object.__setattr__(other, "_spread", _check_spreads(floor_xy, image_pq))
-        for name in ("cov_px", "cov_floor"):
-            cov = getattr(self, name)
-            if cov is not None:
-                cov = _broadcast_2x2(cov[0], n) if cov.strides[0] == 0 else cov[keep]
-                cov.flags.writeable = False
-            object.__setattr__(other, name, cov)
-        floor_xy.flags.writeable = image_pq.flags.writeable = False
-        object.__setattr__(other, "floor_xy", floor_xy)
-        object.__setattr__(other, "image_pq", image_pq)
-        return other
-
 
 #: CSV columns: required, and the optional noise columns with their meaning.
 CSV_REQUIRED = ("x", "y", "p", "q")
