@@ -34,8 +34,10 @@ robust fit, cross-validation) is run on the image alone and compared with the tr
 The renders without a grid (planks) must be refused. Run from the repository root:
 
     python benchmarks/bench_calibrate.py [--scenes 60] [--size 640x480] [--realizations 6]
+        [--seed 0] [--only tiles]
 
-Writes benchmarks/results/bench_calibrate.json.
+Writes benchmarks/results/bench_calibrate.json (--seed N: a held-out suite, written to
+bench_calibrate_seedN.json).
 """
 
 from __future__ import annotations
@@ -218,12 +220,15 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help=f"results file (default: {RESULTS}; a partial --only "
                         "run writes none unless given)")
     parser.add_argument("--only", default="", help="run only the scenes whose name contains this (e.g. tiles)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the scene suite: 0 is the suite the detector was tuned on; "
+                        "another seed is a held-out suite of new scenes (default: %(default)s)")
     args = parser.parse_args(argv)
     if args.out is None and not args.only:
-        args.out = str(RESULTS)
+        args.out = str(RESULTS if args.seed == 0 else RESULTS.with_name(f"bench_calibrate_seed{args.seed}.json"))
     size = tuple(int(v) for v in args.size.split("x"))
     rows = []
-    for name, kwargs in scene_suite(args.scenes, seed=0, size=size):
+    for name, kwargs in scene_suite(args.scenes, seed=args.seed, size=size):
         if args.only not in name:
             continue
         rows.append(run_scene(name, kwargs, args.realizations, args.simulations))
@@ -267,8 +272,8 @@ def main(argv=None) -> int:
         return 0
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"description": __doc__, "size": size, "summary": summary, "rows": rows},
-                                  indent=1) + "\n")
+    out.write_text(json.dumps({"description": __doc__, "suite_seed": args.seed, "size": size, "summary": summary,
+                               "rows": rows}, indent=1) + "\n")
     return 0
 
 
