@@ -75,6 +75,7 @@ class _Pyramid:
     def __init__(self, gray: np.ndarray, noise: float):
         self.levels = [gray]
         self.noise = noise
+        self._tensors: dict = {}
 
     def level(self, l: int) -> np.ndarray:
         import cv2
@@ -89,6 +90,17 @@ class _Pyramid:
     def level_noise(self, l: int) -> float:
         """Pixel noise at level l: pyrDown's 5 x 5 kernel passes 70/256 of white noise."""
         return self.noise * (70.0 / 256.0) ** l
+
+    def structure_tensor(self, l: int, rho: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """_structure_tensor of level l (at its noise), computed once per level and rho
+        (the orientation field, and the lattice frame's of every lattice tried, share
+        it); read-only float32 images."""
+        rho = _RHO_PX if rho is None else rho
+        if (l, rho) not in self._tensors:
+            self._tensors[l, rho] = _structure_tensor(self.level(l), self.level_noise(l), rho)
+            for a in self._tensors[l, rho]:
+                a.setflags(write=False)
+        return self._tensors[l, rho]
 
 
 # The gray feature is high-passed: a Gaussian of this width (level px) is subtracted,
@@ -127,24 +139,27 @@ def _structure_tensor(F: np.ndarray, noise: float, rho: float = _RHO_PX):
             cv2.GaussianBlur(gq * gq * scale, (0, 0), rho))
 
 
-def _orientation_field(F: np.ndarray, noise: float, rho: float = _RHO_PX) -> tuple[np.ndarray, np.ndarray]:
+def _orientation_field(F: np.ndarray, noise: float, rho: float = _RHO_PX,
+                       tensor=None) -> tuple[np.ndarray, np.ndarray]:
     """The double-angle orientation field (o1, o2) = (j_pp - j_qq, 2 j_pq) of the unit
-    gradients: coherence times (cos 2t, sin 2t), times the textured fraction."""
-    jpp, jpq, jqq = _structure_tensor(F, noise, rho)
+    gradients: coherence times (cos 2t, sin 2t), times the textured fraction. `tensor`:
+    F's _structure_tensor at rho, if already computed."""
+    jpp, jpq, jqq = _structure_tensor(F, noise, rho) if tensor is None else tensor
     return jpp - jqq, 2.0 * jpq
 
 
 def _lattice_orientation(F: np.ndarray, noise: float, H: np.ndarray, scale: float,
-                         origin=(0, 0)) -> np.ndarray:
+                         origin=(0, 0), tensor=None) -> np.ndarray:
     """Orientation in the lattice frame: (T_ii - T_jj) / (T_ii + T_jj + floor), where T is
     the structure tensor of the gradient with respect to lattice coordinates (i, j).
 
     A parquet block whose grain runs along i gives +coherence, one along j -coherence,
     whatever the perspective: the field is a checkerboard symmetric about each corner.
     `H` maps the lattice to level-0 px; F is at a level whose px are `scale` level-0 px,
-    and its pixel (0, 0) is that level's pixel `origin` (p, q) (F may be a crop).
+    and its pixel (0, 0) is that level's pixel `origin` (p, q) (F may be a crop);
+    `tensor`: F's _structure_tensor, if already computed.
     """
-    jpp, jpq, jqq = _structure_tensor(F, noise)
+    jpp, jpq, jqq = _structure_tensor(F, noise) if tensor is None else tensor
     hgt, wid = F.shape
     # The pixels' level-0 coordinates as a row of p and a column of q: what depends on
     # one of them alone is computed once per column or row. The rest is computed in
@@ -157,6 +172,23 @@ def _lattice_orientation(F: np.ndarray, noise: float, H: np.ndarray, scale: floa
     p *= scale
     q *= scale
     Hi = np.linalg.inv(H)
+    # Every step below is per pixel: computed in blocks of rows, whose temporaries stay
+    # in the cache (the whole image's are float64, a few MB each), with the same result.
+    rows = max(1, _ORIENTATION_BLOCK_PX // wid)
+    out = np.empty((hgt, wid), np.float32)
+    for r0 in range(0, hgt, rows):
+        r1 = min(r0 + rows, hgt)
+        out[r0:r1] = _lattice_orientation_rows(jpp[r0:r1], jpq[r0:r1], jqq[r0:r1], p, q[r0:r1], H, Hi, scale)
+    return out
+
+
+# _lattice_orientation's blocks of rows hold about this many pixels.
+_ORIENTATION_BLOCK_PX = 16384
+
+
+def _lattice_orientation_rows(jpp, jpq, jqq, p, q, H, Hi, scale) -> np.ndarray:
+    """_lattice_orientation of a block of rows: jpp, jpq, jqq (h, W) the structure
+    tensor there, p (1, W) and q (h, 1) the pixels' level-0 coordinates, Hi = H^-1."""
     # (x, y) = Hi (p, q), and back: (pp, qq) = H (x, y).
     w = Hi[2, 0] * p + Hi[2, 1] * q + Hi[2, 2]
     x = Hi[0, 0] * p + Hi[0, 1] * q + Hi[0, 2]
@@ -263,10 +295,12 @@ class _Feature:
                 out = out.reshape(out.shape[0], out.shape[1], self.channels)
             else:
                 F = self.pyr.level(l)
+                tensor = self.pyr.structure_tensor(l)
                 if self.H is None:
-                    out = np.dstack(_orientation_field(F, self.pyr.level_noise(l)))
+                    out = np.dstack(_orientation_field(F, self.pyr.level_noise(l), tensor=tensor))
                 else:
-                    out = _lattice_orientation(F, self.pyr.level_noise(l), self.H, 2.0**l)[:, :, None]
+                    out = _lattice_orientation(F, self.pyr.level_noise(l), self.H, 2.0**l,
+                                               tensor=tensor)[:, :, None]
             self._images[l] = np.ascontiguousarray(out)
         return self._images[l]
 

@@ -259,7 +259,7 @@ def _grain_alternation(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> float:
     _, J = _map(np.broadcast_to(H, (len(centres), 3, 3)), centres[:, None, :])
     level = int(np.median(_level_for(J[:, 0], 16.0, pyr)))
     F = pyr.level(level)
-    o = np.dstack(_orientation_field(F, pyr.level_noise(level)))
+    o = np.dstack(_orientation_field(F, pyr.level_noise(level), tensor=pyr.structure_tensor(level)))
     scale = 2.0**-level
     # Both components of the double-angle field: a lattice turned 45 degrees in the
     # image has its grain all in the second.
