@@ -117,18 +117,28 @@ def _edge_lines(image: np.ndarray, H: np.ndarray, x: np.ndarray, family: int, no
             w = w0 * np.where(np.abs(q) < 1.0, (1.0 - q * q) ** 2, 0.0)
         # d model / d z, then the model's derivatives in theta.
         dz = (b * g / _SQRT_2PI - c * z * g) / s
-        Jm = np.stack([-dz, -dz * tau[..., None], -0.5 * dz * sgn[..., None], -dz * z, g], axis=-1)
-        L = np.stack([np.ones_like(Phi), Phi], axis=-1)  # (n, T, U, 2)
+        Jm = np.empty(values.shape + (5,))
+        np.negative(dz, out=Jm[..., 0])
+        np.multiply(Jm[..., 0], tau[..., None], out=Jm[..., 1])
+        np.multiply(-0.5 * dz, sgn[..., None], out=Jm[..., 2])
+        np.multiply(Jm[..., 0], z, out=Jm[..., 3])
+        Jm[..., 4] = g
         Jw = Jm * w[..., None]
-        # The normal equations' blocks as matrix products (einsum's own loops cost
-        # several times more here): Ntt sums over the rows t and offsets u, Ntl and
-        # Nll over u, per row.
+        # The normal equations' blocks: Ntt sums over the rows t and offsets u (a matrix
+        # product: einsum's own loops cost several times more here); Ntl (n, T, 5, 2)
+        # and Nll, per row, over u; Nll (2 x 2, regularized) is inverted in closed form
+        # and the rows' sum of Ntl Nll^-1 Ntl^T taken as one product over (t, a, b).
         Ntt = np.matmul(Jw.reshape(n, -1, 5).transpose(0, 2, 1), Jm.reshape(n, -1, 5))
+        L = np.stack([np.ones_like(Phi), Phi], axis=-1)  # (n, T, U, 2)
         Ntl = np.matmul(Jw.transpose(0, 1, 3, 2), L)  # (n, T, 5, 2)
-        Nll = np.matmul((L * w[..., None]).transpose(0, 1, 3, 2), L)  # (n, T, 2, 2)
-        Nll += np.eye(2) * 1e-9
-        Ninv = np.linalg.inv(Nll)
-        Sm = Ntt - np.matmul(np.matmul(Ntl, Ninv), Ntl.transpose(0, 1, 3, 2)).sum(axis=1)
+        Ntl0, Ntl1 = Ntl[..., 0], Ntl[..., 1]
+        wPhi = w * Phi
+        n00, n01, n11 = w.sum(axis=2) + 1e-9, wPhi.sum(axis=2), (wPhi * Phi).sum(axis=2) + 1e-9
+        det_l = (n00 * n11 - n01 * n01)[..., None]
+        M0 = (Ntl0 * n11[..., None] - Ntl1 * n01[..., None]) / det_l
+        M1 = (Ntl1 * n00[..., None] - Ntl0 * n01[..., None]) / det_l
+        Sm = Ntt - np.matmul(np.concatenate([M0, M1], axis=1).transpose(0, 2, 1),
+                             np.concatenate([Ntl0, Ntl1], axis=1))
         Sm += np.eye(5) * (1e-9 * np.trace(Sm, axis1=1, axis2=2)[:, None, None] + 1e-30)
         Sinv = _inverse(Sm)
         if it == _EDGE_ITERATIONS:
