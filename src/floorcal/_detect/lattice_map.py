@@ -124,16 +124,31 @@ def _project(H: np.ndarray, x: np.ndarray) -> np.ndarray:
 def _map(H: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Images (N, K, 2) and Jacobians (N, K, 2, 2) of lattice points x (N, K, 2) under
     per-corner homographies H (N, 3, 3); the Jacobian's column b is d(pq)/d(x_b)."""
-    h = H[:, None, :, :]
-    u, v = x[..., 0], x[..., 1]
-    w = h[..., 2, 0] * u + h[..., 2, 1] * v + h[..., 2, 2]
-    p = (h[..., 0, 0] * u + h[..., 0, 1] * v + h[..., 0, 2]) / w
-    q = (h[..., 1, 0] * u + h[..., 1, 1] * v + h[..., 1, 2]) / w
+    # Each entry of H as a contiguous (N, 1) column and u, v contiguous: the same
+    # operations, in the same order, as (h00 u + h01 v + h02) / w and so on, without
+    # broadcasting strided views (several times slower for large N K).
+    Hc = np.ascontiguousarray(np.asarray(H, float).reshape(-1, 9).T)[:, :, None]  # (9, N, 1)
+    h = [[Hc[3 * r + c] for c in range(3)] for r in range(3)]
+    u, v = np.ascontiguousarray(x[..., 0]), np.ascontiguousarray(x[..., 1])
+
+    def affine(r):  # h[r][0] u + h[r][1] v + h[r][2]
+        out = h[r][0] * u
+        out += h[r][1] * v
+        out += h[r][2]
+        return out
+
+    w = affine(2)
+    p = affine(0)
+    p /= w
+    q = affine(1)
+    q /= w
     J = np.empty(x.shape[:-1] + (2, 2))
-    J[..., 0, 0] = (h[..., 0, 0] - p * h[..., 2, 0]) / w
-    J[..., 0, 1] = (h[..., 0, 1] - p * h[..., 2, 1]) / w
-    J[..., 1, 0] = (h[..., 1, 0] - q * h[..., 2, 0]) / w
-    J[..., 1, 1] = (h[..., 1, 1] - q * h[..., 2, 1]) / w
+    for a, (num, row) in enumerate(((p, 0), (q, 1))):
+        for b in range(2):
+            t = num * h[2][b]
+            np.subtract(h[row][b], t, out=t)
+            t /= w
+            J[..., a, b] = t
     return np.stack([p, q], axis=-1), J
 
 
