@@ -615,3 +615,64 @@ def test_grain_alternation_whatever_the_lattice_angle(angle_deg):
             assert value > 0.9
         else:
             assert value < -0.9 < _PARQUET_ALTERNATION
+
+
+# -- speed-only rewrites: the same numbers as the plain formulas ----------------------
+
+
+def test_map_is_the_homography_and_its_jacobian():
+    """_map and _project (contiguous columns, in place) against the plain broadcast
+    formulas, bit for bit, and the Jacobian against central differences."""
+    from floorcal._detect.lattice_map import _map, _project
+
+    rng = np.random.default_rng(4)
+    H = rng.normal(size=(7, 3, 3))
+    H[:, 2, :2] *= 0.2  # w = 1 + 0.2 (...) stays near 1 for |x| of a few
+    H[:, 2, 2] = 1.0
+    x = rng.normal(size=(7, 50, 2))
+    h = H[:, None, :, :]
+    u, v = x[..., 0], x[..., 1]
+    w = h[..., 2, 0] * u + h[..., 2, 1] * v + h[..., 2, 2]
+    p = (h[..., 0, 0] * u + h[..., 0, 1] * v + h[..., 0, 2]) / w
+    q = (h[..., 1, 0] * u + h[..., 1, 1] * v + h[..., 1, 2]) / w
+    pq, J = _map(H, x)
+    assert np.array_equal(pq, np.stack([p, q], axis=-1))
+    assert np.array_equal(_project(H, x), pq)
+    assert np.array_equal(J[..., 0, 1], (h[..., 0, 1] - p * h[..., 2, 1]) / w)
+    assert np.array_equal(J[..., 1, 0], (h[..., 1, 0] - q * h[..., 2, 0]) / w)
+    # Central differences: relative error ~ (step / w)^2 (w ~ 0.1 at worst here: 1e-6),
+    # plus rounding ~ 1e-16 / step.
+    step = 1e-4
+    for b in range(2):
+        dx = np.zeros(2)
+        dx[b] = step
+        numeric = (_map(H, x + dx)[0] - _map(H, x - dx)[0]) / (2 * step)
+        np.testing.assert_allclose(J[..., :, b], numeric, rtol=1e-5, atol=1e-9)
+
+
+def test_lattice_orientation_in_blocks_is_the_whole_image_computation(parquet, monkeypatch):
+    """_lattice_orientation row block by row block (and with the pyramid's cached
+    structure tensor) gives the whole image's computation bit for bit, and the field
+    is the checkerboard of the two grains: opposite signs in neighbouring blocks."""
+    import floorcal._detect.image as image
+
+    gray = parquet.image.astype(np.float32)
+    gray = gray.mean(axis=2).astype(np.float32) if gray.ndim == 3 else gray
+    pyr = image._Pyramid(np.ascontiguousarray(gray), image._noise_sigma(gray))
+    H = parquet.floor_map.as_matrix() @ np.diag([parquet.spacing, parquet.spacing, 1.0])
+    tensor = pyr.structure_tensor(0)
+    assert not tensor[0].flags.writeable and pyr.structure_tensor(0) is tensor
+    blocks = image._lattice_orientation(pyr.level(0), pyr.level_noise(0), H, 1.0, tensor=tensor)
+    monkeypatch.setattr(image, "_ORIENTATION_BLOCK_PX", 10**9)
+    whole = image._lattice_orientation(pyr.level(0), pyr.level_noise(0), H, 1.0)
+    assert np.array_equal(blocks, whole)
+    # Block centres (i + 1/2, j + 1/2) near the image centre: the parity of i + j sets the sign.
+    ij = np.array([(i, j) for i in range(-8, 9) for j in range(-8, 9)], float) + 0.5
+    pq = np.array([np.asarray(parquet.floor_map.to_image(c * parquet.spacing)) for c in ij])
+    inside = (pq[:, 0] > 20) & (pq[:, 0] < 620) & (pq[:, 1] > 20) & (pq[:, 1] < 460)
+    value = image._sample(blocks, pq[inside])[:, 0]
+    parity = (np.floor(ij[inside]).sum(axis=1) % 2) * 2 - 1
+    strong = np.abs(value) > 0.1
+    assert strong.sum() >= 20
+    agree = np.mean(np.sign(value[strong]) == np.sign(value[strong][0]) * parity[strong] * parity[strong][0])
+    assert agree >= 0.9

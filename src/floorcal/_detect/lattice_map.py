@@ -112,35 +112,39 @@ def _level_for(J: np.ndarray, target: float, pyr) -> np.ndarray:
 def _project(H: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Images (N, K, 2) of lattice points x (N, K, 2) under per-corner homographies H
     (N, 3, 3): _map without the Jacobians."""
-    h = H[:, None, :, :]
-    u, v = x[..., 0], x[..., 1]
-    w = h[..., 2, 0] * u + h[..., 2, 1] * v + h[..., 2, 2]
+    h, u, v = _columns(H, x)
+    w = _affine(h[2], u, v)
     out = np.empty(x.shape)
-    out[..., 0] = (h[..., 0, 0] * u + h[..., 0, 1] * v + h[..., 0, 2]) / w
-    out[..., 1] = (h[..., 1, 0] * u + h[..., 1, 1] * v + h[..., 1, 2]) / w
+    out[..., 0] = _affine(h[0], u, v) / w
+    out[..., 1] = _affine(h[1], u, v) / w
+    return out
+
+
+def _columns(H: np.ndarray, x: np.ndarray):
+    """H's entries h[r][c] (N, 1) and x's coordinates u, v (N, K), each contiguous: the
+    operations of _map and _project on them are those on broadcast strided views, in
+    the same order, several times faster for large N K."""
+    Hc = np.ascontiguousarray(np.asarray(H, float).reshape(-1, 9).T)[:, :, None]  # (9, N, 1)
+    return ([[Hc[3 * r + c] for c in range(3)] for r in range(3)],
+            np.ascontiguousarray(x[..., 0]), np.ascontiguousarray(x[..., 1]))
+
+
+def _affine(hr, u, v) -> np.ndarray:
+    """hr[0] u + hr[1] v + hr[2], in place."""
+    out = hr[0] * u
+    out += hr[1] * v
+    out += hr[2]
     return out
 
 
 def _map(H: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Images (N, K, 2) and Jacobians (N, K, 2, 2) of lattice points x (N, K, 2) under
     per-corner homographies H (N, 3, 3); the Jacobian's column b is d(pq)/d(x_b)."""
-    # Each entry of H as a contiguous (N, 1) column and u, v contiguous: the same
-    # operations, in the same order, as (h00 u + h01 v + h02) / w and so on, without
-    # broadcasting strided views (several times slower for large N K).
-    Hc = np.ascontiguousarray(np.asarray(H, float).reshape(-1, 9).T)[:, :, None]  # (9, N, 1)
-    h = [[Hc[3 * r + c] for c in range(3)] for r in range(3)]
-    u, v = np.ascontiguousarray(x[..., 0]), np.ascontiguousarray(x[..., 1])
-
-    def affine(r):  # h[r][0] u + h[r][1] v + h[r][2]
-        out = h[r][0] * u
-        out += h[r][1] * v
-        out += h[r][2]
-        return out
-
-    w = affine(2)
-    p = affine(0)
+    h, u, v = _columns(H, x)
+    w = _affine(h[2], u, v)
+    p = _affine(h[0], u, v)
     p /= w
-    q = affine(1)
+    q = _affine(h[1], u, v)
     q /= w
     J = np.empty(x.shape[:-1] + (2, 2))
     for a, (num, row) in enumerate(((p, 0), (q, 1))):
