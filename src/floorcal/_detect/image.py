@@ -76,6 +76,9 @@ class _Pyramid:
         self.levels = [gray]
         self.noise = noise
         self._tensors: dict = {}
+        # What several steps of one detection compute from the pyramid alike (the
+        # saddles of the gray image, _candidates), by key.
+        self.shared: dict = {}
 
     def level(self, l: int) -> np.ndarray:
         import cv2

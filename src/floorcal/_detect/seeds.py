@@ -77,11 +77,14 @@ def _candidates(pyr: _Pyramid, first: int, last: int, per_level: int, kinds=(0, 
             break
         count = int(min(per_level, F.size / 300.0))
         for kind in kinds:
-            if kind == 0:
-                R = _saddle_response((F,), sigma=1.5)
-            else:
-                R = _saddle_response(_orientation_field(F, pyr.level_noise(l), rho=1.5), sigma=1.5)
-            pq, strength = _peaks(R, count)
+            key = ("saddle peaks", l, kind, count)  # the board seeds' and the candidate seeds'
+            if key not in pyr.shared:
+                if kind == 0:
+                    R = _saddle_response((F,), sigma=1.5)
+                else:
+                    R = _saddle_response(_orientation_field(F, pyr.level_noise(l), rho=1.5), sigma=1.5)
+                pyr.shared[key] = _peaks(R, count)
+            pq, strength = pyr.shared[key]
             pq = pq[strength >= 0.05 * strength.max()] if len(pq) else pq
             pqs.append(pq * 2.0**l)
             levels.append(np.full(len(pq), l))
