@@ -4,6 +4,7 @@ each family's lines get a periodic fit and a one-dimensional projective line map
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,9 +116,33 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
     length_px = np.linalg.norm(d, axis=1) * f
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     tol = np.maximum(np.sin(np.radians(_VP_TOL_DEG)), _VP_TOL_PX / length_px)
-    # Vanishing points: RANSAC over pairs of segments drawn by length, then the
-    # least-squares point of the inliers' lines; the inliers leave, the next is sought.
-    alive = np.ones(len(seg), bool)
+    # Vanishing points (_vanishing_points), and the lattices of each pair. For the gray
+    # image, twice: plain, and refined robustly (on the same random draws); the lattices
+    # of both are tried, best first.
+    robust_rng = copy.deepcopy(rng)
+    cauchy_px = _VP_CAUCHY_PX * 2.0 ** max(0, int(np.ceil(np.log2(max(hgt, wid) / _SEGMENT_IMAGE_PX))))
+    out = []
+    for robust in ((False, True) if kind in _ROBUST_VP_KINDS else (False,)):
+        points = _vanishing_points(lines, mid, d, length_px, tol, f, robust_rng if robust else rng,
+                                   cauchy_px if robust else None)
+        for ka in range(len(points)):
+            for kb in range(ka + 1, len(points)):
+                out.extend(_lattice_from_families(points[ka], points[kb], lines, mid, length_px, f, centre, shape,
+                                                  kind, cauchy_px=cauchy_px if robust else None))
+    # A hypothesis without seed centres would only take a place among those tried.
+    out = [h for h in out if len(h.nodes)]
+    # The best periods first: the alternatives only where those fail.
+    out.sort(key=lambda h: (h.alternative, -h.score))
+    return out
+
+
+def _vanishing_points(lines, mid, d, length_px, tol, f, rng, cauchy_px=None) -> list:
+    """Up to _VP_COUNT vanishing points of segments (lines (N, 3), midpoints (N, 2),
+    unit directions (N, 2), normalized; lengths (N,) px; tolerances (N,), sines): a list
+    of (point (3,), inlier mask (N,)). RANSAC over pairs of segments drawn by length,
+    then the least-squares point of the inliers' lines (with `cauchy_px`, refined by
+    _robust_vanishing_point at that scale); the inliers leave, the next is sought."""
+    alive = np.ones(len(lines), bool)
     points = []
     for _ in range(_VP_COUNT):
         idx = np.flatnonzero(alive)
@@ -138,103 +163,16 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
             if inl.sum() < 2:
                 break
             best = _meeting_point(lines[inl], length_px[inl])
-        if VP_ML:
+        if cauchy_px is not None:
             inl = alive & (_vp_angle(best[None], mid, d)[0] < 2.0 * tol)
             if inl.sum() >= 2:
-                best = _robust_vanishing_point(best, lines[inl], mid[inl], length_px[inl], f)
+                best = _robust_vanishing_point(best, lines[inl], mid[inl], length_px[inl], f, cauchy_px)
         inl = alive & (_vp_angle(best[None], mid, d)[0] < 2.0 * tol)
         if inl.sum() < 4:
             break
         points.append((best, inl))
         alive &= ~inl
-    out = []
-    for ka in range(len(points)):
-        for kb in range(ka + 1, len(points)):
-            out.extend(_lattice_from_families(points[ka], points[kb], lines, mid, length_px, f, centre, shape, kind))
-    for hyp in out:
-        hyp.H = _refit_lattice(hyp.H, seg, centre, f)
-    # The best periods first: the alternatives only where those fail.
-    out.sort(key=lambda h: (h.alternative, -h.score))
-    return out
-
-
-# A hypothesis's homography is refitted to the segments on its lattice lines: both ends
-# within this fraction of a cell of one line (a grout line's two edges, either side of its
-# centre, are on it), at most this many rounds of assignment and fit, each fit's
-# endpoint distances (px) weighted by Huber's function at _REFIT_HUBER_PX (segments of a
-# rug's border or a reflection that happen to lie along a line for a while).
-_REFIT_TOL_CELLS = 0.08
-_REFIT_ROUNDS = 4
-_REFIT_HUBER_PX = 1.0
-
-
-def _refit_lattice(H: np.ndarray, seg: np.ndarray, centre: np.ndarray, f: float) -> np.ndarray:
-    """The homography H (3, 3) lattice -> level-0 px refitted to the segments seg (N, 4)
-    (level-0 px) lying on its lattice lines, with each line keeping its index: one joint
-    fit of the 8 parameters (the lines of each family stay equally spaced on the floor),
-    not two independent vanishing points. Returns H itself if the refit does not put more
-    segment length on the lattice lines.
-
-    Through G = H^-1 (px -> lattice), x lies on line i = k of family a when
-    (G_0 - k G_2) . x = 0 (and (G_1 - k G_2) . x = 0 for family b): linear in G. Each
-    row is divided by the norm of its line's first two coefficients (from the previous
-    fit), which makes its residual the point's distance to the line in px.
-    """
-    # Normalized coordinates (centre at 0, about +-1 over the image).
-    N = np.array([[1.0 / f, 0.0, -centre[0] / f], [0.0, 1.0 / f, -centre[1] / f], [0.0, 0.0, 1.0]])
-    ends = np.concatenate([seg[:, :2], seg[:, 2:]])
-    x = np.column_stack([(ends - centre) / f, np.ones(len(ends))])  # (2N, 3) normalized
-    length_px = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
-    n = len(seg)
-
-    def assigned(G):
-        """Segments on a lattice line of G (px -> lattice): family (-1: none), index."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lat = (x @ G.T)
-            lat = lat[:, :2] / lat[:, 2:]
-        fam = np.full(n, -1)
-        k = np.zeros(n)
-        for c in (1, 0):
-            ka, kb = np.round(lat[:n, c]), np.round(lat[n:, c])
-            on = (np.isfinite(lat[:n, c]) & np.isfinite(lat[n:, c]) & (ka == kb)
-                  & (np.abs(lat[:n, c] - ka) < _REFIT_TOL_CELLS) & (np.abs(lat[n:, c] - kb) < _REFIT_TOL_CELLS))
-            fam[on], k[on] = c, ka[on]
-        return fam, k
-
-    G0 = np.linalg.inv(H) @ np.linalg.inv(N)
-    G0 /= np.linalg.norm(G0)
-    fam, k = assigned(G0)
-    before = length_px[fam >= 0].sum()
-    G = G0
-    for _ in range(_REFIT_ROUNDS):
-        if min(len(np.unique(k[fam == c])) for c in (0, 1)) < MIN_LINES:
-            return H
-        sel = np.flatnonzero(fam >= 0)
-        s2 = np.concatenate([sel, sel + n])
-        fs, ks = np.concatenate([fam[sel]] * 2), np.concatenate([k[sel]] * 2)
-        xs = x[s2]
-        # Row of the 9 entries of G (row-major): x in block fs, -k x in block 2.
-        A = np.zeros((len(s2), 9))
-        for c in (0, 1):
-            m = fs == c
-            A[m, 3 * c:3 * c + 3] = xs[m]
-        A[:, 6:9] = -ks[:, None] * xs
-        w = np.sqrt(np.concatenate([length_px[sel]] * 2))
-        for _ in range(3):
-            line = G[fs] - ks[:, None] * G[2]  # (M, 3) each row's line, normalized coords
-            scale = np.linalg.norm(line[:, :2], axis=1)
-            r_px = np.abs((line * xs).sum(axis=1)) / np.maximum(scale, 1e-300) * f
-            huber = np.minimum(1.0, _REFIT_HUBER_PX / np.maximum(r_px, 1e-12))
-            wt = w * np.sqrt(huber) / np.maximum(scale, 1e-300)
-            g = np.linalg.svd(A * wt[:, None], full_matrices=False)[2][-1]
-            if g.reshape(3, 3)[2] @ G[2] < 0:
-                g = -g
-            G = g.reshape(3, 3)
-        fam, k = assigned(G)
-    if not np.isfinite(G).all() or length_px[fam >= 0].sum() <= before:
-        return H
-    H2 = np.linalg.inv(N) @ np.linalg.inv(G)  # H = (G N)^-1
-    return H2 / np.linalg.norm(H2)
+    return points
 
 
 def _meeting_point(lines: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -243,15 +181,22 @@ def _meeting_point(lines: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return np.linalg.eigh((lines * weights[:, None]).T @ lines)[1][:, 0]
 
 
-VP_ML = True
-# The vanishing point of a family of segments is refined for the segments' endpoint
-# distances (px) to the lines through their midpoints and the point, each weighted by
-# the segment's length and Cauchy's function at _VP_CAUCHY_PX, in _VP_ROUNDS rounds.
-_VP_CAUCHY_PX = 0.5
+# A family's robust vanishing point (_robust_vanishing_point) weighs each segment by
+# Cauchy's function of its endpoints' distance from the lines through the point, at
+# _VP_CAUCHY_PX (px of the level the segments are found at: the image at most
+# _SEGMENT_IMAGE_PX wide, as _first_level picks it), over _VP_ROUNDS rounds. On the
+# suites' tile renders it puts the lines through the vanishing points within 0.1-0.4
+# degrees where the plain point is degrees off (a rug's border, the reflections of
+# ceiling lights, both along a family for a while); on parquet's orientation image it
+# finds fewer corners (05-parquet-moderate of seed 0: 570 -> 333), so the gray image
+# alone gets it.
+_VP_CAUCHY_PX = 1.0
+_SEGMENT_IMAGE_PX = 1024.0
 _VP_ROUNDS = 20
+_ROBUST_VP_KINDS = ("gray",)
 
 
-def _robust_vanishing_point(v, lines, mid, length_px, f) -> np.ndarray:
+def _robust_vanishing_point(v, lines, mid, length_px, f, cauchy_px) -> np.ndarray:
     """The vanishing point v (3,) (homogeneous, normalized coordinates) refined from its
     segments (lines (N, 3), midpoints (N, 2) normalized, lengths (N,) px), robustly.
 
@@ -262,13 +207,13 @@ def _robust_vanishing_point(v, lines, mid, length_px, f) -> np.ndarray:
     weights far segments by D^2 more: a floor's far lines, short and many, are not
     heard). Segments of other things along the family for a while (a rug's border, a
     reflection, furniture) are down-weighted by Cauchy's function of their endpoint
-    distance.
+    distance (px) at `cauchy_px`.
     """
     half = 0.5 * length_px / f
     for _ in range(_VP_ROUNDS):
         dist = np.maximum(np.linalg.norm(v[None, :2] - mid * v[2], axis=1), 1e-9)
         r_px = np.abs(lines @ v) * half / dist * f
-        w = length_px / (1.0 + (r_px / _VP_CAUCHY_PX) ** 2) * (half / dist) ** 2
+        w = length_px / (1.0 + (r_px / cauchy_px) ** 2) * (half / dist) ** 2
         new = _meeting_point(lines, w)
         v = new if new @ v >= 0 else -new
     return v
@@ -279,7 +224,7 @@ def _family_direction(v: np.ndarray) -> np.ndarray:
     return v[:2] if abs(v[2]) < 1e-12 else v[:2] * np.sign(v[2])
 
 
-def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind) -> list:
+def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind, cauchy_px=None) -> list:
     """The lattice hypotheses of two families of segments (vanishing point, inlier
     mask; of all segments' lines (N, 3), midpoints (N, 2), lengths (N,)): one per pair
     of the families' periodic fits (the best two periods of each)."""
@@ -302,9 +247,9 @@ def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind
         # horizon by degrees (56-tiles-hard of the suite of seed 1: 4 degrees).
         if (ia & floor).sum() < 4 or (ib & floor).sum() < 4:
             break
-        if VP_ML:
-            va = _robust_vanishing_point(va, lines[ia & floor], mid[ia & floor], length_px[ia & floor], f)
-            vb = _robust_vanishing_point(vb, lines[ib & floor], mid[ib & floor], length_px[ib & floor], f)
+        if cauchy_px is not None:
+            va = _robust_vanishing_point(va, lines[ia & floor], mid[ia & floor], length_px[ia & floor], f, cauchy_px)
+            vb = _robust_vanishing_point(vb, lines[ib & floor], mid[ib & floor], length_px[ib & floor], f, cauchy_px)
         else:
             va = _meeting_point(lines[ia & floor], length_px[ia & floor])
             vb = _meeting_point(lines[ib & floor], length_px[ib & floor])

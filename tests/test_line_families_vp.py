@@ -1,0 +1,113 @@
+"""Vanishing points of the line hypotheses (floorcal._detect.line_families) on
+synthetic segments and on held-out renders with exact ground truth."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from floorcal import detect_grid
+from floorcal._detect import line_families as LF
+from floorcal._detect.image import _first_level, _load_gray, _noise_sigma, _Pyramid
+from floorcal.synthetic import render, scene_suite
+
+_BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_detect.py"
+_spec = importlib.util.spec_from_file_location("bench_detect", _BENCH)
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+
+CENTRE = np.array([319.5, 239.5])
+F = 320.0  # half the larger side of a 640 x 480 image, px
+
+
+def _normalized(seg, centre=CENTRE, f=F):
+    """Lines (N, 3), midpoints (N, 2), unit directions (N, 2) (normalized coordinates)
+    and lengths (N,) px of segments (N, 4) px, as _line_hypotheses makes them."""
+    a = np.column_stack([(seg[:, :2] - centre) / f, np.ones(len(seg))])
+    b = np.column_stack([(seg[:, 2:] - centre) / f, np.ones(len(seg))])
+    lines = np.cross(a, b)
+    lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    d = b[:, :2] - a[:, :2]
+    length_px = np.linalg.norm(d, axis=1) * f
+    return lines, 0.5 * (a[:, :2] + b[:, :2]), d / length_px[:, None] * f, length_px
+
+
+def _vp_px(v, centre=CENTRE, f=F):
+    return v[:2] / v[2] * f + centre
+
+
+def test_robust_vanishing_point_discounts_segments_off_the_family():
+    rng = np.random.default_rng(3)
+    true_vp = np.array([900.0, -700.0])  # px, finite
+    # 60 segments of the family (0.3 px endpoint noise) and 15 as long pointing 8 degrees
+    # off it (a rug's border, a reflection): their ends are 2-3 px off the lines through
+    # the point, ten times the noise.
+    mids = rng.uniform([50, 250], [600, 470], (75, 2))
+    direction = true_vp - mids
+    angle = np.arctan2(direction[:, 1], direction[:, 0])
+    angle[60:] += np.radians(8.0)
+    length = rng.uniform(20, 40, 75)
+    d = np.column_stack([np.cos(angle), np.sin(angle)]) * length[:, None] / 2
+    seg = np.column_stack([mids - d, mids + d]) + rng.normal(0.0, 0.3, (75, 4))
+    lines, mid, _, length_px = _normalized(seg)
+    plain = LF._meeting_point(lines, length_px)
+    robust = LF._robust_vanishing_point(plain, lines, mid, length_px, F, LF._VP_CAUCHY_PX)
+    err_plain = np.linalg.norm(_vp_px(plain) - true_vp)
+    err_robust = np.linalg.norm(_vp_px(robust) - true_vp)
+    # Measured: 44 px and 14 px (the point is 300-1200 px from the segments, whose
+    # 0.3 px noise alone moves it by about 10 px).
+    assert err_plain > 20.0
+    assert err_robust < 0.5 * err_plain
+
+
+def _max_angle_deg(v, t, f=F):
+    """Largest angle (degrees) between the lines to vanishing points v and t (3,),
+    normalized, from points over a 640 x 480 image."""
+    P = np.stack(np.meshgrid(np.linspace(-1, 1, 9), np.linspace(-0.75, 0.75, 7)), -1).reshape(-1, 2)
+
+    def dirs(v):
+        u = v[None, :2] - P * v[2]
+        return u / np.linalg.norm(u, axis=1, keepdims=True)
+
+    return float(np.degrees(np.arccos(np.clip(np.abs(np.sum(dirs(v) * dirs(t), axis=1)), 0, 1))).max())
+
+
+def test_robust_vanishing_points_of_a_held_out_render():
+    # 56-tiles-hard of the suite of seed 2: reflections of the ceiling lights and a
+    # rug's border lie along the grout lines for a while; the plain least-squares points
+    # put the lines through them 5.7 and 2.7 degrees off, the robust ones 0.8 and 0.75.
+    r = render(**dict(scene_suite(60, seed=2))["56-tiles-hard"])
+    gray, shape, _ = _load_gray(r.image)
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    first = _first_level(pyr)
+    seg = LF._segments(pyr.level(first), 2.0**first)
+    lines, mid, d, length_px = _normalized(seg)
+    tol = np.maximum(np.sin(np.radians(LF._VP_TOL_DEG)), LF._VP_TOL_PX / length_px)
+    Hm = r.floor_map.as_matrix()
+    true = []
+    for col in (0, 1):  # the lattice axes' vanishing points, normalized
+        v = Hm[:, col]
+        t = np.array([v[0] - CENTRE[0] * v[2], v[1] - CENTRE[1] * v[2], F * v[2]])
+        true.append(t / np.linalg.norm(t))
+    errors = {}
+    for cauchy_px in (None, LF._VP_CAUCHY_PX):
+        points = LF._vanishing_points(lines, mid, d, length_px, tol, F, np.random.default_rng(0), cauchy_px)
+        errors[cauchy_px] = [min(_max_angle_deg(v, t) for v, _ in points[:2]) for t in true]
+    assert max(errors[None]) > 2.0
+    assert max(errors[LF._VP_CAUCHY_PX]) < 1.0
+
+
+@pytest.mark.parametrize("scene, min_found", [
+    # Refused while only the plain vanishing points were tried (their lattices' seed
+    # centres 0.6-1.2 cells off): 0.317 and 0.56 found with the robust ones (0.32 and
+    # 0.56 given the true vanishing points).
+    ("32-tiles-hard", 0.25),
+    ("56-tiles-hard", 0.5),
+])
+def test_held_out_scenes_found_with_robust_vanishing_points(scene, min_found):
+    r = render(**dict(scene_suite(60, seed=2))[scene])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0
+    assert s["found"] >= min_found
