@@ -214,19 +214,25 @@ def test_suite_scenes_that_once_failed(suite, scene, min_found):
     assert s["found"] >= min_found
 
 
-@pytest.mark.parametrize("scene, min_found", [
+@pytest.mark.parametrize("seed, scene, min_found", [
     # A grazing view (pitch 15 degrees) of a hall whose ceiling lights, nearly parallel
     # to the receding cross lines but not of them, moved those lines' far vanishing
     # point across infinity: the horizon was 4 degrees off, no period fitted, refused
     # until each pair of vanishing points was re-estimated on the floor's side of the
     # horizon through them (0.436 found).
-    ("56-tiles-hard", 0.4),
+    (1, "56-tiles-hard", 0.4),
+    # Refused while only the plain vanishing points were tried (reflections of the
+    # ceiling lights and a rug's border along the grout lines put them degrees off, the
+    # lattices' seed centres 0.6-1.2 cells): 0.317 and 0.56 found with the robust ones
+    # (0.32 and 0.56 given the true vanishing points).
+    (2, "32-tiles-hard", 0.25),
+    (2, "56-tiles-hard", 0.5),
 ])
-def test_held_out_scenes_that_once_failed(scene, min_found):
-    # The suite of seed 1: scenes the detector was not tuned on.
+def test_held_out_scenes_that_once_failed(seed, scene, min_found):
+    # The suites of seeds 1 and 2: scenes the detector was not tuned on.
     from floorcal.synthetic import scene_suite
 
-    r = render(**dict(scene_suite(60, seed=1))[scene])
+    r = render(**dict(scene_suite(60, seed=seed))[scene])
     corners = detect_grid(r.image)
     s = bench.score(corners.grid_ij, corners.image_pq, r)
     assert s["wrong"] == 0

@@ -1,21 +1,12 @@
 """Vanishing points of the line hypotheses (floorcal._detect.line_families) on
-synthetic segments and on held-out renders with exact ground truth."""
-
-import importlib.util
-from pathlib import Path
+synthetic segments and on a held-out render with exact ground truth (the held-out
+scenes they let the detector find are in test_corners.py)."""
 
 import numpy as np
-import pytest
 
-from floorcal import detect_grid
 from floorcal._detect import line_families as LF
 from floorcal._detect.image import _first_level, _load_gray, _noise_sigma, _Pyramid
 from floorcal.synthetic import render, scene_suite
-
-_BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_detect.py"
-_spec = importlib.util.spec_from_file_location("bench_detect", _BENCH)
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
 
 CENTRE = np.array([319.5, 239.5])
 F = 320.0  # half the larger side of a 640 x 480 image, px
@@ -96,18 +87,3 @@ def test_robust_vanishing_points_of_a_held_out_render():
         errors[cauchy_px] = [min(_max_angle_deg(v, t) for v, _ in points[:2]) for t in true]
     assert max(errors[None]) > 2.0
     assert max(errors[LF._VP_CAUCHY_PX]) < 1.0
-
-
-@pytest.mark.parametrize("scene, min_found", [
-    # Refused while only the plain vanishing points were tried (their lattices' seed
-    # centres 0.6-1.2 cells off): 0.317 and 0.56 found with the robust ones (0.32 and
-    # 0.56 given the true vanishing points).
-    ("32-tiles-hard", 0.25),
-    ("56-tiles-hard", 0.5),
-])
-def test_held_out_scenes_found_with_robust_vanishing_points(scene, min_found):
-    r = render(**dict(scene_suite(60, seed=2))[scene])
-    corners = detect_grid(r.image)
-    s = bench.score(corners.grid_ij, corners.image_pq, r)
-    assert s["wrong"] == 0
-    assert s["found"] >= min_found
