@@ -4,6 +4,7 @@ each family's lines get a periodic fit and a one-dimensional projective line map
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,9 +116,33 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
     length_px = np.linalg.norm(d, axis=1) * f
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     tol = np.maximum(np.sin(np.radians(_VP_TOL_DEG)), _VP_TOL_PX / length_px)
-    # Vanishing points: RANSAC over pairs of segments drawn by length, then the
-    # least-squares point of the inliers' lines; the inliers leave, the next is sought.
-    alive = np.ones(len(seg), bool)
+    # Vanishing points (_vanishing_points), and the lattices of each pair. For the gray
+    # image, twice: plain, and refined robustly (on the same random draws); the lattices
+    # of both are tried, best first.
+    robust_rng = copy.deepcopy(rng)
+    cauchy_px = _VP_CAUCHY_PX * 2.0 ** max(0, int(np.ceil(np.log2(max(hgt, wid) / _SEGMENT_IMAGE_PX))))
+    out = []
+    for robust in ((False, True) if kind in _ROBUST_VP_KINDS else (False,)):
+        points = _vanishing_points(lines, mid, d, length_px, tol, f, robust_rng if robust else rng,
+                                   cauchy_px if robust else None)
+        for ka in range(len(points)):
+            for kb in range(ka + 1, len(points)):
+                out.extend(_lattice_from_families(points[ka], points[kb], lines, mid, length_px, f, centre, shape,
+                                                  kind, cauchy_px=cauchy_px if robust else None))
+    # A hypothesis without seed centres would only take a place among those tried.
+    out = [h for h in out if len(h.nodes)]
+    # The best periods first: the alternatives only where those fail.
+    out.sort(key=lambda h: (h.alternative, -h.score))
+    return out
+
+
+def _vanishing_points(lines, mid, d, length_px, tol, f, rng, cauchy_px=None) -> list:
+    """Up to _VP_COUNT vanishing points of segments (lines (N, 3), midpoints (N, 2),
+    unit directions (N, 2), normalized; lengths (N,) px; tolerances (N,), sines): a list
+    of (point (3,), inlier mask (N,)). RANSAC over pairs of segments drawn by length,
+    then the least-squares point of the inliers' lines (with `cauchy_px`, refined by
+    _robust_vanishing_point at that scale); the inliers leave, the next is sought."""
+    alive = np.ones(len(lines), bool)
     points = []
     for _ in range(_VP_COUNT):
         idx = np.flatnonzero(alive)
@@ -138,18 +163,16 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
             if inl.sum() < 2:
                 break
             best = _meeting_point(lines[inl], length_px[inl])
+        if cauchy_px is not None:
+            inl = alive & (_vp_angle(best[None], mid, d)[0] < 2.0 * tol)
+            if inl.sum() >= 2:
+                best = _robust_vanishing_point(best, lines[inl], mid[inl], length_px[inl], f, cauchy_px)
         inl = alive & (_vp_angle(best[None], mid, d)[0] < 2.0 * tol)
         if inl.sum() < 4:
             break
         points.append((best, inl))
         alive &= ~inl
-    out = []
-    for ka in range(len(points)):
-        for kb in range(ka + 1, len(points)):
-            out.extend(_lattice_from_families(points[ka], points[kb], lines, mid, length_px, f, centre, shape, kind))
-    # The best periods first: the alternatives only where those fail.
-    out.sort(key=lambda h: (h.alternative, -h.score))
-    return out
+    return points
 
 
 def _meeting_point(lines: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -158,12 +181,50 @@ def _meeting_point(lines: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return np.linalg.eigh((lines * weights[:, None]).T @ lines)[1][:, 0]
 
 
+# A family's robust vanishing point (_robust_vanishing_point) weighs each segment by
+# Cauchy's function of its endpoints' distance from the lines through the point, at
+# _VP_CAUCHY_PX (px of the level the segments are found at: the image at most
+# _SEGMENT_IMAGE_PX wide, as _first_level picks it), over _VP_ROUNDS rounds. On the
+# suites' tile renders it puts the lines through the vanishing points within 0.1-0.4
+# degrees where the plain point is degrees off (a rug's border, the reflections of
+# ceiling lights, both along a family for a while); on parquet's orientation image it
+# finds fewer corners (05-parquet-moderate of seed 0: 570 -> 333), so the gray image
+# alone gets it.
+_VP_CAUCHY_PX = 1.0
+_SEGMENT_IMAGE_PX = 1024.0
+_VP_ROUNDS = 20
+_ROBUST_VP_KINDS = ("gray",)
+
+
+def _robust_vanishing_point(v, lines, mid, length_px, f, cauchy_px) -> np.ndarray:
+    """The vanishing point v (3,) (homogeneous, normalized coordinates) refined from its
+    segments (lines (N, 3), midpoints (N, 2) normalized, lengths (N,) px), robustly.
+
+    A segment of length L whose line passes at distance e (normalized) from v, at
+    distance D from its midpoint, has its endpoints at about e L / (2 D) from the line
+    through its midpoint and v: the least-squares point of the segments' lines weighted
+    by (L / 2 D)^2 minimizes those endpoint distances (the plain least-squares point
+    weights far segments by D^2 more: a floor's far lines, short and many, are not
+    heard). Segments of other things along the family for a while (a rug's border, a
+    reflection, furniture) are down-weighted by Cauchy's function of their endpoint
+    distance (px) at `cauchy_px`.
+    """
+    half = 0.5 * length_px / f
+    for _ in range(_VP_ROUNDS):
+        dist = np.maximum(np.linalg.norm(v[None, :2] - mid * v[2], axis=1), 1e-9)
+        r_px = np.abs(lines @ v) * half / dist * f
+        w = length_px / (1.0 + (r_px / cauchy_px) ** 2) * (half / dist) ** 2
+        new = _meeting_point(lines, w)
+        v = new if new @ v >= 0 else -new
+    return v
+
+
 def _family_direction(v: np.ndarray) -> np.ndarray:
     """Direction (2,) of the lines through vanishing point v near the image centre."""
     return v[:2] if abs(v[2]) < 1e-12 else v[:2] * np.sign(v[2])
 
 
-def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind) -> list:
+def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind, cauchy_px=None) -> list:
     """The lattice hypotheses of two families of segments (vanishing point, inlier
     mask; of all segments' lines (N, 3), midpoints (N, 2), lengths (N,)): one per pair
     of the families' periodic fits (the best two periods of each)."""
@@ -186,8 +247,12 @@ def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind
         # horizon by degrees (56-tiles-hard of the suite of seed 1: 4 degrees).
         if (ia & floor).sum() < 4 or (ib & floor).sum() < 4:
             break
-        va = _meeting_point(lines[ia & floor], length_px[ia & floor])
-        vb = _meeting_point(lines[ib & floor], length_px[ib & floor])
+        if cauchy_px is not None:
+            va = _robust_vanishing_point(va, lines[ia & floor], mid[ia & floor], length_px[ia & floor], f, cauchy_px)
+            vb = _robust_vanishing_point(vb, lines[ib & floor], mid[ib & floor], length_px[ib & floor], f, cauchy_px)
+        else:
+            va = _meeting_point(lines[ia & floor], length_px[ia & floor])
+            vb = _meeting_point(lines[ib & floor], length_px[ib & floor])
     fits = [_family_fit(v, h, mid[inl], length_px[inl], f) for v, inl in ((va, ia), (vb, ib))]
     out = []
     for ka, a in enumerate(fits[0]):
