@@ -296,8 +296,6 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     (parquet); seeds around the other corner candidates; the gray image's line
     hypotheses verified on the grain (parquet whose corners the gray image does not
     locate)."""
-    from scipy.spatial import cKDTree
-
     pyr = _Pyramid(gray, _noise_sigma(gray))
     first = _first_level(pyr)
     # The grain is measured at the candidates' finest level: finer levels of a 12 MP photo
@@ -312,13 +310,10 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
 
     def candidates(kinds):
         cand = _candidates(pyr, first, first + 4, per_level=200, kinds=kinds)
-        trees = {}
-        for l in np.unique(cand.level):
-            sel = np.flatnonzero(cand.level == l)
-            trees[l] = (cKDTree(cand.pq[sel]), sel)
-        return cand, trees, np.lexsort((-cand.level, cand.rank))
+        by_level = {l: np.flatnonzero(cand.level == l) for l in np.unique(cand.level)}
+        return cand, by_level, np.lexsort((-cand.level, cand.rank))
 
-    cand, trees, ranked = candidates((0,))
+    cand, by_level, ranked = candidates((0,))
     tried_candidates = set()
     _cached_directions(features["gray"], cand, ranked[:_BOARD_CANDIDATES])  # in one batch
     for c in [int(k) for k in ranked][:_BOARD_CANDIDATES]:
@@ -330,7 +325,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         if not _x_corner_candidate(pyr, cand, c, _cached_directions(features["gray"], cand, c)):
             continue  # not a board's X-corner itself: no board seed around it
         search.tried += 1
-        seed = _seed_rays(features["gray"], cand, trees, c, settings, board_only=True)
+        seed = _seed_rays(features["gray"], cand, by_level, c, settings, board_only=True)
         if seed is not None and _is_board(pyr, seed.H, seed.ij):
             search.grow(features["gray"], seed)
             diagnostics.setdefault("seeds", []).append("board among the strongest saddles")
@@ -381,7 +376,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         # find. The strongest of each level first, coarse levels first, the two
         # features taking turns.
         t = time.perf_counter()
-        cand, trees, ranked = candidates((0, 1))
+        cand, by_level, ranked = candidates((0, 1))
         diagnostics["candidates"] = len(cand.pq)
         queues = [[(feat, int(k)) for k in ranked] for feat in features.values()]
         position = np.empty(len(ranked), int)
@@ -398,7 +393,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             if np.isnan(_cached_directions(feat, cand, c, ahead=ahead)).any():
                 continue  # no two line directions around it: not a corner
             search.tried += 1
-            seed = _seed_rays(feat, cand, trees, c, settings)
+            seed = _seed_rays(feat, cand, by_level, c, settings)
             if seed is not None and feat.kind == "gray" and not _is_board(pyr, seed.H, seed.ij):
                 # Not a printed board: crossing lines are located on their arms (a
                 # parquet's block corners, by their symmetry, if they are not lines).

@@ -194,7 +194,7 @@ def _cached_directions(feat: _Feature, cand: _Candidates, ks, ahead=None) -> np.
 _DIRECTIONS_AHEAD = 32
 
 
-def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings: _Settings,
+def _seed_rays(feat: _Feature, cand: _Candidates, by_level: dict, c: int, settings: _Settings,
                board_only: bool = False) -> _Seed | None:
     """A verified 3 x 3 patch of lattice around candidate `c`, or None.
 
@@ -204,6 +204,7 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     five points on the two lines. Those whose five points pass the local tests give a
     homography that predicts the four diagonal corners, and the smallest cell whose nine
     corners pass, look alike and have their lines where the pattern is wins.
+    `by_level` maps each level to the indices of its candidates.
     """
     import itertools
 
@@ -211,7 +212,7 @@ def _seed_rays(feat: _Feature, cand: _Candidates, trees: dict, c: int, settings:
     dirs = _cached_directions(feat, cand, c)
     if np.isnan(dirs).any():
         return None
-    _, sel = trees[cand.level[c]]
+    sel = by_level[cand.level[c]]
     w = cand.pq[sel] - cand.pq[c]
     dist = np.linalg.norm(w, axis=1)
     nears = []
