@@ -412,6 +412,15 @@ def _final_level(feat: _Feature) -> int:
     return feat.base if feat.kind == "orientation" else max(_first_level(feat.pyr) - 1, 0)
 
 
+# Seeds are sought at the finest level at most this many px wide and high.
+_SEED_IMAGE_PX = 1024.0
+
+
+def _first_level_of(shape) -> int:
+    """The finest level, of an image of `shape`, at most _SEED_IMAGE_PX wide and high."""
+    return max(0, int(np.ceil(np.log2(max(shape[:2]) / _SEED_IMAGE_PX))))
+
+
 def _first_level(pyr: _Pyramid) -> int:
-    """The finest level seeds are sought at: the image at most 1024 px wide."""
-    return max(0, int(np.ceil(np.log2(max(pyr.shape(0)) / 1024.0))))
+    """The finest level seeds are sought at (_first_level_of)."""
+    return _first_level_of(pyr.shape(0))

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import MIN_LINES
+from .image import _first_level_of
 from .lattice_map import _apply, _cell_px, _fit_homography, _jacobian
 from .seeds import _SEED_IJ
 
@@ -120,7 +121,7 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
     # image, twice: plain, and refined robustly (on the same random draws); the lattices
     # of both are tried, best first.
     robust_rng = copy.deepcopy(rng)
-    cauchy_px = _VP_CAUCHY_PX * 2.0 ** max(0, int(np.ceil(np.log2(max(hgt, wid) / _SEGMENT_IMAGE_PX))))
+    cauchy_px = _VP_CAUCHY_PX * 2.0 ** _first_level_of(shape)
     out = []
     for robust in ((False, True) if kind in _ROBUST_VP_KINDS else (False,)):
         points = _vanishing_points(lines, mid, d, length_px, tol, f, robust_rng if robust else rng,
@@ -183,15 +184,13 @@ def _meeting_point(lines: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 # A family's robust vanishing point (_robust_vanishing_point) weighs each segment by
 # Cauchy's function of its endpoints' distance from the lines through the point, at
-# _VP_CAUCHY_PX (px of the level the segments are found at: the image at most
-# _SEGMENT_IMAGE_PX wide, as _first_level picks it), over _VP_ROUNDS rounds. On the
-# suites' tile renders it puts the lines through the vanishing points within 0.1-0.4
-# degrees where the plain point is degrees off (a rug's border, the reflections of
-# ceiling lights, both along a family for a while); on parquet's orientation image it
-# finds fewer corners (05-parquet-moderate of seed 0: 570 -> 333), so the gray image
-# alone gets it.
+# _VP_CAUCHY_PX (px of the level the segments are found at, _first_level_of), over
+# _VP_ROUNDS rounds. On the suites' tile renders it puts the lines through the
+# vanishing points within 0.1-0.4 degrees where the plain point is degrees off (a rug's
+# border, the reflections of ceiling lights, both along a family for a while); on
+# parquet's orientation image it finds fewer corners (05-parquet-moderate of seed 0:
+# 570 -> 333), so the gray image alone gets it.
 _VP_CAUCHY_PX = 1.0
-_SEGMENT_IMAGE_PX = 1024.0
 _VP_ROUNDS = 20
 _ROBUST_VP_KINDS = ("gray",)
 
