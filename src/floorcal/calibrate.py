@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._hull import convex_hull_indices
 from .corners import GridCorners, detect_grid
 from .errors import DegenerateGeometryError, InputError
 from .exact import four_point_map
@@ -263,9 +264,7 @@ def _quadruples(m: int) -> np.ndarray:
 
 def _hull(image_pq: np.ndarray) -> np.ndarray:
     """Indices of the convex hull's vertices, counter-clockwise from the lowest index."""
-    from scipy.spatial import ConvexHull
-
-    hull = ConvexHull(image_pq).vertices
+    hull = convex_hull_indices(image_pq)
     return np.roll(hull, -int(np.argmin(hull)))
 
 

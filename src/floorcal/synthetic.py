@@ -66,6 +66,7 @@ from pathlib import Path
 import numpy as np
 
 from ._arrays import as_positive
+from ._hull import convex_hull_indices
 from .errors import InputError
 from .projective import ProjectiveMap
 from .units import METRES_PER_UNIT, check_unit
@@ -471,26 +472,6 @@ def _image_line(Hi, line_plane) -> np.ndarray:
     """
     line = Hi.T @ np.asarray(line_plane, dtype=float)
     return line / np.hypot(line[0], line[1])
-
-
-def _convex_hull(points) -> np.ndarray:
-    """Vertices of the convex hull of (N, 2) points, in order (Andrew's monotone chain)."""
-    pts = sorted(map(tuple, np.asarray(points, dtype=float)))
-    if len(pts) < 3:
-        return np.array(pts)
-
-    def half(seq):
-        chain = []
-        for pt in seq:
-            while len(chain) >= 2:
-                (ax, ay), (bx, by) = chain[-2], chain[-1]
-                if (bx - ax) * (pt[1] - ay) - (by - ay) * (pt[0] - ax) > 0:
-                    break
-                chain.pop()
-            chain.append(pt)
-        return chain[:-1]
-
-    return np.array(half(pts) + half(reversed(pts)))
 
 
 def _polygon_edges(poly) -> np.ndarray:
@@ -1097,7 +1078,8 @@ def _prism(camera: Camera, footprint, z0: float, z1: float, colour, shade: float
             points.append(a + (b - a) * (da - near) / (da - db))
     if len(points) < 3:
         return None
-    hull = _convex_hull(camera.project(np.array(points)))
+    projected = camera.project(np.array(points))
+    hull = projected[convex_hull_indices(projected)]
     if len(hull) < 3:
         return None
     centre = np.array([*footprint.mean(axis=0), 0.5 * (z0 + z1)])
