@@ -25,3 +25,15 @@ def test_same_vertices_in_the_same_order_as_qhull(seed):
 
 def test_fewer_than_three_points():
     assert convex_hull_indices(np.array([[1.0, 2.0], [0.0, 5.0]])).tolist() == [1, 0]
+
+
+def test_rows_of_a_noise_free_lattice_in_perspective_are_edges():
+    # Collinear up to rounding: Qhull's tolerance merges them, and so must the hull.
+    from floorcal.projective import ProjectiveMap
+
+    i, j = np.meshgrid(np.arange(6.0), np.arange(5.0), indexing="ij")
+    H = np.array([[40.0, 5.0, 100.0], [3.0, -30.0, 400.0], [0.0005, 0.004, 1.0]])
+    points = ProjectiveMap.from_matrix(H).to_image(np.column_stack([i.ravel(), j.ravel()]))
+    corners = {0, 4, 25, 29}  # (0, 0), (0, 4), (5, 0), (5, 4)
+    assert set(convex_hull_indices(points).tolist()) == corners
+    assert set(ConvexHull(points).vertices.tolist()) == corners

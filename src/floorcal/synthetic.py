@@ -1079,7 +1079,9 @@ def _prism(camera: Camera, footprint, z0: float, z1: float, colour, shade: float
     if len(points) < 3:
         return None
     projected = camera.project(np.array(points))
-    hull = projected[convex_hull_indices(projected)]
+    # (Without a tolerance: the suite was rendered so, and a vertex more on an edge draws
+    # the same outline.)
+    hull = projected[convex_hull_indices(projected, collinear=0.0)]
     if len(hull) < 3:
         return None
     centre = np.array([*footprint.mean(axis=0), 0.5 * (z0 + z1)])
