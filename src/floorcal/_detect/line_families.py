@@ -285,15 +285,16 @@ def _family_fit(v, h, mid, length_px, f) -> list:
     # Lines: segments within _MERGE_LINES_PX across the family are one.
     order = np.argsort(u)
     U, W, S = [], [], []
-    for k in order:
-        if U and u[k] - U[-1][-1] < _MERGE_LINES_PX * max(per_px[k], S[-1]):
-            U[-1].append(u[k])
-            W[-1].append(length_px[k])
-            S[-1] = min(S[-1], per_px[k])
+    # (On Python floats: the same arithmetic, without numpy's per-element cost.)
+    for uk, wk, sk in zip(u[order].tolist(), length_px[order].tolist(), per_px[order].tolist()):
+        if U and uk - U[-1][-1] < _MERGE_LINES_PX * max(sk, S[-1]):
+            U[-1].append(uk)
+            W[-1].append(wk)
+            S[-1] = min(S[-1], sk)
         else:
-            U.append([u[k]])
-            W.append([length_px[k]])
-            S.append(per_px[k])
+            U.append([uk])
+            W.append([wk])
+            S.append(sk)
     if len(U) < MIN_LINES:
         return []
     U = np.array([np.average(x, weights=y) for x, y in zip(U, W)])
@@ -375,10 +376,11 @@ def _line_map_fit(U, W, S, T, phase):
         ks, starts = np.unique(k[sel], return_index=True)
         if len(ks) < MIN_LINES:
             return None
-        groups = np.split(sel, starts[1:])
-        Uk = np.array([np.average(U[g], weights=W[g]) for g in groups])
-        Wk = np.array([W[g].sum() for g in groups])
-        Sk = np.array([S[g].min() for g in groups])
+        # Per k (reduceat over the runs of sel): the weighted mean position, the
+        # weight, the finest u per px.
+        Wk = np.add.reduceat(W[sel], starts)
+        Uk = np.add.reduceat(U[sel] * W[sel], starts) / Wk
+        Sk = np.minimum.reduceat(S[sel], starts)
         rows = np.column_stack([ks, Uk])
         # Linear in (a1, c1, a): u (a k + 1) = a1 k + c1, weighted by length / px size.
         w = np.sqrt(Wk) / Sk
