@@ -116,7 +116,8 @@ def chance95(truth, floor_xy, covariance, stated, pq, xy_true, bound, simulation
         fit = fit_points(floor_xy, noisy, sigma_px=stated, loss="cauchy", estimate_scale=True, rng=rng)
         error = np.linalg.norm(fit.map.to_floor(pq) - xy_true, axis=1)
         ratios.append(np.sqrt(np.mean(error**2)) / bound)
-    return float(np.percentile(ratios, 95))
+    # A simulated fit that sees a pixel beyond its horizon (error NaN) counts as the worst.
+    return float(np.percentile(np.nan_to_num(ratios, nan=np.inf), 95, method="higher"))
 
 
 def photograph(truth, corners, calibration, pq, xy_true):
