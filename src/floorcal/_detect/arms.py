@@ -4,6 +4,8 @@ it, the line search that brings a corner within reach, and the lines' presence.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .image import _Feature, _final_level, _sample
@@ -305,7 +307,6 @@ def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, rea
     pad = int(np.ceil(3.0 * max(sigmas) / step_px))
     grid = np.arange(-(nd + pad), nd + pad + 1) * step_px  # across, level px
     frac_t = np.linspace(0.0, 1.0, _ARM_ALONG)
-    k = np.arange(-pad, pad + 1) * step_px
     out = np.zeros((n, 2, 2, len(sigmas), 2 * nd + 1))
     structure = np.zeros_like(out)
     floor = np.zeros(len(sigmas))
@@ -328,37 +329,53 @@ def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, rea
         outside = (count < _ARM_ALONG / 2).astype(np.float32)
         flat = v.reshape(2 * n, -1).astype(np.float32)
         for b, sigma in enumerate(sigmas):
-            g = np.exp(-0.5 * (k / sigma) ** 2)
-            g /= g.sum()
-            d1 = cv2.filter2D(flat, -1, (-k / sigma**2 * g)[None, ::-1].astype(np.float32),
-                              borderType=cv2.BORDER_REPLICATE).reshape(n, 2, -1)
-            k1 = -k / sigma**2 * g
+            k1_f32, k2_f32, floor1, floor2, reach_kernel = _profile_kernels(sigma, pad, step_px)
+            d1 = cv2.filter2D(flat, -1, k1_f32, borderType=cv2.BORDER_REPLICATE).reshape(n, 2, -1)
             if ridge:
                 # Scale-normalized second derivative (Lindeberg's ridge strength, gamma
                 # 3/4): a wide grout line answers at its centre, at its own scale. Less
                 # the first derivative at the same scale: an edge's flanks (a wall's
                 # foot, a rug's border) answer to the second derivative as well, but a
                 # ridge's centre has no slope.
-                k2 = (k**2 / sigma**4 - 1.0 / sigma**2) * g
-                d2 = cv2.filter2D(flat, -1, k2[None, ::-1].astype(np.float32),
-                                  borderType=cv2.BORDER_REPLICATE).reshape(n, 2, -1)
+                d2 = cv2.filter2D(flat, -1, k2_f32, borderType=cv2.BORDER_REPLICATE).reshape(n, 2, -1)
                 r = np.sign(d2) * np.maximum(np.abs(d2) * sigma**1.5 - np.abs(d1) * sigma**0.5, 0.0)
                 st = np.abs(d2) * sigma**1.5 + np.abs(d1) * sigma**0.5
                 # What the pixel noise alone gives (mean |.| of a Gaussian of that
                 # standard deviation, the profile averaged over _ARM_ALONG samples).
-                floor[b] = 0.8 * (np.linalg.norm(k2) * sigma**1.5 + np.linalg.norm(k1) * sigma**0.5)
+                floor[b] = floor2
             else:
                 r = st = np.abs(d1)
-                floor[b] = 0.8 * np.linalg.norm(k1)
+                floor[b] = floor1
             # No response where the filter reaches beyond the frame (the border's
             # replicated pixels make edges of their own).
-            reach_out = cv2.dilate(outside.reshape(2 * n, -1), np.ones((1, 2 * int(np.ceil(3 * sigma / step_px)) + 1),
-                                                                        np.uint8)).reshape(n, 2, -1) > 0
+            reach_out = cv2.dilate(outside.reshape(2 * n, -1), reach_kernel).reshape(n, 2, -1) > 0
             r = np.where(reach_out, 0.0, r)
             out[:, family, :, b] = r[:, :, pad:pad + 2 * nd + 1]
             structure[:, family, :, b] = st[:, :, pad:pad + 2 * nd + 1]
     floor *= feat.noise(level) / np.sqrt(_ARM_ALONG)
     return out, np.arange(-nd, nd + 1) * step_px, across, structure, floor
+
+
+@functools.lru_cache(maxsize=None)
+def _profile_kernels(sigma: float, pad: int, step_px: float):
+    """_line_profiles' filters at scale `sigma` (level px) over offsets of +-`pad` steps of
+    `step_px`: the first and second derivative of the normalized Gaussian, reversed for
+    cv2.filter2D (1, 2 pad + 1) float32; the noise floor of the edge response (first
+    derivative) and of the ridge response; and the dilation kernel (1, K) uint8 of the
+    filter's reach. The same for every call: made once (read-only)."""
+    k = np.arange(-pad, pad + 1) * step_px
+    g = np.exp(-0.5 * (k / sigma) ** 2)
+    g /= g.sum()
+    k1 = -k / sigma**2 * g
+    k2 = (k**2 / sigma**4 - 1.0 / sigma**2) * g
+    k1_f32 = (-k / sigma**2 * g)[None, ::-1].astype(np.float32)
+    k2_f32 = k2[None, ::-1].astype(np.float32)
+    floor1 = 0.8 * np.linalg.norm(k1)
+    floor2 = 0.8 * (np.linalg.norm(k2) * sigma**1.5 + np.linalg.norm(k1) * sigma**0.5)
+    reach_kernel = np.ones((1, 2 * int(np.ceil(3 * sigma / step_px)) + 1), np.uint8)
+    for a in (k1_f32, k2_f32, reach_kernel):
+        a.flags.writeable = False
+    return k1_f32, k2_f32, floor1, floor2, reach_kernel
 
 
 def _search_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, level: int, reach_px: float,

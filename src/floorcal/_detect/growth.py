@@ -271,14 +271,17 @@ _MAX_HYPOTHESES = 4
 _HYPOTHESIS_UNCERTAINTY_CELLS = 0.04
 
 
-def _x_corner_candidate(pyr: _Pyramid, cand: _Candidates, c: int, dirs: np.ndarray) -> bool:
-    """Whether candidate c is an X-corner of a printed board in the plain gray image
-    (_x_corners, on a cell of _BOARD_PROBE_PX level px along its two line directions)."""
-    H = np.eye(3)
-    size = _BOARD_PROBE_PX * 2.0 ** cand.level[c]
-    H[:2, 0], H[:2, 1], H[:2, 2] = dirs[0] * size, dirs[1] * size, cand.pq[c]
-    passing, step = _x_corners(pyr, H, np.zeros((1, 2)), with_step=True)
-    return bool(passing[0] and step[0] >= _BOARD_STEP)
+def _x_corner_candidates(pyr: _Pyramid, cand: _Candidates, cs: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Whether each of candidates `cs` (K,) is an X-corner of a printed board in the
+    plain gray image (_x_corners, on a cell of _BOARD_PROBE_PX level px along its two
+    line directions `dirs` (K, 2, 2)), as a (K,) bool array: in one batch (each
+    candidate's test depends on it alone)."""
+    H = np.zeros((len(cs), 3, 3))
+    size = _BOARD_PROBE_PX * 2.0 ** cand.level[cs]
+    H[:, :2, 0], H[:, :2, 1], H[:, :2, 2] = dirs[:, 0] * size[:, None], dirs[:, 1] * size[:, None], cand.pq[cs]
+    H[:, 2, 2] = 1.0
+    passing, step = _x_corners(pyr, H, np.zeros((len(cs), 2)), with_step=True)
+    return passing & (step >= _BOARD_STEP)
 
 
 # A candidate is probed for a board's X-corner over cells of this size (px of its level).
@@ -315,14 +318,19 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
 
     cand, by_level, ranked = candidates((0,))
     tried_candidates = set()
-    _cached_directions(features["gray"], cand, ranked[:_BOARD_CANDIDATES])  # in one batch
+    board = ranked[:_BOARD_CANDIDATES]
+    board_dirs = _cached_directions(features["gray"], cand, board)  # in one batch
+    # (Their X-corner tests too, for those with line directions.)
+    has_dirs = ~np.isnan(board_dirs).any(axis=(1, 2))
+    x_corner = dict(zip(board[has_dirs].tolist(), _x_corner_candidates(
+        pyr, cand, board[has_dirs], board_dirs[has_dirs]).tolist() if has_dirs.any() else []))
     for c in [int(k) for k in ranked][:_BOARD_CANDIDATES]:
         if search.done():
             break
         tried_candidates.add(("gray", int(cand.level[c]), *np.round(cand.pq[c]).astype(int)))
         if search.covered(cand.pq[c]) or np.isnan(_cached_directions(features["gray"], cand, c)).any():
             continue
-        if not _x_corner_candidate(pyr, cand, c, _cached_directions(features["gray"], cand, c)):
+        if not x_corner[c]:
             continue  # not a board's X-corner itself: no board seed around it
         search.tried += 1
         seed = _seed_rays(features["gray"], cand, by_level, c, settings, board_only=True)

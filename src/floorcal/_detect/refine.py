@@ -148,14 +148,13 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
                     project = np.linalg.eigh(cov)[1][:, :, -1]  # (m, C)
                 # (Value, d/dp, d/dq, each C channels: (m, K, 3 C) is (m, K, 3, C).)
                 pr = project[:, None, None, :]
-                sp = (sp.reshape(m, K, 3, C) * pr).sum(-1)
-                sm = (sm.reshape(m, K, 3, C) * pr).sum(-1)
+                sp, sm = _projected(sp.reshape(m, K, 3, C), pr), _projected(sm.reshape(m, K, 3, C), pr)
             # d r / d x: image gradients pulled back through the homography.
             rows[..., 0] = (sp[..., 1] * Jp[..., 0, 0] + sp[..., 2] * Jp[..., 1, 0]
                             - sm[..., 1] * Jm[..., 0, 0] - sm[..., 2] * Jm[..., 1, 0])
             rows[..., 1] = (sp[..., 1] * Jp[..., 0, 1] + sp[..., 2] * Jp[..., 1, 1]
                             - sm[..., 1] * Jm[..., 0, 1] - sm[..., 2] * Jm[..., 1, 1])
-            e = sp[..., 0] - sm[..., 0] + (rows[..., 2:] * theta[:, None, 2:]).sum(axis=2)
+            e = sp[..., 0] - sm[..., 0] + _row_sum(rows, theta, 2)
             w = weight[None, :] * inside
             if it > 0:
                 # Tukey's biweight on the residuals, scaled by their robust spread and
@@ -193,6 +192,25 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         out.crossing[idx] = ratio / np.maximum(expected_ratio[idx], 1e-3)
         out.valid[idx] = inside.mean(axis=1)
         out.ok[idx] = np.isfinite(xl).all(axis=1) & (det > 0) & np.isfinite(cov).all(axis=(1, 2))
+    return out
+
+
+def _projected(samples: np.ndarray, project: np.ndarray) -> np.ndarray:
+    """(samples * project).sum(-1) of samples (m, K, 3, C) and project (m, 1, 1, C),
+    channel by channel: the same sums in the same order, without the (m, K, 3, C)
+    products and the reduction over their short last axis (several times faster)."""
+    out = samples[..., 0] * project[..., 0]
+    for c in range(1, samples.shape[-1]):
+        out = out + samples[..., c] * project[..., c]
+    return out
+
+
+def _row_sum(rows: np.ndarray, theta: np.ndarray, first: int) -> np.ndarray:
+    """(rows[..., first:] * theta[:, None, first:]).sum(axis=2) of rows (m, K, q) and
+    theta (m, q), column by column (the same sums in the same order, faster)."""
+    out = rows[..., first] * theta[:, None, first]
+    for c in range(first + 1, rows.shape[2]):
+        out += rows[..., c] * theta[:, None, c]
     return out
 
 
