@@ -310,7 +310,16 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
         # seed that verifies has all nine, most that fail have under _SEED_COARSE_MIN.
         passing = _local_tests(ref if feat.model == "point" else replace(ref, lines=np.full(len(x1), np.inf)),
                                x1, settings)
-        return int((passing | (ref.valid < settings.min_valid)).sum()) >= _SEED_COARSE_MIN
+        if int((passing | (ref.valid < settings.min_valid)).sum()) < _SEED_COARSE_MIN:
+            return False
+        if feat.model == "point":
+            return True
+        # The arms models: eight nodes must show both lines at the end (the gray image's
+        # lines of a parquet's block seams are steps, not ridges, and most of their seeds
+        # pass every other test); at the coarse positions already, they show at least
+        # _SEED_COARSE_PRESENCE of that.
+        shown = _line_presence(feat, H, ref.x).min(axis=1)
+        return int((shown >= _SEED_COARSE_PRESENCE * _MIN_PRESENCE).sum()) >= 8
 
     ref2 = _refine_fine(feat, H, x1, uncertainty_px=first_uncertainty_cells * cell, final_level=final,
                         presence=False, coarse_test=hopeful)
@@ -374,6 +383,13 @@ _FAINT_SNR = 0.75
 # A seed's refinement goes on past its coarsest level only with this many of its nine
 # nodes passing there (or out of the frame): eight must pass at the end.
 _SEED_COARSE_MIN = 6
+# ... and, for the arms models, with eight of its nodes' lines showing at least this
+# fraction of _MIN_PRESENCE there (at the coarse positions, at the finest level). On the
+# three suites (seeds 0, 1, 2) the eighth strongest node of every seed that passes the
+# presence test at the end shows 1.6 or more at the coarse positions (3.0 or more at the
+# fine ones); 80 % of the seeds that pass the other coarse tests but fail later show
+# under 1.0 (the gray image's block seams of parquet, periods that are off on tiles).
+_SEED_COARSE_PRESENCE = 0.4
 # Lines midway between a seed's show at most this fraction of its own lines' presence
 # (a tile's own pattern may show there, faintly; another grout line shows as strongly).
 _MIDLINE_RATIO = 0.3
