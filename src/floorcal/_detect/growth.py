@@ -126,8 +126,10 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
     contrasts, asymmetries = list(first.contrast), list(first.asymmetry)
     # How far refinement moved the predictions lately (px): sets the coarsest level.
     moves = [0.5]
-    patches, mask = _patches(feat, seed.H, seed.ij.astype(float))
-    correlations = list(_correlate(patches, mask, templates.get(seed.ij.sum(axis=1) % 2)))
+    correlations = [1.0] * len(seed.ij)  # (the arms models' corners are not compared to a template)
+    if feat.model == "point":
+        patches, mask = _patches(feat, seed.H, seed.ij.astype(float))
+        correlations = list(_correlate(patches, mask, templates.get(seed.ij.sum(axis=1) % 2)))
     rounds = 0
     while rounds < max_rounds:
         rounds += 1

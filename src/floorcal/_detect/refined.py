@@ -189,10 +189,15 @@ def _pixel_sandwich(w, e, rows, Ainv, plus, minus, sign, taps, npar):
         wp = [b[:, :K].ravel()[near] for b in bw]
         wm = [b[:, K:].ravel()[near] for b in bw]
         cross = np.zeros(len(near))
+        # The correlation along each axis of two of their pixels, by the difference of
+        # the pixels' offsets (-1, 0 or 1; the lags are integers: the same as from the
+        # pixels themselves).
+        d = ip - im_
+        tx = {s: tab[np.minimum(np.abs(d[:, 0] + s), 3)] for s in (-1, 0, 1)}
+        ty = {s: tab[np.minimum(np.abs(d[:, 1] + s), 3)] for s in (-1, 0, 1)}
         for (ax, ay), ba in zip(offs, wp):
             for (bx, by), bb in zip(offs, wm):
-                lag = np.minimum(np.abs(ip + (ax, ay) - im_ - (bx, by)), 3)
-                cross += ba * bb * tab[lag[:, 0]] * tab[lag[:, 1]]
+                cross += ba * bb * tx[ax - bx] * ty[ay - by]
         q.reshape(-1)[near] -= 2.0 * float(sign) * cross
     wsum = w.sum(axis=1)
     k_eff = wsum**2 / np.maximum((w**2).sum(axis=1), 1e-30)

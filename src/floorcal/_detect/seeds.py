@@ -332,9 +332,16 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
         if _local_tests(replace(ref2, lines=np.full(len(x1), np.inf)), x1, settings).sum() < 8:
             return None
         ref2.lines = _line_presence(feat, H, ref2.x).min(axis=1)
-    if _local_tests(ref2, x1, settings).sum() < 8:
+    first_ok = _local_tests(ref2, x1, settings)
+    if first_ok.sum() < 8:
         return None
     H = _fit_homography(_SEED_IJ, ref2.pq)
+    if feat.model == "point":
+        # The point model's lines must stand out at the end (settings.min_line_contrast,
+        # below): on this homography already, by _SEED_FIRST_LINE_CONTRAST of that.
+        e = _line_energy(feat, H, _SEED_IJ[first_ok]).sum(axis=0)
+        if (e[:, 0] / np.maximum(e[:, 1], 1e-30)).min() < _SEED_FIRST_LINE_CONTRAST * settings.min_line_contrast:
+            return None
     ref2 = _refine_fine(feat, H, x1, uncertainty_px=0.02 * cell, final_level=final)
     ok2 = _local_tests(ref2, x1, settings)
     # All nine, or eight when the ninth is out of the frame (or faint, if it may fail).
@@ -390,6 +397,12 @@ _SEED_COARSE_MIN = 6
 # fine ones); 80 % of the seeds that pass the other coarse tests but fail later show
 # under 1.0 (the gray image's block seams of parquet, periods that are off on tiles).
 _SEED_COARSE_PRESENCE = 0.4
+# A point-model seed is refined again only if, on the homography of its first
+# refinement, its lines' contrast (_line_energy) reaches this fraction of
+# settings.min_line_contrast at the nodes that passed. On the three suites every seed
+# that verifies has 2.1 or more of it there (checkerboards; parquet 7 or more); half the
+# parquet seeds refined again that fail later have under 1.
+_SEED_FIRST_LINE_CONTRAST = 0.5
 # Lines midway between a seed's show at most this fraction of its own lines' presence
 # (a tile's own pattern may show there, faintly; another grout line shows as strongly).
 _MIDLINE_RATIO = 0.3
