@@ -682,3 +682,124 @@ def test_lattice_orientation_in_blocks_is_the_whole_image_computation(parquet, m
     assert strong.sum() >= 20
     agree = np.mean(np.sign(value[strong]) == np.sign(value[strong][0]) * parity[strong] * parity[strong][0])
     assert agree >= 0.9
+
+
+def test_vp_angle_is_the_plain_formula_and_the_sine_of_the_angle():
+    """_vp_angle (coordinates apart, in place) against the (K, N, 2) formula it
+    replaces, bit for bit, and against the angle between each segment and the
+    direction from its midpoint to the point."""
+    from floorcal._detect.line_families import _vp_angle
+
+    rng = np.random.default_rng(7)
+    v = rng.normal(size=(30, 3))
+    mid = rng.normal(size=(40, 2))
+    a = rng.uniform(0, np.pi, 40)
+    d = np.column_stack([np.cos(a), np.sin(a)])
+    u = v[:, None, :2] - mid[None] * v[:, None, 2:3]
+    plain = np.abs(u[..., 0] * d[None, :, 1] - u[..., 1] * d[None, :, 0]) / np.maximum(np.linalg.norm(u, axis=2), 1e-300)
+    got = _vp_angle(v, mid, d)
+    assert np.array_equal(got, plain)
+    # The point's direction from the midpoint (sign of v[2] irrelevant: a sine of a line angle).
+    to = v[:, None, :2] / v[:, None, 2:3] - mid[None]
+    angle = np.arctan2(to[..., 1], to[..., 0]) - a[None]
+    np.testing.assert_allclose(got, np.abs(np.sin(angle)), atol=1e-12)
+
+
+def test_profile_kernels_are_the_gaussian_derivatives():
+    """_line_profiles' cached filters: the first derivative of the unit Gaussian (sum
+    0, first moment 1), the second derivative (sum 0, second moment 2), both truncated at
+    the largest scale's 3 sigmas (the largest scale loses a few % of its moments), the
+    same bits as made in place, and the noise floors from their norms."""
+    from floorcal._detect.arms import _profile_kernels
+
+    for sigma in (1.0, 2.0, 3.0):
+        pad = int(np.ceil(3.0 * 3.0 / 0.5))
+        k1, k2, floor1, floor2, reach = _profile_kernels(sigma, pad, 0.5)
+        assert _profile_kernels(sigma, pad, 0.5)[0] is k1 and not k1.flags.writeable
+        k = np.arange(-pad, pad + 1) * 0.5
+        g = np.exp(-0.5 * (k / sigma) ** 2)
+        g /= g.sum()
+        assert np.array_equal(k1, (-k / sigma**2 * g)[None, ::-1].astype(np.float32))
+        # (Reversed for cv2.filter2D: k1[0, i] is the filter at offset k[i].)
+        taps1, taps2 = k1[0].astype(float), k2[0].astype(float)
+        tol = 1e-3 if sigma < 3.0 else 0.15  # (truncation)
+        assert abs(taps1.sum()) < 1e-6 and abs((taps1 * k).sum() - 1.0) < tol
+        assert abs(taps2.sum()) < tol and abs((taps2 * k**2).sum() - 2.0) < 2 * tol
+        assert floor1 == pytest.approx(0.8 * np.linalg.norm(taps1), rel=1e-6)
+        assert reach.shape == (1, 2 * int(np.ceil(3 * sigma / 0.5)) + 1)
+
+
+def test_point_model_sums_are_the_plain_sums():
+    """_projected and _row_sum (channel by channel) give the reductions they replace bit
+    for bit, on values spread over many orders of magnitude."""
+    from floorcal._detect.refine import _projected, _row_sum
+
+    rng = np.random.default_rng(3)
+    samples = (rng.normal(size=(9, 50, 3, 2)) * np.exp(4 * rng.normal(size=(9, 50, 3, 2)))).astype(np.float32)
+    project = rng.normal(size=(9, 1, 1, 2))
+    assert np.array_equal(_projected(samples, project), (samples * project).sum(-1))
+    rows = rng.normal(size=(9, 50, 6)) * np.exp(4 * rng.normal(size=(9, 50, 6)))
+    theta = rng.normal(size=(9, 6))
+    assert np.array_equal(_row_sum(rows, theta, 2), (rows[..., 2:] * theta[:, None, 2:]).sum(axis=2))
+
+
+def test_board_candidates_x_corner_tests_in_one_batch(checkerboard):
+    """The board stage's X-corner tests of the strongest saddles in one batch are each
+    candidate's test alone, and the board's corners among them pass."""
+    from floorcal._detect.growth import _x_corner_candidates
+    from floorcal._detect.image import _Feature, _Pyramid, _load_gray, _noise_sigma
+    from floorcal._detect.seeds import _candidates, _cached_directions
+
+    gray, _, _ = _load_gray(checkerboard.image)
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    cand = _candidates(pyr, 0, 4, per_level=200, kinds=(0,))
+    ranked = np.lexsort((-cand.level, cand.rank))[:30]
+    dirs = _cached_directions(_Feature(pyr, "gray"), cand, ranked)
+    has = ~np.isnan(dirs).any(axis=(1, 2))
+    batch = _x_corner_candidates(pyr, cand, ranked[has], dirs[has])
+    alone = [bool(_x_corner_candidates(pyr, cand, ranked[has][k:k + 1], dirs[has][k:k + 1])[0])
+             for k in range(has.sum())]
+    assert batch.tolist() == alone
+    # Candidates within 1.5 px of a true corner of the board are X-corners.
+    near = np.min(np.linalg.norm(cand.pq[ranked[has]][:, None] - checkerboard.corners_pq[None], axis=2), axis=1) < 1.5
+    assert near.sum() >= 10 and batch[near].mean() >= 0.9
+
+
+def test_seed_pretests_refuse_block_seams_early_and_keep_true_seeds(tiles, parquet, monkeypatch):
+    """The seeds' cheap tests before the finer refinements: a parquet's block seams in the
+    gray image, taken for grout lines, stop at the coarse level (one refinement level,
+    no line presence at the end); a true tile seed and a true parquet seed on the grain
+    still verify."""
+    import floorcal._detect.seeds as seeds
+    from floorcal._detect.corner_tests import _Settings
+    from floorcal._detect.image import _Feature, _Pyramid, _load_gray, _noise_sigma
+    from floorcal._detect.lattice_map import _translated
+
+    def setup(r):
+        gray, _, _ = _load_gray(r.image)
+        pyr = _Pyramid(gray, _noise_sigma(gray))
+        H = r.floor_map.as_matrix() @ np.diag([r.spacing, r.spacing, 1.0])
+        node = r.corners_ij[np.argmin(np.linalg.norm(r.corners_pq - [320.0, 300.0], axis=1))]
+        return pyr, _translated(H, node)
+
+    settings = _Settings()
+    pyr, H = setup(parquet)
+    calls = []
+    refine_fine = seeds._refine_fine
+
+
+    def recorded(*a, **k):
+        out = refine_fine(*a, **k)
+        calls.append(out is None)
+        return out
+
+    monkeypatch.setattr(seeds, "_refine_fine", recorded)
+    gray_ridge = _Feature(pyr, "gray").with_model("ridge")
+    assert seeds._verify_seed(gray_ridge, H, settings, first_uncertainty_cells=0.04) is None
+    # Its nodes pass the other coarse tests (they did refine on, before the presence
+    # there); the coarse test says no: the refinement stopped there.
+    assert calls == [True]
+    assert seeds._verify_seed(_Feature(pyr, "orientation"), H, settings, first_uncertainty_cells=0.04) is not None
+    pyr, H = setup(tiles)
+    assert seeds._verify_seed(_Feature(pyr, "gray").with_model("ridge"), H, settings,
+                              first_uncertainty_cells=0.04) is not None
