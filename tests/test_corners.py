@@ -239,6 +239,23 @@ def test_held_out_scenes_that_once_failed(seed, scene, min_found):
     assert s["found"] >= min_found
 
 
+def test_parquet_photo_whose_grain_stalls_grows_on_the_gray_image():
+    # Another photo of a held-out scene (seed 2), with the noise bench_calibrate gives its
+    # second photo: the lattice grown on the grain stopped at a change of light (146
+    # corners, 0.261 of the visible found); grown again from its seed on the gray
+    # image's block corners, 0.660.
+    from floorcal.synthetic import scene_suite
+
+    kwargs = dict(scene_suite(60, seed=2))["41-parquet-moderate"]
+    truth = render(**kwargs)
+    photo = render(**kwargs, noise_seed=1000 * kwargs["seed"] + 1)
+    corners = detect_grid(photo.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, truth)
+    assert corners.kind == "parquet"
+    assert s["wrong"] == 0
+    assert s["found"] >= 0.6
+
+
 # Tile corners within this of the exact image of their lattice point (px): the row at
 # the skirting's foot of 52-tiles-moderate was up to 1.6 px off (RMS 0.44 px over all),
 # when the line search took the bright strip between the last grout line and the

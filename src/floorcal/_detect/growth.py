@@ -233,10 +233,14 @@ def _hypotheses(pyr: _Pyramid, first: int, kind: str, rng, orientation: _Feature
 
 
 class _Search:
-    """The lattices grown so far, and the best."""
+    """The lattices grown so far, and the best. A seed on the grain (`orientation`
+    feature) grows a second time on the plain gray image (`gray`, point model): the
+    grain's field stalls where the light or the slats' sheen changes, and the blocks'
+    corners in the gray image often carry the lattice on (seed 2's 41-parquet-moderate,
+    photo 1: 146 corners on the grain, 348 on the gray image). The larger is kept."""
 
-    def __init__(self, pyr, shape, settings):
-        self.pyr, self.shape, self.settings = pyr, shape, settings
+    def __init__(self, pyr, shape, settings, gray: _Feature):
+        self.pyr, self.shape, self.settings, self.gray = pyr, shape, settings, gray
         self.best: _Lattice | None = None
         self.grown = 0
         self.tried = 0
@@ -249,14 +253,19 @@ class _Search:
         return bool((np.abs(u - self.best.ij).sum(axis=1) <= 1).any())
 
     def grow(self, feat: _Feature, seed: _Seed) -> None:
+        self._grow(feat, seed)
+        if feat.kind == "orientation":
+            self._grow(self.gray, _Seed(seed.ij, seed.pq, seed.H, _Templates()), measure=True)
+        self.grown += 1
+
+    def _grow(self, feat: _Feature, seed: _Seed, measure: bool = False) -> None:
         growing = feat.with_lattice(seed.H)
-        if growing is not feat:
-            # Re-measure the seed in the lattice frame it defines.
+        if measure or growing is not feat:
+            # Re-measure the seed on the feature (in the lattice frame it defines).
             patches, _ = _patches(growing, seed.H, seed.ij.astype(float))
             seed.templates = _Templates()
             seed.templates.add(patches, seed.ij.sum(axis=1) % 2)
         grid, rounds = _grow(growing, self.shape, seed, self.settings)
-        self.grown += 1
         ij, pq = grid.accepted()
         if self.best is None or len(ij) > len(self.best.ij):
             self.best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates,
@@ -301,7 +310,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     # The grain is measured at the candidates' finest level: finer levels of a 12 MP photo
     # would cost more than they show.
     features = {"gray": _Feature(pyr, "gray"), "orientation": _Feature(pyr, "orientation", base=first)}
-    search = _Search(pyr, gray.shape, settings)
+    search = _Search(pyr, gray.shape, settings, features["gray"])
     rng = np.random.default_rng(0)
     diagnostics["hypotheses"] = 0
     diagnostics["candidates"] = 0
