@@ -28,6 +28,12 @@ cv2.findChessboardCorners followed by cv2.cornerSubPix. For every image and meth
 - rms: the RMS pixel error of the correct detections;
 - time per image (median of --repeats runs for floorcal; one run for OpenCV).
 
+With --photos K, each scene is photographed K times, the first as rendered and the
+others with new sensor noise (render(..., noise_seed=1000 * seed + k), as
+bench_calibrate does; a noise-free render once): every photo is a row, and the totals
+are over all photos. One draw of the noise can make a scene look easier or harder than
+it is.
+
 OpenCV's detectors need the inner-corner count of a board. For printed boards the true
 count is given (a user knows their board). A floor has no board size: the sizes tried
 are the largest rectangle of lattice corners fully visible in the truth, then 7x5, 5x4,
@@ -239,6 +245,55 @@ def run_floorcal(image, repeats=1):
     return result, error, float(np.median(times))
 
 
+def run_photo(image, r, row, geometric, integrated, repeats):
+    """Score floorcal and OpenCV's two detectors on one photo of render r (row: the
+    scene's record, completed and returned); prints one line."""
+    import cv2
+
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    result, error, seconds = run_floorcal(image, repeats)
+    if result is None:
+        fc = {"found": 0.0 if r.has_lattice else None, "detected": 0, "wrong": 0, "wrong_index": 0,
+              "rms_px": None, "refused": True, "message": error,
+              "found_geometric": 0.0 if r.has_lattice else None,
+              "found_integrated": 0.0 if r.has_lattice else None}
+    else:
+        fc = score(result.grid_ij, result.image_pq, r) if r.has_lattice else {
+            "found": None, "detected": len(result), "wrong": len(result), "rms_px": None}
+        if r.has_lattice:
+            fc["found_geometric"] = score(result.grid_ij, result.image_pq, r, geometric)["found"]
+            fc["found_integrated"] = score(result.grid_ij, result.image_pq, r, integrated)["found"]
+        fc["refused"] = False
+        fc["kind"] = result.kind
+        fc["residual_rms_px"] = result.residual_rms_px
+        if r.has_lattice and len(result):
+            S, t, correct, index = align(result.grid_ij, result.image_pq, r.corners_ij, r.corners_pq)
+            e = result.image_pq[correct] - r.corners_pq[index[correct]]
+            ci = np.linalg.inv(result.covariance[correct])
+            fc["mahalanobis2_median"] = float(np.median(np.einsum("na,nab,nb->n", e, ci, e))) if len(e) else None
+    fc["time_s"] = seconds
+    row["floorcal"] = fc
+    sizes = opencv_sizes(r)
+    for method, label in (("sb", "cv2_sb"), ("classic", "cv2_subpix")):
+        ij, pq, sec = run_opencv(gray, sizes, method)
+        res = score(ij, pq, r) if r.has_lattice else {"found": None, "detected": len(ij), "wrong": len(ij), "rms_px": None}
+        res["time_s"] = sec
+        res["refused"] = len(ij) == 0
+        row[label] = res
+
+    def cell(m):
+        x = row[m]
+        if x.get("found") is None:
+            return f"{'refused' if x['refused'] else 'FOUND A GRID'}"
+        rms = "-" if x["rms_px"] is None else f"{x['rms_px']:.3f}"
+        return f"{100 * x['found']:5.1f}% w{x['wrong']:<3d} {rms:>6s}px {x['time_s']:.2f}s"
+
+    label = row["scene"] + (f" #{row['photo']}" if row["photo"] else "")
+    print(f"{label:28s} {row['visible']:7d} | {cell('floorcal'):>30s} | {cell('cv2_sb'):>22s} | "
+          f"{cell('cv2_subpix'):>22s}", flush=True)
+    return row
+
+
 def summarize(rows, key):
     out = {}
     for row in rows:
@@ -247,8 +302,6 @@ def summarize(rows, key):
 
 
 def main(argv=None) -> int:
-    import cv2
-
     from floorcal.synthetic import ground_truth, render, scene_suite
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -260,6 +313,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the scene suite: 0 is the suite the detector was tuned on; "
                         "another seed is a held-out suite of new scenes (default: %(default)s)")
+    parser.add_argument("--photos", type=int, default=1,
+                        help="photos of each scene, each with new sensor noise (default: %(default)s)")
     parser.add_argument("--only", default="", help="run only the scenes whose name contains this "
                         "(e.g. parquet, -moderate); the 12 MP renders are skipped unless --big is given")
     args = parser.parse_args(argv)
@@ -274,56 +329,19 @@ def main(argv=None) -> int:
         if args.only not in name:
             continue
         r = render(**kwargs)
-        gray = cv2.cvtColor(r.image, cv2.COLOR_RGB2GRAY) if r.image.ndim == 3 else r.image
         # The geometric visibility (on the floor, unoccluded, lines 3 px apart), beside
         # Render.visible's "resolved by the photo".
         truth = ground_truth(**kwargs)
         geometric = truth["visible_geometric"] if r.has_lattice else r.visible
         integrated = integrated_visible(truth) if r.has_lattice else r.visible
-        row = {"scene": name, "pattern": r.pattern, "difficulty": r.difficulty,
-               "visible": int(r.visible.sum()), "visible_geometric": int(geometric.sum()),
-               "visible_integrated": int(integrated.sum()),
-               "size": list(r.camera.size)}
-        result, error, seconds = run_floorcal(r.image, args.repeats)
-        if result is None:
-            fc = {"found": 0.0 if r.has_lattice else None, "detected": 0, "wrong": 0, "wrong_index": 0,
-                  "rms_px": None, "refused": True, "message": error,
-                  "found_geometric": 0.0 if r.has_lattice else None,
-                  "found_integrated": 0.0 if r.has_lattice else None}
-        else:
-            fc = score(result.grid_ij, result.image_pq, r) if r.has_lattice else {
-                "found": None, "detected": len(result), "wrong": len(result), "rms_px": None}
-            if r.has_lattice:
-                fc["found_geometric"] = score(result.grid_ij, result.image_pq, r, geometric)["found"]
-                fc["found_integrated"] = score(result.grid_ij, result.image_pq, r, integrated)["found"]
-            fc["refused"] = False
-            fc["kind"] = result.kind
-            fc["residual_rms_px"] = result.residual_rms_px
-            if r.has_lattice and len(result):
-                S, t, correct, index = align(result.grid_ij, result.image_pq, r.corners_ij, r.corners_pq)
-                e = result.image_pq[correct] - r.corners_pq[index[correct]]
-                ci = np.linalg.inv(result.covariance[correct])
-                fc["mahalanobis2_median"] = float(np.median(np.einsum("na,nab,nb->n", e, ci, e))) if len(e) else None
-        fc["time_s"] = seconds
-        row["floorcal"] = fc
-        sizes = opencv_sizes(r)
-        for method, label in (("sb", "cv2_sb"), ("classic", "cv2_subpix")):
-            ij, pq, sec = run_opencv(gray, sizes, method)
-            res = score(ij, pq, r) if r.has_lattice else {"found": None, "detected": len(ij), "wrong": len(ij), "rms_px": None}
-            res["time_s"] = sec
-            res["refused"] = len(ij) == 0
-            row[label] = res
-        rows.append(row)
-
-        def cell(m):
-            x = row[m]
-            if x.get("found") is None:
-                return f"{'refused' if x['refused'] else 'FOUND A GRID'}"
-            rms = "-" if x["rms_px"] is None else f"{x['rms_px']:.3f}"
-            return f"{100 * x['found']:5.1f}% w{x['wrong']:<3d} {rms:>6s}px {x['time_s']:.2f}s"
-
-        print(f"{name:28s} {row['visible']:7d} | {cell('floorcal'):>30s} | {cell('cv2_sb'):>22s} | "
-              f"{cell('cv2_subpix'):>22s}", flush=True)
+        photos = args.photos if r.options["full_well"] is not None else 1
+        for photo in range(photos):
+            image = r.image if photo == 0 else render(**kwargs, noise_seed=1000 * int(kwargs["seed"]) + photo).image
+            row = {"scene": name, "photo": photo, "pattern": r.pattern, "difficulty": r.difficulty,
+                   "visible": int(r.visible.sum()), "visible_geometric": int(geometric.sum()),
+                   "visible_integrated": int(integrated.sum()),
+                   "size": list(r.camera.size)}
+            rows.append(run_photo(image, r, row, geometric, integrated, args.repeats))
 
     summary = {}
     for pattern, group in summarize(rows, "pattern").items():
