@@ -682,3 +682,57 @@ def test_lattice_orientation_in_blocks_is_the_whole_image_computation(parquet, m
     assert strong.sum() >= 20
     agree = np.mean(np.sign(value[strong]) == np.sign(value[strong][0]) * parity[strong] * parity[strong][0])
     assert agree >= 0.9
+
+
+# A parquet corner is where four blocks meet: across every half-arm the block changes
+# (tone or grain). On the true lattice of a render every visible corner shows it
+# (measured: all of 01-parquet-easy's 104, 553 of 05-parquet-moderate's 555); slid a
+# quarter of a cell along a block's edge (its crossing line inside a block, where a plank
+# seam may pass for the edge), 81 % and 92 % of a quarter of 01's corners no longer do.
+# (05's cells, 11 px, are too small: the grain's field, smoothed over 2.5 px, does not
+# resolve a quarter of one, under the 3 px that makes a corner wrong.)
+BLOCKS_KEPT_TRUE = 0.97
+BLOCKS_DROPPED_SLID = 0.6
+
+
+@pytest.mark.parametrize("scene, slides", [
+    ("01-parquet-easy", ([0.25, 0.0], [0.0, -0.25])),
+    ("05-parquet-moderate", ()),
+])
+def test_a_parquet_corner_slid_along_a_block_edge_is_not_where_blocks_meet(suite, scene, slides):
+    from floorcal._detect.corner_tests import _blocks_meet
+    from floorcal._detect.image import _Pyramid, _load_gray, _noise_sigma
+    from floorcal._detect.lattice_map import _fit_lattice
+
+    r = render(**suite[scene])
+    gray, _, _ = _load_gray(r.image)
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    ij, pq = r.corners_ij[r.visible], r.corners_pq[r.visible]
+    H = _fit_lattice(ij, pq)
+    x = ij.astype(float)
+    assert _blocks_meet(pyr, H, x).mean() >= BLOCKS_KEPT_TRUE
+    # A quarter of the corners slid (the lattice's median change, the unit of the test,
+    # stays that of its right corners).
+    slid = np.arange(len(x)) % 4 == 0
+    for shift in slides:
+        meet = _blocks_meet(pyr, H, x + np.where(slid[:, None], shift, 0.0))
+        assert meet[~slid].mean() >= BLOCKS_KEPT_TRUE
+        assert (~meet[slid]).mean() >= BLOCKS_DROPPED_SLID
+
+
+@pytest.mark.parametrize("scene, photo", [
+    # Seed 2's photos whose corners came out with the right index but 5-13 px off
+    # (slid along a block's edge, their crossing line a plank seam): 7 of 24 and 1 of 19.
+    ("41-parquet-moderate", 2),
+    ("53-parquet-moderate", 1),
+])
+def test_parquet_corners_slid_onto_a_plank_seam_are_dropped(scene, photo):
+    from floorcal.synthetic import scene_suite
+
+    kw = dict(scene_suite(60, seed=2))[scene]
+    truth = render(**kw)
+    corners = detect_grid(render(**kw, noise_seed=1000 * int(kw["seed"]) + photo).image)
+    s = bench.score(corners.grid_ij, corners.image_pq, truth)
+    assert corners.kind == "parquet"
+    assert s["wrong"] == 0
+    assert corners.diagnostics["dropped_blocks"] >= 1

@@ -42,7 +42,7 @@ import numpy as np
 from ._detect import MIN_CORNERS, MIN_LINES
 from ._detect.arms import _ridge_polarity
 from ._detect.consistency import _consistent, _start_inflation
-from ._detect.corner_tests import _Settings, _x_corners
+from ._detect.corner_tests import _blocks_meet, _Settings, _x_corners
 from ._detect.growth import _find_lattice, _Lattice
 from ._detect.image import _final_level, _load_gray
 from ._detect.lattice_map import _apply, _fit_lattice, _jacobian, _to_lattice
@@ -329,7 +329,8 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
         stated = ref.cov_pixels[keep] + _COVARIANCE_FLOOR_PX2 * np.eye(2)
         stated = np.where(np.isfinite(stated).all(axis=(1, 2))[:, None, None], stated, cov)
     chosen = np.zeros(len(ij), bool)
-    if _kind(pyr, best, best.H, best.ij) == "parquet":
+    parquet = _kind(pyr, best, best.H, best.ij) == "parquet"
+    if parquet:
         stated = None  # (the parquet's edge covariances and inflation are tuned as they are)
         # Parquet: its block edges locate the corners better than the grain's field
         # (smoothed over a few px) or the gray image's symmetry (biased by the random
@@ -354,6 +355,12 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     diagnostics["edge_corners"] = int((chosen & consistent).sum())
     diagnostics["dropped_inconsistent"] = int((~consistent).sum())
     ij, pq, cov = ij[consistent], pq[consistent], (cov if stated is None else stated)[consistent]
+    if parquet:
+        # Four blocks meet at a parquet corner: one whose blocks do not change across
+        # one of its half-arms (slid along a block's edge onto a plank seam) goes.
+        meet = _blocks_meet(pyr, best.H, _to_lattice(best.H, pq))
+        diagnostics["dropped_blocks"] = int((~meet).sum())
+        ij, pq, cov = ij[meet], pq[meet], cov[meet]
     diagnostics["time_refine_s"] = time.perf_counter() - t
     lines = min(len(np.unique(ij[:, 0])), len(np.unique(ij[:, 1]))) if len(ij) else 0
     if len(ij) < MIN_CORNERS or lines < MIN_LINES:

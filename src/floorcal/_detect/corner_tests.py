@@ -275,3 +275,96 @@ def _is_board(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> bool:
     """Whether the nodes are a printed board's X-corners (in the plain gray image)."""
     passing, step = _x_corners(pyr, H, np.asarray(ij, float), with_step=True)
     return bool(passing.mean() >= 0.75 and float(np.median(step)) >= _BOARD_STEP)
+
+
+# -- a parquet corner: four blocks meet ------------------------------------------------
+
+# Where four parquet blocks meet, the block changes across each of the corner's four
+# half-arms (the half-lines towards its neighbours): in tone (the sheen turns with the
+# grain) or in the grain's direction, or both. A node slid along a block's edge, its
+# crossing line a plank seam inside a block, has a half-arm with one block on both
+# sides, where neither changes, yet locates as a corner and fits the lattice's
+# homography about as well as the right ones (a small lattice's neighbours cannot vouch
+# against it). Samples _BLOCK_SIDE_CELLS either side of each half-arm, at
+# _BLOCK_ALONG_CELLS along it, on the level where a cell is about _BLOCK_CELL_PX wide;
+# each change in units of the lattice's median change.
+_BLOCK_SIDE_CELLS = 0.1
+_BLOCK_ALONG_CELLS = (0.15, 0.25, 0.35)
+_BLOCK_CELL_PX = 32.0
+# A half-arm shows its blocks when the larger of its two changes is at least this (in
+# units of the lattice's median: 1 on a typical corner, -1 where the blocks either
+# side are alike and the lattice's typical neighbours are not).
+_MIN_BLOCK_CHANGE = 0.0
+# A measure is left out where the lattice's median change is under this: tone (gray
+# units; the sheen's step is 0.01-0.02 on the benchmark's renders) and grain (the
+# product of two double-angle vectors, coherence squared: grain the level resolves
+# gives 0.05-0.8).
+_BLOCK_TONE_MIN = 0.002
+_BLOCK_GRAIN_MIN = 0.01
+# Half-arms: (family, sign along the line), family 0 is the line i = const.
+_HALF_ARMS = ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0))
+
+
+def _block_changes(pyr: _Pyramid, H: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """How much the block changes across each half-arm of each corner.
+
+    Parameters
+    ----------
+    H : (3, 3), lattice to level-0 px.
+    x : (N, 2), lattice coordinates of the corners.
+
+    Returns the tone change and the grain change (N, 4) across the half-arms
+    _HALF_ARMS, each in units of its median over the corners (NaN where that median is
+    under its floor, _BLOCK_TONE_MIN, _BLOCK_GRAIN_MIN), and whether each half-arm's
+    samples are in the frame (N, 4). The tone change is signed by the corner's parity
+    (the cells of a parquet alternate), the grain change is minus the product of the
+    double-angle orientations either side (positive where the grain turns).
+    """
+    from .image import _orientation_field
+
+    n = len(x)
+    H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
+    along = np.asarray(_BLOCK_ALONG_CELLS)
+    T = len(along)
+    delta = np.zeros((4, T, 2, 2))  # half-arm, along, side (+, -), (i, j)
+    for a, (family, sign) in enumerate(_HALF_ARMS):
+        delta[a, :, :, family] = np.array([_BLOCK_SIDE_CELLS, -_BLOCK_SIDE_CELLS])[None, :]
+        delta[a, :, :, 1 - family] = sign * along[:, None]
+    _, J = _map(H, x[:, None, :])
+    levels = _level_for(J[:, 0], _BLOCK_CELL_PX, pyr)
+    tone = np.zeros((n, 4))
+    grain = np.zeros((n, 4))
+    inside = np.zeros((n, 4), bool)
+    for l in np.unique(levels):
+        idx = np.flatnonzero(levels == l)
+        m = len(idx)
+        pts, _ = _map(H[idx], x[idx, None, :] + delta.reshape(1, -1, 2))
+        pts = pts * 2.0**-l
+        hgt, wid = pyr.shape(int(l))
+        ok = (pts[..., 0] >= 0) & (pts[..., 0] <= wid - 1) & (pts[..., 1] >= 0) & (pts[..., 1] <= hgt - 1)
+        inside[idx] = ok.reshape(m, 4, -1).all(axis=2)
+        v = _sample(pyr.level(int(l)), pts)[..., 0].reshape(m, 4, T, 2).mean(axis=2)
+        tone[idx] = 0.5 * (v[..., 0] - v[..., 1])
+        o1, o2 = _orientation_field(None, 0.0, tensor=pyr.structure_tensor(int(l)))
+        o = np.stack([_sample(o1, pts)[..., 0], _sample(o2, pts)[..., 0]], axis=-1)
+        o = o.reshape(m, 4, T, 2, 2).mean(axis=2)  # (m, half-arm, side, 2)
+        grain[idx] = -(o[:, :, 0] * o[:, :, 1]).sum(axis=-1)
+    # Q(a, b), the tone of the quadrant (a, b), is c (-1)^(i + j) a b on a parquet: the
+    # change across half-arm (family, sign) is then c (-1)^(i + j) sign.
+    parity = np.where(np.round(x).astype(int).sum(axis=1) % 2 == 0, 1.0, -1.0)
+    tone *= parity[:, None] * np.array([s for _, s in _HALF_ARMS])[None, :]
+
+    def scaled(change, floor):
+        typical = float(np.median(change[inside.all(axis=1)].mean(axis=1))) if inside.all(axis=1).any() else 0.0
+        return change / typical if abs(typical) >= floor else np.full_like(change, np.nan)
+
+    return scaled(tone, _BLOCK_TONE_MIN), scaled(grain, _BLOCK_GRAIN_MIN), inside
+
+
+def _blocks_meet(pyr: _Pyramid, H: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(N,) bool: whether the block changes (in tone or grain, _block_changes) across
+    every half-arm of each corner that is in the frame. Where neither measure is
+    available for the lattice, every corner passes."""
+    tone, grain, inside = _block_changes(pyr, H, x)
+    change = np.fmax(tone, grain)  # NaN only where both are
+    return ((change >= _MIN_BLOCK_CHANGE) | ~inside | np.isnan(change)).all(axis=1)
