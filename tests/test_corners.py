@@ -738,9 +738,10 @@ def test_a_parquet_corner_slid_along_a_block_edge_is_not_where_blocks_meet(suite
 
 
 @pytest.mark.parametrize("scene, photo", [
-    # Seed 2's photos whose corners came out with the right index but 5-13 px off
-    # (slid along a block's edge, their crossing line a plank seam): 7 of 24 and 1 of 19.
-    ("41-parquet-moderate", 2),
+    # A photo of seed 2's whose corner came out with the right index but 5-13 px off
+    # (slid along a block's edge, its crossing line a plank seam): 1 of 19. (Its 41-
+    # parquet-moderate, photo 2, had 7 of 24 so, on a lattice grown on the grain that
+    # stalled; grown again on the gray image it has 350 corners, none off.)
     ("53-parquet-moderate", 1),
 ])
 def test_parquet_corners_slid_onto_a_plank_seam_are_dropped(scene, photo):
