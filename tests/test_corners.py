@@ -754,3 +754,37 @@ def test_parquet_corners_slid_onto_a_plank_seam_are_dropped(scene, photo):
     assert corners.kind == "parquet"
     assert s["wrong"] == 0
     assert corners.diagnostics["dropped_blocks"] >= 1
+
+
+@pytest.mark.parametrize("scene", ["01-parquet-easy", "05-parquet-moderate"])
+def test_a_lattice_of_every_third_parquet_line_is_told_from_the_floors(suite, scene):
+    # The true lattice of a render, and the lattice of every third of its lines of one
+    # family (its nodes are true corners too, and its cells alternate).
+    from floorcal._detect.corner_tests import _every_third_line
+    from floorcal._detect.image import _Pyramid, _load_gray, _noise_sigma
+    from floorcal._detect.lattice_map import _fit_lattice
+
+    r = render(**suite[scene])
+    gray, _, _ = _load_gray(r.image)
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    ij, pq = r.corners_ij[r.visible], r.corners_pq[r.visible]
+    H = _fit_lattice(ij, pq)
+    assert not _every_third_line(pyr, H, ij)
+    for family in (0, 1):
+        on = ij[:, family] % 3 == 0
+        stretch = np.diag([1.0, 1.0, 1.0])
+        stretch[family, family] = 3.0
+        sub = ij[on].astype(float)
+        sub[:, family] /= 3.0
+        assert _every_third_line(pyr, H @ stretch, sub)
+
+
+def test_a_photo_whose_lattice_is_every_third_parquet_line_is_refused():
+    # Seed 1's 17-parquet-moderate, the noise of bench_calibrate's fourth photo: a line
+    # hypothesis of the alternative period grew 15 corners on every third block line of
+    # one family, 12 of them 28-300 px from the place their index names.
+    from floorcal.synthetic import scene_suite
+
+    kwargs = dict(scene_suite(60, seed=1))["17-parquet-moderate"]
+    with pytest.raises(CornerDetectionError, match="a third of a cell"):
+        detect_grid(render(**kwargs, noise_seed=1000 * kwargs["seed"] + 3).image)

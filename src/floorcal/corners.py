@@ -42,7 +42,7 @@ import numpy as np
 from ._detect import MIN_CORNERS, MIN_LINES
 from ._detect.arms import _ridge_polarity
 from ._detect.consistency import _consistent, _start_inflation
-from ._detect.corner_tests import _blocks_meet, _Settings, _x_corners
+from ._detect.corner_tests import _blocks_meet, _every_third_line, _Settings, _x_corners
 from ._detect.growth import _find_lattice, _Lattice
 from ._detect.image import _final_level, _load_gray
 from ._detect.lattice_map import _apply, _fit_lattice, _jacobian, _to_lattice
@@ -371,6 +371,13 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
             found=len(ij), expected=MIN_CORNERS,
         )
     H = _fit_lattice(ij, pq)
+    if parquet and _every_third_line(pyr, H, ij):
+        raise CornerDetectionError(
+            f"no floor grid found in the {shape[1]} x {shape[0]} px image: the best lattice "
+            f"({len(ij)} corners) has the floor's lines a third of a cell off its own, so its "
+            "period is not the pattern's; a photo from nearer or sharper may resolve it",
+            found=0, expected=MIN_CORNERS,
+        )
     residual = float(np.sqrt(np.mean(np.sum((_apply(H, ij) - pq) ** 2, axis=1))))
     grid_ij, H_grid = _floor_frame(ij, pq, H, shape)
     order = np.lexsort((grid_ij[:, 1], grid_ij[:, 0]))

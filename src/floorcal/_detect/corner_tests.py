@@ -101,19 +101,21 @@ def _correlate(patches: np.ndarray, mask: np.ndarray, templates: np.ndarray) -> 
     return np.maximum(corr, once(keep)[0])
 
 
-def _line_energy(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
+def _line_energy(feat: _Feature, H: np.ndarray, x: np.ndarray,
+                 offsets: tuple = ((0.0,), (-0.5, 0.5))) -> np.ndarray:
     """Edge energy along the lattice lines through each node and along the parallels
     half a cell away (through the cell centres).
 
     For each node x (N, 2) and family of lines (0: the line i = x_i, 1: j = x_j), the
     mean squared derivative of the feature across the line, over a band a few px wide
     and one cell long, on the line through x and on the two lines half a cell to either
-    side. Returns (N, 2, 2): [node, family, (on the lattice line, half a cell away)].
+    side (or, for each tuple of `offsets`, the mean over the lines that many cells off).
+    Returns (N, 2, len(offsets)): [node, family, (on the lattice line, half a cell away)].
     A lattice corner has its lines where the pattern is (grout, edges, joints); a cell
     centre, an edge midpoint or a patch of texture has not.
     """
     n = len(x)
-    out = np.zeros((n, 2, 2))
+    out = np.zeros((n, 2, len(offsets)))
     if n == 0:
         return out
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
@@ -131,9 +133,9 @@ def _line_energy(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
         half = np.maximum(0.06, 1.5 / np.maximum(cell_l, 1e-9))
         s = np.linspace(-1.0, 1.0, 7)[None, :] * half[:, None]  # (m, 7) cells
         for family in (0, 1):
-            for k, offsets in enumerate(((0.0,), (-0.5, 0.5))):
+            for k, lines in enumerate(offsets):
                 total = np.zeros(m)
-                for offset in offsets:
+                for offset in lines:
                     y = np.zeros((m, len(t), 7, 2))
                     y[..., family] = x[idx, family, None, None] + offset + s[:, None, :]
                     y[..., 1 - family] = x[idx, 1 - family, None, None] + t[None, :, None]
@@ -143,7 +145,7 @@ def _line_energy(feat: _Feature, H: np.ndarray, x: np.ndarray) -> np.ndarray:
                     normal = _inverse(Jp * scale)[..., family, :]
                     normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
                     d = g[..., C:2 * C] * normal[..., :1] + g[..., 2 * C:] * normal[..., 1:]
-                    total += (d**2).mean(axis=(1, 2)) / len(offsets)
+                    total += (d**2).mean(axis=(1, 2)) / len(lines)
                 out[idx, family, k] = total
     return out
 
@@ -368,3 +370,22 @@ def _blocks_meet(pyr: _Pyramid, H: np.ndarray, x: np.ndarray) -> np.ndarray:
     tone, grain, inside = _block_changes(pyr, H, x)
     change = np.fmax(tone, grain)  # NaN only where both are
     return ((change >= _MIN_BLOCK_CHANGE) | ~inside | np.isnan(change)).all(axis=1)
+
+
+# A parquet lattice of every third block line of one family (an alternative period of
+# the line families: seed 1's 17-parquet-moderate, photo 3) passes the tests of a
+# corner: its nodes are the floor's corners, its cells alternate (3 is odd) and its
+# lines half a cell off run mid-block. The lines a third of a cell off are then the
+# floor's own block edges: the gray image's edge energy there was 0.92 of the lattice
+# lines' (median over the corners, the larger family), where the parquet lattices of the
+# three suites (two photos each) have at most 0.37.
+_MAX_THIRD_ENERGY = 0.6
+
+
+def _every_third_line(pyr: _Pyramid, H: np.ndarray, x: np.ndarray) -> bool:
+    """Whether the lattice H (lattice -> level-0 px), at its corners x (N, 2), has the
+    gray image's edges a third of a cell off its lines of either family as strongly as
+    on them: a lattice of every third line of the floor's."""
+    e = _line_energy(_Feature(pyr, "gray"), H, np.asarray(x, float), offsets=((0.0,), (-1.0 / 3.0, 1.0 / 3.0)))
+    ratio = np.median(e[:, :, 1] / np.maximum(e[:, :, 0], 1e-30), axis=0)
+    return bool(ratio.max() >= _MAX_THIRD_ENERGY)
