@@ -239,7 +239,7 @@ class _Search:
     feature) grows a second time on the plain gray image (`gray`, point model): the
     grain's field stalls where the light or the slats' sheen changes, and the blocks'
     corners in the gray image often carry the lattice on (seed 2's 41-parquet-moderate,
-    photo 1: 146 corners on the grain, 348 on the gray image). The larger is kept."""
+    second photo: 146 corners on the grain, 348 on the gray image). The larger is kept."""
 
     def __init__(self, pyr, shape, settings, gray: _Feature):
         self.pyr, self.shape, self.settings, self.gray = pyr, shape, settings, gray
