@@ -368,7 +368,7 @@ def _profile_kernels(sigma: float, pad: int, step_px: float):
     g /= g.sum()
     k1 = -k / sigma**2 * g
     k2 = (k**2 / sigma**4 - 1.0 / sigma**2) * g
-    k1_f32 = (-k / sigma**2 * g)[None, ::-1].astype(np.float32)
+    k1_f32 = k1[None, ::-1].astype(np.float32)
     k2_f32 = k2[None, ::-1].astype(np.float32)
     floor1 = 0.8 * np.linalg.norm(k1)
     floor2 = 0.8 * (np.linalg.norm(k2) * sigma**1.5 + np.linalg.norm(k1) * sigma**0.5)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .arms import _MIN_PRESENCE
-from .image import _Feature, _Pyramid, _sample
+from .image import _Feature, _orientation_field, _Pyramid, _sample
 from .lattice_map import _cell_px, _level_for, _map
 from .refined import _inverse, _Refined
 
@@ -322,8 +322,6 @@ def _block_changes(pyr: _Pyramid, H: np.ndarray, x: np.ndarray) -> tuple[np.ndar
     (the cells of a parquet alternate), the grain change is minus the product of the
     double-angle orientations either side (positive where the grain turns).
     """
-    from .image import _orientation_field
-
     n = len(x)
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
     along = np.asarray(_BLOCK_ALONG_CELLS)
