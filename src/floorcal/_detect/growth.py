@@ -162,6 +162,8 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         local = replace(settings, max_asymmetry=float(np.clip(
             settings.asymmetry_factor * np.median(asymmetries), settings.min_asymmetry_bound,
             settings.max_asymmetry)), max_shift_cells=settings.max_growth_shift_cells)
+        if feat.kind == "gray" and feat.model == "point" and not x_corners:
+            local = _block_corner_tests(local)
         if feat.model != "point":
             # The arms models' test of the lines' presence last, on the nodes that pass
             # the others only (a fifth of the refinement's cost; a frontier has many
@@ -195,6 +197,26 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             moves = list(np.linalg.norm(ref.pq[ok] - pred[ok], axis=1)[:200]) + moves[:200]
     grid.x_corners = x_corners
     return grid, rounds
+
+
+# Parquet's block corners in the gray image (the point model, not a printed board's
+# X-corners): where the grain is not resolved, the sheen that changes with it is the
+# corners' only contrast, a few hundredths of the gray range, and the slats' random
+# tones make opposite blocks differ. Growth accepts them down to this contrast over the
+# noise and up to this offset between opposite quadrants (settings.min_snr and
+# settings.max_offset are 4 and 1.2): on the three suites (seeds 0, 1, 2), 95 % of the
+# nodes growth turned down on parquet's gray image (191 of 202 on seed 2's
+# 41-parquet-moderate, 153 of 159 on seed 0's 05-parquet-moderate) were located within
+# 1 px of the truth, and all but two failed the contrast (2.7-4) or the offset (1.2-1.7)
+# test alone or both. The seed's tests, and every test after growth, stay as they are.
+_BLOCK_MIN_SNR = 3.0
+_BLOCK_MAX_OFFSET = 1.6
+
+
+def _block_corner_tests(local: _Settings) -> _Settings:
+    """The growth tests `local` for parquet's block corners in the gray image."""
+    return replace(local, min_snr=min(local.min_snr, _BLOCK_MIN_SNR),
+                   max_offset=max(local.max_offset, _BLOCK_MAX_OFFSET))
 
 
 @dataclass
@@ -234,6 +256,14 @@ def _hypotheses(pyr: _Pyramid, first: int, kind: str, rng, orientation: _Feature
     return _line_hypotheses(seg, pyr.shape(0), kind, rng)
 
 
+# A seed's second growth, on the gray image, replaces the lattice grown on the grain only
+# with this many times its corners: a few more at the frame's edge are not worth the
+# grain's estimates where it is resolved (seed 0's 49-parquet-easy, cells of 90-130 px:
+# 16 corners on the gray image against 15 on the grain, one 3.1 px off at the frame's
+# edge, RMS 1.09 px against 0.57 px).
+_SECOND_GROWTH_GAIN = 1.1
+
+
 class _Search:
     """The lattices grown so far, and the best. A seed on the grain (`orientation`
     feature) grows a second time on the plain gray image (`gray`, point model): the
@@ -269,7 +299,7 @@ class _Search:
             seed.templates.add(patches, seed.ij.sum(axis=1) % 2)
         grid, rounds = _grow(growing, self.shape, seed, self.settings)
         ij, pq = grid.accepted()
-        if self.best is None or len(ij) > len(self.best.ij):
+        if self.best is None or len(ij) > (_SECOND_GROWTH_GAIN if measure else 1.0) * len(self.best.ij):
             self.best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates,
                                  grid.x_corners)
 
