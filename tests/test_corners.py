@@ -203,8 +203,9 @@ def suite():
     ("52-tiles-moderate", 0.6),
     # Parquet whose gray image's lines give the lattice, but whose block corners only
     # the grain locates (the orientation image's lines give half its period): refused
-    # until the gray hypotheses were verified on the grain, last (0.815 found).
-    ("29-parquet-moderate", 0.75),
+    # until the gray hypotheses were verified on the grain, last (0.815 found; 0.963
+    # since growth on the gray image accepts block corners of lower contrast).
+    ("29-parquet-moderate", 0.9),
 ])
 def test_suite_scenes_that_once_failed(suite, scene, min_found):
     r = render(**suite[scene])
@@ -227,6 +228,14 @@ def test_suite_scenes_that_once_failed(suite, scene, min_found):
     # (0.32 and 0.56 given the true vanishing points).
     (2, "32-tiles-hard", 0.25),
     (2, "56-tiles-hard", 0.5),
+    # Parquet of 11-57 px cells whose orientation image's plain vanishing points are 0.8
+    # and 1.8 degrees off and give one family a period of two cells: refused until the robust points were tried last (0.38 found given the true
+    # points); its gray image's block corners, whose sheen is 2.7-4 noise sigmas, then
+    # carry growth on (0.840 found; 0.080 with the stricter growth tests before).
+    (1, "05-parquet-moderate", 0.75),
+    # Growth on the gray image's block corners stalled where their contrast fell under 4
+    # noise sigmas (0.690 found; 0.886 accepting them down to 3).
+    (2, "41-parquet-moderate", 0.8),
 ])
 def test_held_out_scenes_that_once_failed(seed, scene, min_found):
     # The suites of seeds 1 and 2: scenes the detector was not tuned on.

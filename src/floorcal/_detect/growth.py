@@ -163,8 +163,6 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         local = replace(settings, max_asymmetry=float(np.clip(
             settings.asymmetry_factor * np.median(asymmetries), settings.min_asymmetry_bound,
             settings.max_asymmetry)), max_shift_cells=settings.max_growth_shift_cells)
-        if feat.kind == "gray" and feat.model == "point" and not x_corners:
-            local = _block_corner_tests(local)
         if feat.model != "point":
             # The arms models' test of the lines' presence last, on the nodes that pass
             # the others only (a fifth of the refinement's cost; a frontier has many
@@ -176,6 +174,11 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         else:
             ok = _local_tests(ref, x0, local)
             ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
+        faint = None
+        if feat.kind == "gray" and feat.model == "point" and not x_corners:
+            # Parquet's block corners in the gray image: faint ones too (_block_corner_tests).
+            faint = ~ok & _local_tests(ref, x0, _block_corner_tests(local))
+            faint &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
         parity = front.sum(axis=1) % 2
         corr, med = np.ones(len(front)), 1.0
         if feat.model == "point":
@@ -185,6 +188,8 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             corr = _correlate(patches, mask, templates.get(parity))
             med = float(np.median(correlations))
             ok &= corr >= max(settings.min_correlation, med - margin)
+            if faint is not None:
+                ok |= faint & (corr >= max(settings.min_correlation, med - settings.correlation_margin))
         if x_corners and ok.any():
             ok[ok] = _x_corners(feat.pyr, H, ref.x[ok])
         grid.set(front[ok], _ACCEPTED, ref.pq[ok])
@@ -208,8 +213,14 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
 # settings.max_offset are 4 and 1.2): on the three suites (seeds 0, 1, 2), 95 % of the
 # nodes growth turned down on parquet's gray image (191 of 202 on seed 2's
 # 41-parquet-moderate, 153 of 159 on seed 0's 05-parquet-moderate) were located within
-# 1 px of the truth, and all but two failed the contrast (2.7-4) or the offset (1.2-1.7)
-# test alone or both. The seed's tests, and every test after growth, stay as they are.
+# 1 px of the truth; most failed the contrast test alone (141 and 50; contrast 2.7-4)
+# or the offset test alone (16 and 65), and growth stalled behind them. A corner that
+# passes only these looser tests must look like the lattice's corners as closely as a
+# printed board's must (correlation within settings.correlation_margin of the median,
+# not correlation_margin_loose): on a photo of seed 2's 29-parquet-moderate, a faint
+# one 17 px off (correlation 0.53, median 0.85) steered the predictions, and growth
+# stopped at 37 corners instead of 111. The seed's tests, and every test after growth,
+# stay as they are.
 _BLOCK_MIN_SNR = 3.0
 _BLOCK_MAX_OFFSET = 1.6
 
@@ -270,7 +281,8 @@ class _Search:
     feature) grows a second time on the plain gray image (`gray`, point model): the
     grain's field stalls where the light or the slats' sheen changes, and the blocks'
     corners in the gray image often carry the lattice on (seed 2's 41-parquet-moderate,
-    second photo: 146 corners on the grain, 348 on the gray image). The larger is kept."""
+    second photo: 146 corners on the grain, 348 on the gray image). The larger is kept
+    (the gray image's, with _SECOND_GROWTH_GAIN times the grain's corners)."""
 
     def __init__(self, pyr, shape, settings, gray: _Feature):
         self.pyr, self.shape, self.settings, self.gray = pyr, shape, settings, gray
@@ -471,11 +483,10 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
 
     if not search.done() and "orientation" in draws:
         # Last: the orientation image's robust vanishing points (on the same random
-        # draws). The plain points of a grain whose blocks' edges are blurred, with a
-        # rug's texture among them, can be off by 1-2 degrees, enough for the periodic
-        # fit to take two cells for one (seed 1's 05-parquet-moderate: 1.8 degrees,
-        # robust 1.55, and the period right); they come first, since the robust ones
-        # lose corners elsewhere (docs/detection.md, "What was tried").
+        # draws). Its plain points can be 1-2 degrees off, enough for the periodic fit
+        # to take two cells for one (seed 1's 05-parquet-moderate: 1.8 degrees, robust
+        # 1.55, and the period right); they come first, since the robust ones lose
+        # corners elsewhere (docs/detection.md, "What was tried").
         t = time.perf_counter()
         hypotheses = _hypotheses(pyr, first, "orientation", draws["orientation"], features["orientation"],
                                  robust_only=True)
