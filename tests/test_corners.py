@@ -203,7 +203,7 @@ def suite():
     ("52-tiles-moderate", 0.6),
     # Parquet whose gray image's lines give the lattice, but whose block corners only
     # the grain locates (the orientation image's lines give half its period): refused
-    # until the gray hypotheses were verified on the grain, last (0.815 found; 0.963
+    # until the gray hypotheses were verified on the grain, last (0.815 found; 0.926
     # since growth on the gray image accepts block corners of lower contrast).
     ("29-parquet-moderate", 0.9),
 ])
@@ -231,10 +231,10 @@ def test_suite_scenes_that_once_failed(suite, scene, min_found):
     # Parquet of 11-57 px cells whose orientation image's plain vanishing points are 0.8
     # and 1.8 degrees off and give one family a period of two cells: refused until the robust points were tried last (0.38 found given the true
     # points); its gray image's block corners, whose sheen is 2.7-4 noise sigmas, then
-    # carry growth on (0.840 found; 0.080 with the stricter growth tests before).
+    # carry growth on (0.811 found; 0.080 with the stricter growth tests before).
     (1, "05-parquet-moderate", 0.75),
     # Growth on the gray image's block corners stalled where their contrast fell under 4
-    # noise sigmas (0.690 found; 0.886 accepting them down to 3).
+    # noise sigmas (0.690 found; 0.853 accepting them down to 3).
     (2, "41-parquet-moderate", 0.8),
 ])
 def test_held_out_scenes_that_once_failed(seed, scene, min_found):
@@ -261,6 +261,23 @@ def test_parquet_photo_whose_grain_stalls_grows_on_the_gray_image():
     corners = detect_grid(photo.image)
     s = bench.score(corners.grid_ij, corners.image_pq, truth)
     assert corners.kind == "parquet"
+    assert s["wrong"] == 0
+    assert s["found"] >= 0.6
+
+
+def test_faint_parquet_block_corners_must_look_like_the_lattice():
+    # Growth on the gray image accepts parquet's block corners from 3 noise sigmas of
+    # contrast (not 4), if they correlate with the lattice's mean patch as closely as a
+    # printed board's corners must: on this photo (seed 2, bench_calibrate's third photo)
+    # a faint corner 17 px off, correlating at 0.53, steered the predictions without that
+    # condition, and 0.429 of the visible corners were found instead of 0.630.
+    from floorcal.synthetic import scene_suite
+
+    kwargs = dict(scene_suite(60, seed=2))["29-parquet-moderate"]
+    truth = render(**kwargs)
+    photo = render(**kwargs, noise_seed=1000 * kwargs["seed"] + 3)
+    corners = detect_grid(photo.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, truth)
     assert s["wrong"] == 0
     assert s["found"] >= 0.6
 

@@ -322,6 +322,8 @@ class _Search:
 
 # Line hypotheses tried, and the uncertainty of their nodes (cells) when refined as seeds.
 _MAX_HYPOTHESES = 4
+# Of the orientation image's robust vanishing points (the last seed stage), fewer.
+_ROBUST_HYPOTHESES = 2
 _HYPOTHESIS_UNCERTAINTY_CELLS = 0.04
 
 
@@ -491,8 +493,10 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         hypotheses = _hypotheses(pyr, first, "orientation", draws["orientation"], features["orientation"],
                                  robust_only=True)
         diagnostics["hypotheses"] += len(hypotheses)
-        seed_from_lines(hypotheses, "orientation lines, robust points", own_feature,
-                        lambda hyp: _SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES)
+        # The first _ROBUST_HYPOTHESES, two seed centres each: a refused image pays for
+        # them too.
+        seed_from_lines(hypotheses[:_ROBUST_HYPOTHESES], "orientation lines, robust points", own_feature,
+                        lambda hyp: _SEED_CENTRES_ALTERNATIVE)
         diagnostics["time_orientation_robust_lines_s"] = time.perf_counter() - t
     diagnostics["seeds_tried"] = search.tried
     diagnostics["lattices_grown"] = search.grown
