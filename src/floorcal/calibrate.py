@@ -21,6 +21,7 @@ from .corners import GridCorners, detect_grid
 from .errors import DegenerateGeometryError, InputError
 from .exact import four_point_map
 from .fit import FitResult, fit_points
+from .lens import DistortionCheck, check_distortion
 from .projective import ProjectiveMap
 from .units import Length, parse_length
 
@@ -95,6 +96,10 @@ class Calibration:
         Made when first asked for: its fits without each corner in turn cost most of
         what calibrate_image spends after the detection (16 ms of 18 on the suite's
         renders), which a caller of the map alone need not pay.
+    distortion : DistortionCheck or None
+        Whether one radial lens-distortion term explains the inlier corners' residuals
+        (:func:`floorcal.lens.check_distortion`; None with too few corners to test).
+        Made when first asked for.
 
     The floor frame is the grid frame of :mod:`floorcal.corners`: x forward (the grid
     direction closest to the viewing direction), y to the left, origin at the detected
@@ -111,6 +116,11 @@ class Calibration:
     def cross_validation(self) -> CrossValidation:
         """Floor errors at the inlier corners left out in turn (:func:`cross_validate`)."""
         return cross_validate(self.floor_xy, self.corners.image_pq, self.corners.covariance, self.fit.inliers)
+
+    @functools.cached_property
+    def distortion(self) -> DistortionCheck | None:
+        """The lens-distortion test of the fit's inlier corners (:func:`check_distortion`)."""
+        return check_distortion(self.fit, self.frame)
 
     @property
     def map(self) -> ProjectiveMap:
@@ -182,7 +192,8 @@ class Calibration:
         return top, per_pixel, (x_min, x_max, y_min, y_max)
 
     def summary(self) -> dict:
-        """The JSON-ready result: map, covariance, corners, cross-validation, units."""
+        """The JSON-ready result: map, covariance, corners, cross-validation, the lens
+        test, units."""
         from .report import fit_summary
 
         corners = self.corners
@@ -208,6 +219,7 @@ class Calibration:
                 "coefficients": self.exact_map.as_dict(),
             },
             "cross_validation": self.cross_validation.summary(),
+            "lens_distortion": None if self.distortion is None else self.distortion.summary(),
         }
 
 

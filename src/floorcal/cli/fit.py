@@ -136,6 +136,9 @@ def _text(calibration, out, files) -> str:
         + (f", {len(corners) - fit.n_inliers} set aside as outliers" if fit.n_inliers < len(corners) else "")
         + f"; RMS residual {fit.rms_residual_px:.3g} px",
     ]
+    check = calibration.distortion
+    if check is not None:
+        lines.append(("warning: " if check.significant else "lens: ") + check.message())
     std = fit.std
     lines.append(format_map(fit.map, unit, frame=calibration.frame,
                             std=None if np.isnan(std).any() else std))

@@ -1,0 +1,179 @@
+"""Is the projective map enough? A test of the corners for radial lens distortion.
+
+The floor-to-image map is exact for a pinhole camera. A real lens also bends straight
+lines about the image centre, which no projective map can follow: the fit then spreads
+the bend over its residuals, and floor points away from the grid come out wrong by more
+than the stated uncertainty says. :func:`check_distortion` fits the corners again with
+one radial term and says whether it explains them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .exact import normalize_points
+
+#: False-alarm probability of the F test for the radial term, were the corners' errors
+#: independent and Gaussian with the shapes of their covariances.
+ALPHA = 1e-3
+
+#: The share of the residuals' weighted squared sum the radial term must explain.
+#: Detector errors that run along the grid's lines (texture, JPEG) pass the F test alone
+#: on some pinhole renders; a lens's bend is most of the residuals.
+MIN_EXPLAINED = 0.5
+
+#: Fewer corners than this leave too few redundant coordinates to test (2N - 9 of them).
+MIN_CORNERS = 9
+
+
+@dataclass(frozen=True, eq=False)
+class DistortionCheck:
+    """The corners fitted with and without one radial distortion term.
+
+    The radial model: the pinhole sees a floor point at pixel u (the projective map),
+    the lens moves it to ``c + (u - c) (1 + k1 |u - c|^2 / R^2)``, with c the image
+    centre and R the half-diagonal of the frame (px).
+
+    Attributes
+    ----------
+    k1 : float
+        The radial coefficient (negative for barrel distortion, positive for pincushion).
+    k1_std : float
+        Its standard deviation, from the fit's residuals.
+    frame_shift_px : float
+        How far the term moves the frame's corners, ``|k1| R``, px.
+    corner_shift_px : float
+        How far it moves the grid corner farthest from the centre, px.
+    rms_px : (float, float)
+        RMS pixel residual of the corners without and with the term, px.
+    explained : float
+        The share of the weighted squared residuals the term removes (0 to 1).
+    p_value : float
+        Of the F test that the term explains nothing.
+    n_corners : int
+        Corners the test used (the fit's inliers).
+    significant : bool
+        ``p_value < ALPHA`` and ``explained >= MIN_EXPLAINED``: the photo needs
+        undistorting.
+    """
+
+    k1: float
+    k1_std: float
+    frame_shift_px: float
+    corner_shift_px: float
+    rms_px: tuple[float, float]
+    explained: float
+    p_value: float
+    n_corners: int
+    significant: bool
+
+    def message(self) -> str:
+        """One line for the user: what the test found, and what to do if it matters."""
+        before, after = self.rms_px
+        if not self.significant:
+            return (f"no lens distortion shows in the corners (a radial term, k1 = {self.k1:.2g}, "
+                    f"explains {100 * self.explained:.0f}% of their residuals)")
+        return (f"the corners bend as a lens does: radial distortion k1 = {self.k1:.3g} +- "
+                f"{self.k1_std:.2g} (it moves the frame's corners by {self.frame_shift_px:.3g} px) "
+                f"explains {100 * self.explained:.0f}% of the residuals (RMS {before:.3g} -> "
+                f"{after:.3g} px). A projective map cannot follow it, so floor points away from "
+                f"the grid are off by more than stated: undistort the photo first (e.g. "
+                f"cv2.undistort with the camera's calibration) and fit again")
+
+    def summary(self) -> dict:
+        """JSON-ready: every attribute, with units in the names."""
+        return {
+            "k1": self.k1,
+            "k1_std": self.k1_std,
+            "frame_shift_px": self.frame_shift_px,
+            "corner_shift_px": self.corner_shift_px,
+            "rms_px_without": self.rms_px[0],
+            "rms_px_with": self.rms_px[1],
+            "explained": self.explained,
+            "p_value": self.p_value,
+            "n_corners": self.n_corners,
+            "significant": self.significant,
+        }
+
+
+def check_distortion(fit, frame) -> DistortionCheck | None:
+    """Test whether one radial distortion term explains a fit's residuals.
+
+    Parameters
+    ----------
+    fit : FitResult
+        A map fitted to points and their pixels (:func:`floorcal.fit_points`); its inliers
+        are tested, each weighted by its stated pixel covariance (the shapes matter: their
+        common scale is estimated).
+    frame : (P, Q)
+        The image's extent in pixel centres, (width - 1, height - 1), px: the term is
+        centred on the frame.
+
+    Returns
+    -------
+    DistortionCheck, or None with fewer than MIN_CORNERS inliers.
+    """
+    from scipy.optimize import least_squares
+    from scipy.special import fdtrc  # (scipy.stats takes a second to import)
+
+    corr, used = fit.correspondences, fit.inliers
+    x, p = corr.floor_xy[used], corr.image_pq[used]
+    n = len(x)
+    if n < MIN_CORNERS:
+        return None
+    covariance = np.eye(2) if corr.cov_px is None else corr.cov_px
+    covariance = np.broadcast_to(covariance, (len(used), 2, 2))[used]
+    centre = 0.5 * np.asarray(frame, float)
+    R = float(np.hypot(*centre))
+    # Whitened residuals: each corner's error in units of its own covariance.
+    W = np.linalg.inv(np.linalg.cholesky(covariance))
+    # Both sides normalized for a well-scaled fit.
+    T_floor, x_n = normalize_points(x)
+    T_image, _ = normalize_points(p)
+    xh = np.column_stack([x_n, np.ones(n)])
+    M = T_image @ fit.map.as_matrix() @ np.linalg.inv(T_floor)
+    start = (M / M[2, 2]).ravel()[:8]
+    image_from_n = np.linalg.inv(T_image)
+
+    def residuals(theta):
+        Hn = np.append(theta[:8], 1.0).reshape(3, 3)
+        u = xh @ Hn.T
+        u = u[:, :2] / u[:, 2:]
+        u = u @ image_from_n[:2, :2].T + image_from_n[:2, 2]
+        k1 = theta[8] if len(theta) > 8 else 0.0
+        d = u - centre
+        seen = centre + d * (1.0 + k1 * (d**2).sum(axis=1, keepdims=True) / R**2)
+        return np.einsum("nab,nb->na", W, seen - p).ravel()
+
+    plain = least_squares(residuals, start, method="lm", x_scale="jac")
+    bent = least_squares(residuals, np.append(plain.x, 0.0), method="lm", x_scale="jac")
+    chi2_plain, chi2_bent = 2.0 * plain.cost, 2.0 * bent.cost
+    dof = 2 * n - 9
+    k1 = float(bent.x[8])
+    # The term's standard deviation: its diagonal entry of the inverse information,
+    # the noise scale from the residuals.
+    JtJ = bent.jac.T @ bent.jac
+    k1_var = np.linalg.pinv(JtJ)[8, 8] * chi2_bent / dof
+    explained = 1.0 - chi2_bent / chi2_plain if chi2_plain > 0 else 0.0
+    statistic = (chi2_plain - chi2_bent) / (chi2_bent / dof) if chi2_bent > 0 else np.inf
+    p_value = float(fdtrc(1, dof, max(statistic, 0.0)))
+
+    def rms(theta):  # of the pixel residuals, px
+        w = residuals(theta).reshape(n, 2, 1)
+        return float(np.sqrt(np.mean(np.sum(np.linalg.solve(W, w)[..., 0] ** 2, axis=1))))
+
+    r_max = float(np.max(np.linalg.norm(p - centre, axis=1)))
+    return DistortionCheck(
+        k1=k1,
+        k1_std=float(np.sqrt(max(k1_var, 0.0))),
+        frame_shift_px=abs(k1) * R,
+        corner_shift_px=abs(k1) * r_max**3 / R**2,
+        rms_px=(rms(plain.x), rms(bent.x)),
+        explained=float(explained),
+        p_value=p_value,
+        n_corners=n,
+        significant=bool(p_value < ALPHA and explained >= MIN_EXPLAINED),
+    )
+

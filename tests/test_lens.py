@@ -1,0 +1,129 @@
+"""The lens-distortion test: found where a lens bends the grid, silent on a pinhole's."""
+
+from functools import lru_cache
+
+import cv2
+import numpy as np
+import pytest
+
+from floorcal import calibrate_image
+from floorcal.cli import main
+from floorcal.datasets import data_path
+from floorcal.fit import fit_points
+from floorcal.lens import ALPHA, MIN_CORNERS, check_distortion
+from floorcal.synthetic import Render
+
+SIGMA_PX = 0.05  # corner noise of the point-level tests, px
+
+
+@lru_cache(maxsize=None)
+def tiles():
+    path = data_path("examples", "tiles.jpg")
+    return path, Render.load(path)
+
+
+def frame_of(shape):
+    return (shape[1] - 1.0, shape[0] - 1.0)
+
+
+def bend(pq, k1, frame):
+    """What the radial model sees: c + (u - c) (1 + k1 |u - c|^2 / R^2)."""
+    centre = 0.5 * np.asarray(frame)
+    d = pq - centre
+    return centre + d * (1.0 + k1 * (d**2).sum(axis=-1, keepdims=True) / (centre**2).sum())
+
+
+def bent_image(image, k1):
+    """The photo as a lens with radial coefficient k1 would show it: each pixel looks up
+    the pinhole pixel that the lens moves onto it (the model inverted by fixed point)."""
+    frame = frame_of(image.shape)
+    centre = 0.5 * np.asarray(frame)
+    q, p = np.mgrid[0:image.shape[0], 0:image.shape[1]].astype(float)
+    seen = np.stack([p, q], axis=-1)
+    u = seen.copy()
+    for _ in range(20):
+        d = u - centre
+        u = centre + (seen - centre) / (1.0 + k1 * (d**2).sum(axis=-1, keepdims=True) / (centre**2).sum())
+    return cv2.remap(image, u[..., 0].astype(np.float32), u[..., 1].astype(np.float32), cv2.INTER_CUBIC,
+                     borderMode=cv2.BORDER_REFLECT)
+
+
+def fit_seen(k1, rng, n=None):
+    """The robust fit (as calibrate_image makes it) to the bundled tiles render's visible
+    corners (the first n) seen through a lens k1, with noise; and the frame."""
+    _, truth = tiles()
+    xy = truth.corners_ij[truth.visible][:n] * truth.spacing
+    frame = frame_of(truth.image.shape)
+    pq = bend(truth.floor_map.to_image(xy), k1, frame) + SIGMA_PX * rng.standard_normal((len(xy), 2))
+    return fit_points(xy, pq, sigma_px=SIGMA_PX, loss="cauchy", estimate_scale=True), frame
+
+
+def test_the_bend_of_a_lens_is_found_and_measured():
+    rng = np.random.default_rng(1)
+    k1 = -0.05  # 20 px at the frame's corners (R = 399.3 px, half the diagonal)
+    check = check_distortion(*fit_seen(k1, rng))
+    assert check.significant and check.p_value < 1e-12
+    assert abs(check.k1 - k1) < 4 * check.k1_std
+    assert check.frame_shift_px == pytest.approx(abs(check.k1) * np.hypot(639, 479) / 2, rel=1e-12)
+    # With the term, the residuals are the noise: RMS of a 2-D Gaussian, sqrt(2) sigma.
+    assert check.rms_px[1] == pytest.approx(np.sqrt(2) * SIGMA_PX, rel=0.25)
+    assert check.rms_px[0] > 3 * check.rms_px[1]
+    assert check.explained > 0.9
+
+
+def test_a_pinhole_raises_false_alarms_at_the_stated_rate_or_less():
+    rng = np.random.default_rng(2)
+    p_values, alarms = [], 0
+    for _ in range(100):
+        check = check_distortion(*fit_seen(0.0, rng))
+        p_values.append(check.p_value)
+        alarms += check.significant
+    # ALPHA = 1e-3 over 100 draws: 0.1 alarms expected, 3 or more has probability 2e-4.
+    assert ALPHA == 1e-3 and alarms <= 2
+    # Under the null hypothesis the p-value is uniform: 5 of 100 under 0.05 expected (sd 2.2).
+    assert 0 <= np.sum(np.array(p_values) < 0.05) <= 12
+    assert np.sum(np.array(p_values) > 0.5) >= 35
+
+
+def test_too_few_corners_are_not_tested():
+    rng = np.random.default_rng(3)
+    assert check_distortion(*fit_seen(-0.05, rng, n=MIN_CORNERS - 1)) is None
+    assert check_distortion(*fit_seen(-0.05, rng, n=MIN_CORNERS)) is not None
+
+
+def test_a_photo_through_a_wide_lens_is_flagged_and_its_bend_measured():
+    path, truth = tiles()
+    k1 = -0.08  # 32 px at the frame's corners
+    image = bent_image(truth.image, k1)
+    check = calibrate_image(image, "30cm").distortion
+    assert check.significant
+    # The detector's errors are not independent: the bend is measured to 15%, not 4 sigmas.
+    assert check.k1 == pytest.approx(k1, rel=0.15)
+    assert check.rms_px[1] < 0.5 * check.rms_px[0]
+
+
+def test_the_pinhole_render_is_not_flagged():
+    path, truth = tiles()
+    check = calibrate_image(path, "30cm").distortion
+    assert not check.significant
+    assert abs(check.k1) < 10 * check.k1_std + 1e-3
+
+
+def test_cli_warns_of_a_bent_photo_and_says_what_to_do(tmp_path, capsys):
+    _, truth = tiles()
+    bent = tmp_path / "wide.png"
+    cv2.imwrite(str(bent), bent_image(truth.image, -0.08))
+    assert main(["fit", str(bent), "--grid", "30cm"]) == 0
+    out = capsys.readouterr().out
+    warning = [line for line in out.splitlines() if line.startswith("warning:")]
+    assert len(warning) == 1 and "cv2.undistort" in warning[0] and "k1 = -0.0" in warning[0]
+    assert main(["fit", str(tiles()[0]), "--grid", "30cm"]) == 0
+    out = capsys.readouterr().out
+    assert "warning:" not in out and "lens: no lens distortion shows" in out
+
+
+def test_json_states_the_lens_test():
+    fit, frame = fit_seen(-0.05, np.random.default_rng(4))
+    summary = check_distortion(fit, frame).summary()
+    assert summary["significant"] is True and summary["n_corners"] == fit.n_inliers
+    assert summary["rms_px_with"] < summary["rms_px_without"]
