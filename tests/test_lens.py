@@ -10,8 +10,8 @@ from floorcal import calibrate_image
 from floorcal.cli import main
 from floorcal.datasets import data_path
 from floorcal.fit import fit_points
-from floorcal.lens import ALPHA, MIN_CORNERS, check_distortion
-from floorcal.synthetic import Render
+from floorcal.lens import ALPHA, MIN_CORNERS, check_distortion, distort
+from floorcal.synthetic import Render, bend_image
 
 SIGMA_PX = 0.05  # corner noise of the point-level tests, px
 
@@ -26,35 +26,13 @@ def frame_of(shape):
     return (shape[1] - 1.0, shape[0] - 1.0)
 
 
-def bend(pq, k1, frame):
-    """What the radial model sees: c + (u - c) (1 + k1 |u - c|^2 / R^2)."""
-    centre = 0.5 * np.asarray(frame)
-    d = pq - centre
-    return centre + d * (1.0 + k1 * (d**2).sum(axis=-1, keepdims=True) / (centre**2).sum())
-
-
-def bent_image(image, k1):
-    """The photo as a lens with radial coefficient k1 would show it: each pixel looks up
-    the pinhole pixel that the lens moves onto it (the model inverted by fixed point)."""
-    frame = frame_of(image.shape)
-    centre = 0.5 * np.asarray(frame)
-    q, p = np.mgrid[0:image.shape[0], 0:image.shape[1]].astype(float)
-    seen = np.stack([p, q], axis=-1)
-    u = seen.copy()
-    for _ in range(20):
-        d = u - centre
-        u = centre + (seen - centre) / (1.0 + k1 * (d**2).sum(axis=-1, keepdims=True) / (centre**2).sum())
-    return cv2.remap(image, u[..., 0].astype(np.float32), u[..., 1].astype(np.float32), cv2.INTER_CUBIC,
-                     borderMode=cv2.BORDER_REFLECT)
-
-
 def fit_seen(k1, rng, n=None):
     """The robust fit (as calibrate_image makes it) to the bundled tiles render's visible
     corners (the first n) seen through a lens k1, with noise; and the frame."""
     _, truth = tiles()
     xy = truth.corners_ij[truth.visible][:n] * truth.spacing
     frame = frame_of(truth.image.shape)
-    pq = bend(truth.floor_map.to_image(xy), k1, frame) + SIGMA_PX * rng.standard_normal((len(xy), 2))
+    pq = distort(truth.floor_map.to_image(xy), k1, frame) + SIGMA_PX * rng.standard_normal((len(xy), 2))
     return fit_points(xy, pq, sigma_px=SIGMA_PX, loss="cauchy", estimate_scale=True), frame
 
 
@@ -91,14 +69,15 @@ def test_too_few_corners_are_not_tested():
     assert check_distortion(*fit_seen(-0.05, rng, n=MIN_CORNERS)) is not None
 
 
-def test_a_photo_through_a_wide_lens_is_flagged_and_its_bend_measured():
+@pytest.mark.parametrize("k1, rel", [(-0.04, 0.03), (0.04, 0.03), (-0.08, 0.1)])
+def test_a_photo_through_a_wide_lens_is_flagged_and_its_bend_measured(k1, rel):
     path, truth = tiles()
-    k1 = -0.08  # 32 px at the frame's corners
-    image = bent_image(truth.image, k1)
-    check = calibrate_image(image, "30cm").distortion
+    # k1 = -0.04: barrel, 16 px at the frame's corners; the far rows' grout bends most.
+    check = calibrate_image(bend_image(truth.image, k1), "30cm").distortion
     assert check.significant
-    # The detector's errors are not independent: the bend is measured to 15%, not 4 sigmas.
-    assert check.k1 == pytest.approx(k1, rel=0.15)
+    # (The detector's errors are not independent: a tolerance of a few per cent, not 4
+    # of the stated sigmas. Measured: -0.0399, +0.0400, -0.0785.)
+    assert check.k1 == pytest.approx(k1, rel=rel)
     assert check.rms_px[1] < 0.5 * check.rms_px[0]
 
 
@@ -112,7 +91,7 @@ def test_the_pinhole_render_is_not_flagged():
 def test_cli_warns_of_a_bent_photo_and_says_what_to_do(tmp_path, capsys):
     _, truth = tiles()
     bent = tmp_path / "wide.png"
-    cv2.imwrite(str(bent), bent_image(truth.image, -0.08))
+    cv2.imwrite(str(bent), bend_image(truth.image, -0.08))
     assert main(["fit", str(bent), "--grid", "30cm"]) == 0
     out = capsys.readouterr().out
     warning = [line for line in out.splitlines() if line.startswith("warning:")]
@@ -127,3 +106,13 @@ def test_json_states_the_lens_test():
     summary = check_distortion(fit, frame).summary()
     assert summary["significant"] is True and summary["n_corners"] == fit.n_inliers
     assert summary["rms_px_with"] < summary["rms_px_without"]
+
+
+def test_the_radial_model_moves_the_frame_corners_by_k1_R_and_bend_image_inverts_it():
+    frame = (639.0, 479.0)
+    R = np.hypot(*frame) / 2
+    corner = np.array([0.0, 0.0])
+    assert np.linalg.norm(distort(corner, -0.05, frame) - corner) == pytest.approx(0.05 * R, rel=1e-12)
+    assert np.array_equal(distort(np.array(frame) / 2, 0.3, frame), np.array(frame) / 2)
+    _, truth = tiles()
+    assert np.array_equal(bend_image(truth.image, 0.0), truth.image)

@@ -29,13 +29,42 @@ MIN_EXPLAINED = 0.5
 MIN_CORNERS = 9
 
 
+def distort(image_pq, k1: float, frame) -> np.ndarray:
+    """Where a lens with radial coefficient k1 shows the pinhole's pixels.
+
+    Parameters
+    ----------
+    image_pq : (..., 2) array_like, px
+        Pixels of the pinhole image (the projective map's).
+    k1 : float
+        The radial coefficient: ``c + (u - c) (1 + k1 |u - c|^2 / R^2)``, c the centre of
+        the frame and R its half-diagonal, so that the frame's corners move by |k1| R px.
+    frame : (P, Q)
+        The image's extent in pixel centres, (width - 1, height - 1), px.
+
+    Returns
+    -------
+    (..., 2) ndarray, px
+    """
+    centre = 0.5 * np.asarray(frame, float)
+    return centre + (np.asarray(image_pq, float) - centre) * radial_factor(image_pq, k1, frame)
+
+
+def radial_factor(image_pq, k1: float, frame) -> np.ndarray:
+    """``1 + k1 |u - c|^2 / R^2`` at pinhole pixels u (..., 2): :func:`distort`'s
+    stretch, (..., 1)."""
+    centre = 0.5 * np.asarray(frame, float)
+    d = np.asarray(image_pq, float) - centre
+    return 1.0 + k1 * (d**2).sum(axis=-1, keepdims=True) / (centre**2).sum()
+
+
 @dataclass(frozen=True, eq=False)
 class DistortionCheck:
     """The corners fitted with and without one radial distortion term.
 
-    The radial model: the pinhole sees a floor point at pixel u (the projective map),
-    the lens moves it to ``c + (u - c) (1 + k1 |u - c|^2 / R^2)``, with c the image
-    centre and R the half-diagonal of the frame (px).
+    The radial model (:func:`distort`): the pinhole sees a floor point at pixel u (the
+    projective map), the lens moves it to ``c + (u - c) (1 + k1 |u - c|^2 / R^2)``, with
+    c the image centre and R the half-diagonal of the frame (px).
 
     Attributes
     ----------
@@ -143,9 +172,7 @@ def check_distortion(fit, frame) -> DistortionCheck | None:
         u = xh @ Hn.T
         u = u[:, :2] / u[:, 2:]
         u = u @ image_from_n[:2, :2].T + image_from_n[:2, 2]
-        k1 = theta[8] if len(theta) > 8 else 0.0
-        d = u - centre
-        seen = centre + d * (1.0 + k1 * (d**2).sum(axis=1, keepdims=True) / R**2)
+        seen = distort(u, theta[8], frame) if len(theta) > 8 else u
         return np.einsum("nab,nb->na", W, seen - p).ravel()
 
     plain = least_squares(residuals, start, method="lm", x_scale="jac")

@@ -2267,3 +2267,39 @@ def scene_suite(n: int = 60, seed: int = 0, size=(640, 480)) -> list:
         }
         suite.append((f"{k:02d}-{pattern}-{difficulty}", kwargs))
     return suite
+
+
+def bend_image(image: np.ndarray, k1: float) -> np.ndarray:
+    """The photo as a lens with radial coefficient k1 would show it (for tests of what a
+    real lens does to the detector and the fit).
+
+    Each pixel takes the value of the pinhole pixel that :func:`floorcal.lens.distort`
+    moves onto it (the model inverted by fixed-point iteration; bicubic interpolation,
+    the border reflected). A corner at pinhole pixel u of a render is at
+    ``distort(u, k1, frame)`` in the result.
+
+    Parameters
+    ----------
+    image : (H, W[, C]) ndarray
+    k1 : float
+        Radial coefficient (negative: barrel), see :func:`floorcal.lens.distort`.
+    """
+    import cv2
+
+    from .lens import radial_factor
+
+    frame = (image.shape[1] - 1.0, image.shape[0] - 1.0)
+    centre = 0.5 * np.asarray(frame)
+    q, p = np.mgrid[0 : image.shape[0], 0 : image.shape[1]].astype(float)
+    seen = np.stack([p, q], axis=-1)
+    u = seen.copy()
+    # u = c + (seen - c) / radial_factor(u): a contraction for |k1| well under 1.
+    for _ in range(_BEND_ITERATIONS):
+        u = centre + (seen - centre) / radial_factor(u, k1, frame)
+    return cv2.remap(image, u[..., 0].astype(np.float32), u[..., 1].astype(np.float32),
+                     cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+
+# Fixed-point steps of bend_image: each shrinks the error by at most about 2 |k1| (to
+# 1e-12 px after 20 steps at |k1| = 0.1).
+_BEND_ITERATIONS = 20
