@@ -824,7 +824,8 @@ def plot_calibration_overlay(image, calibration, *, label_every: int | None = No
 
     Inliers are green dots, corners set aside by the robust fit red crosses; thin lines
     are the grid lines of the fitted map, drawn over the detected lattice's extent (plus
-    one spacing).
+    one spacing); orange arrows are the inliers' residuals (where the map puts each
+    corner's floor point, from the corner), magnified by the gain in the legend.
     """
     fig, (ax,) = _figure(1, width=9.0, height=7.0)
     _show_image(ax, image)
@@ -840,6 +841,11 @@ def plot_calibration_overlay(image, calibration, *, label_every: int | None = No
         line = np.column_stack([i_lo + t * (i_hi - i_lo), np.full_like(t, j)]) * spacing
         ax.plot(*H.to_image(line).T, color="tab:cyan", lw=0.6, alpha=0.8)
     pq, inliers = corners.image_pq, fit.inliers
+    # The residuals, magnified to be seen: a lens's bend shows as a radial pattern.
+    residuals = fit.residuals_px[inliers]
+    gain = _residual_gain(residuals, min(corners.image_shape[:2]))
+    ax.quiver(*pq[inliers].T, *(gain * residuals).T, angles="xy", scale_units="xy", scale=1.0,
+              color="orange", width=0.002, label=f"residuals x {gain:g}")
     ax.plot(*pq[inliers].T, "o", ms=3, color="lime", label=f"corners used ({inliers.sum()})")
     if (~inliers).any():
         ax.plot(*pq[~inliers].T, "x", ms=6, color="red", label=f"set aside ({(~inliers).sum()})")
@@ -862,6 +868,15 @@ def plot_calibration_overlay(image, calibration, *, label_every: int | None = No
                  f"labels: lattice index (i, j)", fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def _residual_gain(residuals: np.ndarray, size_px: float) -> float:
+    """A round magnification (1, 2 or 5 times a power of ten) that draws the 90th
+    percentile of the residuals (N, 2), px, about 4% of `size_px` long."""
+    typical = float(np.percentile(np.linalg.norm(residuals, axis=1), 90)) if len(residuals) else 0.0
+    if not typical > 0:
+        return 1.0
+    return _scale_bar_length(5.0 * 0.04 * size_px / typical)
 
 
 def _scale_bar_length(span: float) -> float:
