@@ -248,38 +248,30 @@ def test_held_out_scenes_that_once_failed(seed, scene, min_found):
     assert s["found"] >= min_found
 
 
-def test_parquet_photo_whose_grain_stalls_grows_on_the_gray_image():
-    # Another photo of a held-out scene (seed 2), with the noise bench_calibrate gives its
-    # second photo: the lattice grown on the grain stopped at a change of light (146
-    # corners, 0.261 of the visible found); grown again from its seed on the gray
-    # image's block corners, 0.660.
+@pytest.mark.parametrize("scene, photo, min_found", [
+    # The lattice grown on the grain stopped at a change of light (146 corners, 0.261 of
+    # the visible found); grown again from its seed on the gray image's block corners,
+    # 0.660.
+    ("41-parquet-moderate", 1, 0.6),
+    # Growth on the gray image accepts parquet's block corners from 3 noise sigmas of
+    # contrast (not 4) if they correlate with the lattice's mean patch as closely as a
+    # printed board's corners must: without that condition a faint corner 17 px off,
+    # correlating at 0.53, steered the predictions, and 0.429 were found, not 0.630.
+    ("29-parquet-moderate", 3, 0.6),
+])
+def test_parquet_photos_that_once_failed(scene, photo, min_found):
+    # Other photos of held-out scenes (seed 2), with the noise bench_calibrate gives its
+    # second and fourth photos.
     from floorcal.synthetic import scene_suite
 
-    kwargs = dict(scene_suite(60, seed=2))["41-parquet-moderate"]
+    kwargs = dict(scene_suite(60, seed=2))[scene]
     truth = render(**kwargs)
-    photo = render(**kwargs, noise_seed=1000 * kwargs["seed"] + 1)
-    corners = detect_grid(photo.image)
+    image = render(**kwargs, noise_seed=1000 * kwargs["seed"] + photo).image
+    corners = detect_grid(image)
     s = bench.score(corners.grid_ij, corners.image_pq, truth)
     assert corners.kind == "parquet"
     assert s["wrong"] == 0
-    assert s["found"] >= 0.6
-
-
-def test_faint_parquet_block_corners_must_look_like_the_lattice():
-    # Growth on the gray image accepts parquet's block corners from 3 noise sigmas of
-    # contrast (not 4), if they correlate with the lattice's mean patch as closely as a
-    # printed board's corners must: on this photo (seed 2, bench_calibrate's third photo)
-    # a faint corner 17 px off, correlating at 0.53, steered the predictions without that
-    # condition, and 0.429 of the visible corners were found instead of 0.630.
-    from floorcal.synthetic import scene_suite
-
-    kwargs = dict(scene_suite(60, seed=2))["29-parquet-moderate"]
-    truth = render(**kwargs)
-    photo = render(**kwargs, noise_seed=1000 * kwargs["seed"] + 3)
-    corners = detect_grid(photo.image)
-    s = bench.score(corners.grid_ij, corners.image_pq, truth)
-    assert s["wrong"] == 0
-    assert s["found"] >= 0.6
+    assert s["found"] >= min_found
 
 
 # Tile corners within this of the exact image of their lattice point (px): the row at
