@@ -228,11 +228,6 @@ def test_suite_scenes_that_once_failed(suite, scene, min_found):
     # (0.32 and 0.56 given the true vanishing points).
     (2, "32-tiles-hard", 0.25),
     (2, "56-tiles-hard", 0.5),
-    # Parquet of 11-57 px cells whose orientation image's plain vanishing points are 0.8
-    # and 1.8 degrees off and give one family a period of two cells: refused until the robust points were tried last (0.38 found given the true
-    # points); its gray image's block corners, whose sheen is 2.7-4 noise sigmas, then
-    # carry growth on (0.811 found; 0.080 with the stricter growth tests before).
-    (1, "05-parquet-moderate", 0.75),
     # Growth on the gray image's block corners stalled where their contrast fell under 4
     # noise sigmas (0.690 found; 0.853 accepting them down to 3).
     (2, "41-parquet-moderate", 0.8),

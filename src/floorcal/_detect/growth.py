@@ -4,7 +4,6 @@ the image's lattice (_find_lattice).
 
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import dataclass, replace
 
@@ -256,16 +255,16 @@ def _orientation_image(feat: _Feature, level: int) -> np.ndarray:
     return (o1 * axis[0] + o2 * axis[1]).astype(np.float32)
 
 
-def _hypotheses(pyr: _Pyramid, first: int, kind: str, rng, orientation: _Feature, robust_only: bool = False) -> list:
+def _hypotheses(pyr: _Pyramid, first: int, kind: str, rng, orientation: _Feature) -> list:
     """Lattice hypotheses from the segments of the gray image at level `first`
     (kind "gray") or of the orientation image one level coarser ("orientation", of the
     feature `orientation`: the grain is resolved at `first`, the blocks' edges are
-    smoother one level up); with `robust_only`, of the robust vanishing points alone."""
+    smoother one level up)."""
     if kind == "gray":
         seg = _segments(pyr.level(first), 2.0**first)
     else:
         seg = _segments(_orientation_image(orientation, first), 2.0 ** (first + 1))
-    return _line_hypotheses(seg, pyr.shape(0), kind, rng, robust_only=robust_only)
+    return _line_hypotheses(seg, pyr.shape(0), kind, rng)
 
 
 # A seed's second growth, on the gray image, replaces the lattice grown on the grain only
@@ -322,8 +321,6 @@ class _Search:
 
 # Line hypotheses tried, and the uncertainty of their nodes (cells) when refined as seeds.
 _MAX_HYPOTHESES = 4
-# Of the orientation image's robust vanishing points (the last seed stage), fewer.
-_ROBUST_HYPOTHESES = 2
 _HYPOTHESIS_UNCERTAINTY_CELLS = 0.04
 
 
@@ -425,12 +422,10 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         return feat
 
     line_hypotheses: dict = {}
-    draws = {}
     for kind in ("gray", "orientation"):
         if search.done():
             break
         t = time.perf_counter()
-        draws[kind] = copy.deepcopy(rng)
         hypotheses = line_hypotheses[kind] = _hypotheses(pyr, first, kind, rng, features["orientation"])
         diagnostics["hypotheses"] += len(hypotheses)
         seed_from_lines(hypotheses, f"{kind} lines", own_feature,
@@ -483,21 +478,6 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                         lambda hyp, H: features["orientation"], lambda hyp: _SEED_CENTRES_ALTERNATIVE)
         diagnostics["time_gray_lines_on_grain_s"] = time.perf_counter() - t
 
-    if not search.done() and "orientation" in draws:
-        # Last: the orientation image's robust vanishing points (on the same random
-        # draws). Its plain points can be 1-2 degrees off, enough for the periodic fit
-        # to take two cells for one (seed 1's 05-parquet-moderate: 1.8 degrees, robust
-        # 1.55, and the period right); they come first, since the robust ones lose
-        # corners elsewhere (docs/detection.md, "What was tried").
-        t = time.perf_counter()
-        hypotheses = _hypotheses(pyr, first, "orientation", draws["orientation"], features["orientation"],
-                                 robust_only=True)
-        diagnostics["hypotheses"] += len(hypotheses)
-        # The first _ROBUST_HYPOTHESES, two seed centres each: a refused image pays for
-        # them too.
-        seed_from_lines(hypotheses[:_ROBUST_HYPOTHESES], "orientation lines, robust points", own_feature,
-                        lambda hyp: _SEED_CENTRES_ALTERNATIVE)
-        diagnostics["time_orientation_robust_lines_s"] = time.perf_counter() - t
     diagnostics["seeds_tried"] = search.tried
     diagnostics["lattices_grown"] = search.grown
     return pyr, search.best

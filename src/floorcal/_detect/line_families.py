@@ -111,9 +111,8 @@ def _vp_angle(v: np.ndarray, mid: np.ndarray, d: np.ndarray) -> np.ndarray:
     return cross
 
 
-def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng, robust_only: bool = False) -> list:
-    """Lattice hypotheses from segments (N, 4) in an image of `shape`, best first (with
-    `robust_only`, those of the robust vanishing points alone, whatever the kind)."""
+def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
+    """Lattice hypotheses from segments (N, 4) in an image of `shape`, best first."""
     hgt, wid = shape[:2]
     centre = np.array([(wid - 1) / 2.0, (hgt - 1) / 2.0])
     f = max(wid, hgt) / 2.0
@@ -136,7 +135,7 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng, robust_only: bool =
     robust_rng = copy.deepcopy(rng)
     cauchy_px = _VP_CAUCHY_PX * 2.0 ** _first_level_of(shape)
     out = []
-    for robust in ((True,) if robust_only else (False, True) if kind in _ROBUST_VP_KINDS else (False,)):
+    for robust in ((False, True) if kind in _ROBUST_VP_KINDS else (False,)):
         points = _vanishing_points(lines, mid, d, length_px, tol, f, robust_rng if robust else rng,
                                    cauchy_px if robust else None)
         for ka in range(len(points)):
