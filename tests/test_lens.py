@@ -1,5 +1,6 @@
 """The lens-distortion test: found where a lens bends the grid, silent on a pinhole's."""
 
+import json
 from functools import lru_cache
 
 import cv2
@@ -10,7 +11,7 @@ from floorcal import calibrate_image
 from floorcal.cli import main
 from floorcal.datasets import data_path
 from floorcal.fit import fit_points
-from floorcal.lens import ALPHA, MIN_CORNERS, check_distortion, distort
+from floorcal.lens import ALPHA, MIN_CORNERS, check_distortion, distort, read_intrinsics
 from floorcal.synthetic import Render, bend_image
 
 SIGMA_PX = 0.05  # corner noise of the point-level tests, px
@@ -116,3 +117,60 @@ def test_the_radial_model_moves_the_frame_corners_by_k1_R_and_bend_image_inverts
     assert np.array_equal(distort(np.array(frame) / 2, 0.3, frame), np.array(frame) / 2)
     _, truth = tiles()
     assert np.array_equal(bend_image(truth.image, 0.0), truth.image)
+
+
+def write_camera(path, k1, shape, focal_px=500.0, size=True):
+    """An OpenCV calibration file of a lens bending as distort(., k1, frame) does: OpenCV's
+    k1 is ours times (f / R)^2, its radius being in focal lengths."""
+    frame = frame_of(shape)
+    centre = np.array(frame) / 2
+    R2 = (centre**2).sum()
+    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    if size:
+        storage.write("image_width", shape[1])
+        storage.write("image_height", shape[0])
+    storage.write("camera_matrix", np.array([[focal_px, 0, centre[0]], [0, focal_px, centre[1]], [0, 0, 1.0]]))
+    storage.write("distortion_coefficients", np.array([[k1 * focal_px**2 / R2, 0, 0, 0, 0]]))
+    storage.release()
+    return path
+
+
+def test_a_camera_file_undistorts_the_photo_before_the_fit(tmp_path, capsys):
+    _, truth = tiles()
+    k1 = -0.05
+    bent = tmp_path / "wide.png"
+    cv2.imwrite(str(bent), bend_image(truth.image, k1))
+    camera = write_camera(tmp_path / "camera.yml", k1, truth.image.shape)
+    assert read_intrinsics(camera).size == (640, 480)
+    assert main(["fit", str(bent), "--grid", "30cm", "--json"]) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert main(["fit", str(bent), "--grid", "30cm", "--intrinsics", str(camera), "--json"]) == 0
+    undistorted = json.loads(capsys.readouterr().out)
+    assert plain["lens_distortion"]["significant"] and not undistorted["lens_distortion"]["significant"]
+    assert undistorted["intrinsics"]["source"] == str(camera)
+    # Undistorted, the corners fit the map as the pinhole render's do (0.035 px there).
+    assert undistorted["rms_residual_px"] < 0.1 < plain["rms_residual_px"]
+    assert main(["fit", str(bent), "--grid", "30cm", "--intrinsics", str(camera)]) == 0
+    text = capsys.readouterr().out
+    assert "intrinsics: the photo undistorted with" in text and "warning:" not in text
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "no such camera file"),
+    ("not a calibration at all", "cannot read"),
+    ("%YAML:1.0\n---\nfocal: 3\n", "is not an OpenCV calibration file"),
+])
+def test_a_bad_camera_file_is_one_clear_line(tmp_path, capsys, content, message):
+    path = tmp_path / "camera.yml"
+    if content is not None:
+        path.write_text(content)
+    assert main(["fit", str(tiles()[0]), "--grid", "30cm", "--intrinsics", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+
+
+def test_a_camera_calibrated_at_another_size_is_refused(tmp_path, capsys):
+    camera = write_camera(tmp_path / "camera.xml", -0.05, (1200, 1600))
+    assert main(["fit", str(tiles()[0]), "--grid", "30cm", "--intrinsics", str(camera)]) == 2
+    err = capsys.readouterr().err
+    assert "calibrated at 1600 x 1200 px and the photo is 640 x 480" in err

@@ -33,6 +33,7 @@ from .errors import (
 )
 from .exact import closed_form, exact_map, four_point_map, triangular_complexes
 from .fit import CramerRaoBound, FitResult, UncertaintyField, cramer_rao_bound, fit_map, fit_points
+from .lens import DistortionCheck, Intrinsics, check_distortion, read_intrinsics
 from .posterior import Posterior, PosteriorField, gaussian_radius, sample_posterior
 from .projective import PARAMETER_NAMES, LineMap, ProjectiveMap, cross_ratio
 from .units import Length, parse_length
@@ -51,11 +52,13 @@ __all__ = [
     "CramerRaoBound",
     "CrossValidation",
     "DegenerateGeometryError",
+    "DistortionCheck",
     "ErrorField",
     "FitResult",
     "FloorcalError",
     "GridCorners",
     "InputError",
+    "Intrinsics",
     "Length",
     "LineMap",
     "Majorant",
@@ -67,6 +70,7 @@ __all__ = [
     "Variations",
     "box_worst_case",
     "calibrate_image",
+    "check_distortion",
     "closed_form",
     "cramer_rao_bound",
     "cross_ratio",
@@ -81,6 +85,7 @@ __all__ = [
     "gaussian_radius",
     "majorant",
     "parse_length",
+    "read_intrinsics",
     "rectangle_scan",
     "sample_posterior",
     "sign_vectors",

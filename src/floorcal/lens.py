@@ -4,7 +4,8 @@ The floor-to-image map is exact for a pinhole camera. A real lens also bends str
 lines about the image centre, which no projective map can follow: the fit then spreads
 the bend over its residuals, and floor points away from the grid come out wrong by more
 than the stated uncertainty says. :func:`check_distortion` fits the corners again with
-one radial term and says whether it explains them.
+one radial term and says whether it explains them; :func:`read_intrinsics` reads a camera's
+calibration from OpenCV, whose :meth:`Intrinsics.undistort` makes the photo a pinhole's.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import InputError
 from .exact import normalize_points
 
 #: False-alarm probability of the F test for the radial term, were the corners' errors
@@ -109,8 +111,8 @@ class DistortionCheck:
                 f"{self.k1_std:.2g} (it moves the frame's corners by {self.frame_shift_px:.3g} px) "
                 f"explains {100 * self.explained:.0f}% of the residuals (RMS {before:.3g} -> "
                 f"{after:.3g} px). A projective map cannot follow it, so floor points away from "
-                f"the grid are off by more than stated: undistort the photo first (e.g. "
-                f"cv2.undistort with the camera's calibration) and fit again")
+                f"the grid are off by more than stated: undistort the photo with the camera's "
+                f"calibration first (floorcal fit --intrinsics FILE, or cv2.undistort) and fit again")
 
     def summary(self) -> dict:
         """JSON-ready: every attribute, with units in the names."""
@@ -205,3 +207,88 @@ def check_distortion(fit, frame) -> DistortionCheck | None:
         significant=bool(p_value < ALPHA and explained >= MIN_EXPLAINED),
     )
 
+
+
+@dataclass(frozen=True, eq=False)
+class Intrinsics:
+    """A camera's intrinsics from OpenCV's calibration, to undistort its photos with.
+
+    Attributes
+    ----------
+    matrix : (3, 3) ndarray, px
+        The camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]].
+    distortion : (K,) ndarray
+        OpenCV's distortion coefficients (k1, k2, p1, p2[, k3, ...]).
+    size : (width, height) or None
+        The image size the calibration was made at, px, if the file states it.
+    source : str or None
+        The file it was read from.
+    """
+
+    matrix: np.ndarray
+    distortion: np.ndarray
+    size: tuple[int, int] | None = None
+    source: str | None = None
+
+    def __post_init__(self):
+        self.matrix.flags.writeable = False
+        self.distortion.flags.writeable = False
+
+    def undistort(self, image: np.ndarray) -> np.ndarray:
+        """The photo as a pinhole with the same camera matrix would show it (cv2.undistort:
+        the pixels keep their scale and centre), for the projective map to hold.
+
+        Raises InputError where the photo's size is not the calibration's.
+        """
+        import cv2
+
+        height, width = image.shape[:2]
+        if self.size is not None and tuple(self.size) != (width, height):
+            raise InputError(
+                f"the camera was calibrated at {self.size[0]} x {self.size[1]} px and the photo is "
+                f"{width} x {height}: use a calibration of this resolution and orientation (a "
+                f"portrait photo needs a portrait calibration)")
+        return cv2.undistort(image, self.matrix, self.distortion)
+
+    def summary(self) -> dict:
+        """JSON-ready: the file, the matrix, the coefficients, the size."""
+        return {"source": self.source, "matrix": self.matrix.tolist(),
+                "distortion": self.distortion.tolist(),
+                "size": None if self.size is None else list(self.size)}
+
+
+def read_intrinsics(path) -> Intrinsics:
+    """Read a camera calibration saved by OpenCV (cv2.FileStorage, XML or YAML) with the
+    nodes ``camera_matrix`` and ``distortion_coefficients`` (and optionally
+    ``image_width``, ``image_height``), as OpenCV's calibration samples write it.
+
+    Raises InputError for a missing file or one without those nodes.
+    """
+    import os
+
+    import cv2
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise InputError(f"no such camera file: {path}")
+    what = "an OpenCV calibration file (XML or YAML with camera_matrix and distortion_coefficients)"
+    try:
+        storage = cv2.FileStorage(path, cv2.FILE_STORAGE_READ)
+    except Exception:  # (a parse error surfaces as cv2.error or SystemError)
+        raise InputError(f"cannot read {path} as {what}") from None
+    try:
+        matrix = storage.getNode("camera_matrix").mat()
+        distortion = storage.getNode("distortion_coefficients").mat()
+        width, height = storage.getNode("image_width").real(), storage.getNode("image_height").real()
+    finally:
+        storage.release()
+    if matrix is None or distortion is None:
+        raise InputError(f"{path} is not {what}")
+    matrix, distortion = np.asarray(matrix, float), np.asarray(distortion, float).ravel()
+    if matrix.shape != (3, 3) or distortion.size not in (4, 5, 8, 12, 14) or not (
+            np.isfinite(matrix).all() and np.isfinite(distortion).all()) or not (
+            matrix[0, 0] > 0 and matrix[1, 1] > 0):
+        raise InputError(f"{path}: camera_matrix must be 3 x 3 with positive focal lengths and "
+                         f"distortion_coefficients 4, 5, 8, 12 or 14 finite numbers")
+    size = (int(width), int(height)) if width > 0 and height > 0 else None
+    return Intrinsics(matrix, distortion, size, path)

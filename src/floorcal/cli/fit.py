@@ -22,6 +22,10 @@ with --mcmc also:
   posterior.png        corner plot of the eight parameters' posterior (emcee)
   posterior_field.png  the 95% credible floor error at every pixel
 
+With --intrinsics FILE (the camera's OpenCV calibration) the photo is undistorted first,
+and every pixel is the undistorted photo's. Without it, a photo whose corners bend as a
+lens bends straight lines gets a warning: the projective map cannot follow the bend.
+
 example:
   floorcal fit data/examples/tiles.jpg --grid 30cm --out calib/
 """
@@ -43,6 +47,10 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--grid", required=True, metavar="LENGTH",
                         help="the grid's spacing with its unit: 30cm, 0.3m, 300mm, 12in; the "
                         "floor coordinates are reported in that unit")
+    parser.add_argument("--intrinsics", metavar="FILE",
+                        help="the camera's calibration from OpenCV (XML or YAML with camera_matrix "
+                        "and distortion_coefficients): the photo is undistorted with it first, "
+                        "and every pixel reported is the undistorted photo's")
     parser.add_argument("--loss", default="cauchy", choices=("cauchy", "huber", "linear"),
                         help="loss of the fit (default: cauchy, robust to bad corners)")
     parser.add_argument("--seed", type=int, default=0,
@@ -59,12 +67,16 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from ..calibrate import calibrate_image
     from ..images import read_image
+    from ..lens import read_intrinsics
     from ..units import parse_length
 
     grid = parse_length(args.grid)
     files = list(FILES) + (list(MCMC_FILES) if args.mcmc else [])
     out = prepare_out_dir(args.out, files, args.force, create=False)
+    intrinsics = None if args.intrinsics is None else read_intrinsics(args.intrinsics)
     image = read_image(args.image)
+    if intrinsics is not None:
+        image = intrinsics.undistort(image)
     progress = DelayedProgress("floorcal fit")
     posterior = None
     try:
@@ -72,6 +84,8 @@ def run(args) -> int:
                                       progress=progress, source=args.image)
         progress("cross-validating (corners left out in turn)")
         document = calibration.summary()
+        if intrinsics is not None:
+            document["intrinsics"] = intrinsics.summary()
         if args.mcmc:
             from ..posterior import sample_posterior
 
@@ -86,7 +100,7 @@ def run(args) -> int:
     if args.json:
         print_json(document)
     else:
-        print(_text(calibration, out, files))
+        print(_text(calibration, intrinsics, out, files))
         if posterior is not None:
             print(posterior.format(calibration.unit))
     return 0
@@ -116,7 +130,7 @@ def _write_outputs(out, image, calibration, document, posterior) -> None:
         write_posterior_figures(posterior, out, frame=calibration.frame, unit=calibration.unit)
 
 
-def _text(calibration, out, files) -> str:
+def _text(calibration, intrinsics, out, files) -> str:
     import math
 
     import numpy as np
@@ -132,6 +146,9 @@ def _text(calibration, out, files) -> str:
         f"floor frame: x forward (the grid direction closest to the viewing direction), y to "
         f"the left, origin at the grid corner nearest the bottom centre of the image "
         f"(pixel {origin[0]:.1f}, {origin[1]:.1f})",
+        *([f"intrinsics: the photo undistorted with {intrinsics.source} (OpenCV's model, "
+           f"distortion {', '.join(f'{d:.4g}' for d in intrinsics.distortion)}); every pixel here "
+           f"is the undistorted photo's"] if intrinsics is not None else []),
         f"corners: {len(corners)} found ({corners.kind}), {fit.n_inliers} used"
         + (f", {len(corners) - fit.n_inliers} set aside as outliers" if fit.n_inliers < len(corners) else "")
         + f"; RMS residual {fit.rms_residual_px:.3g} px",
