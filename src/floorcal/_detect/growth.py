@@ -280,6 +280,8 @@ class _Search:
 # Line hypotheses tried, and the uncertainty of their nodes (cells) when refined as seeds.
 _MAX_HYPOTHESES = 4
 _HYPOTHESIS_UNCERTAINTY_CELLS = 0.04
+# Seeds of eight (_find_lattice, last) grown at most.
+_EIGHT_SEEDS = 3
 
 
 def _x_corner_candidates(pyr: _Pyramid, cand: _Candidates, cs: np.ndarray, dirs: np.ndarray) -> np.ndarray:
@@ -350,6 +352,10 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             diagnostics.setdefault("seeds", []).append("board among the strongest saddles")
     diagnostics["time_board_seeds_s"] = time.perf_counter() - t
 
+    # Seeds of eight grout crossings whose ninth fails (_verify_seed's `eight`), with
+    # their features and labels: grown last, where no seed of nine has grown a lattice.
+    eights: list = []
+
     def seed_from_lines(hypotheses, label, feature_for, centres):
         """The first hypotheses' seed centres (centres(hyp) of each) verified in turn on
         feature_for(hyp, H); each seed found grows, and ends its hypothesis."""
@@ -360,8 +366,11 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                 search.tried += 1
                 H = _translated(hyp.H, node)
                 feat = feature_for(hyp, H)
-                seed = _verify_seed(feat, H, settings, one_may_fail=True,
+                eight: list = []
+                seed = _verify_seed(feat, H, settings, one_may_fail=True, eight=eight,
                                     first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
+                eights.extend((feat, s, f"{label}: hypothesis {rank}, node {node_rank}, {feat.kind} {feat.model}, "
+                               "eight of nine") for s in eight)
                 if seed is not None:
                     search.grow(feat, seed)
                     diagnostics.setdefault("seeds", []).append(
@@ -435,6 +444,19 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         seed_from_lines(line_hypotheses["gray"], "gray lines on the grain",
                         lambda hyp, H: features["orientation"], lambda hyp: _SEED_CENTRES_ALTERNATIVE)
         diagnostics["time_gray_lines_on_grain_s"] = time.perf_counter() - t
+    if search.best is None or len(search.best.ij) < MIN_CORNERS:
+        # Last: seeds of eight grout crossings on a line hypothesis, the ninth failing (a
+        # table's top over the near cells, a faint far line: seed 1's and 2's
+        # 20-tiles-hard, refused for want of nine, 69 % and 66 % found from eight). The
+        # lattice's lines vouch for the eight; a seed of nine is the stronger evidence
+        # and is grown first wherever there is one.
+        for feat, seed, label in eights[:_EIGHT_SEEDS]:
+            if search.covered(_apply(seed.H, np.zeros((1, 2)))[0]):
+                continue
+            search.grow(feat, seed)
+            diagnostics.setdefault("seeds", []).append(label)
+            if len(search.best.ij) >= MIN_CORNERS:
+                break
     diagnostics["seeds_tried"] = search.tried
     diagnostics["lattices_grown"] = search.grown
     return pyr, search.best

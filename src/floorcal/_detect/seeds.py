@@ -284,7 +284,8 @@ def _seed_rays(feat: _Feature, cand: _Candidates, by_level: dict, c: int, settin
 
 
 def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
-                 first_uncertainty_cells: float, one_may_fail: bool = False) -> _Seed | None:
+                 first_uncertainty_cells: float, one_may_fail: bool = False,
+                 eight: list | None = None) -> _Seed | None:
     """The 3 x 3 patch of lattice nodes around node (0, 0) of the lattice H (lattice ->
     level-0 px), refined and tested, or None.
 
@@ -296,7 +297,10 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     last three for the point model; the arms models test each line at each corner).
     With `one_may_fail` (a lattice that line families already support), the ninth may
     also be a faint corner: every test passed but the contrast over the noise, which
-    reaches _FAINT_SNR of settings.min_snr.
+    reaches _FAINT_SNR of settings.min_snr. Given `eight` (a list), a seed of grout
+    crossings (an arms model) with `one_may_fail` whose ninth node fails some other test,
+    and which passes every test after that, is appended to it (without the ninth), and
+    None is returned: a last resort (_find_lattice) where no seed has nine.
     """
     x1 = _SEED_IJ.copy()
     cell = _cell_px(_jacobian(H, x1))
@@ -346,8 +350,10 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     ok2 = _local_tests(ref2, x1, settings)
     # All nine, or eight when the ninth is out of the frame (or faint, if it may fail).
     faint = one_may_fail & _local_tests(ref2, x1, replace(settings, min_snr=_FAINT_SNR * settings.min_snr))
-    if ok2.sum() < 8 or (not ok2.all() and not (ref2.valid[~ok2] < settings.min_valid).all()
-                         and not faint[~ok2].all()):
+    if ok2.sum() < 8:
+        return None
+    nine = ok2.all() or (ref2.valid[~ok2] < settings.min_valid).all() or faint[~ok2].all()
+    if not nine and (eight is None or not one_may_fail or feat.model == "point"):
         return None
     ij9, pq9 = _SEED_IJ[ok2], ref2.pq[ok2]
     H = _fit_homography(ij9, pq9)
@@ -382,7 +388,11 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
         passing, step = _x_corners(feat.pyr, H, ij9, with_step=True)
         if float(np.max(step)) >= _BOARD_STEP and not passing.all():
             return None
-    return _Seed(ij9.astype(int), pq9, H, templates)
+    seed = _Seed(ij9.astype(int), pq9, H, templates)
+    if not nine:
+        eight.append(seed)
+        return None
+    return seed
 
 
 # A seed's ninth corner on a line hypothesis may be this faint (fraction of min_snr).
