@@ -239,6 +239,22 @@ def test_held_out_scenes_that_once_failed(seed, scene, min_found):
     assert s["found"] >= min_found
 
 
+@pytest.mark.parametrize("seed, min_found", [(1, 0.65), (2, 0.6)])
+def test_a_seed_of_eight_grows_where_no_seed_has_nine(seed, min_found):
+    # 20-tiles-hard of the held-out suites: a table over the near cells, far lines
+    # faint. Every seed centre of the right line hypothesis has one node of its 3 x 3
+    # that fails (under the table's edge, or a line that does not show); refused while
+    # a seed needed nine (0.688 and 0.658 of the visible corners found from eight).
+    from floorcal.synthetic import scene_suite
+
+    r = render(**dict(scene_suite(60, seed=seed))["20-tiles-hard"])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0
+    assert s["found"] >= min_found
+    assert corners.diagnostics["seeds"][-1].endswith("eight of nine")
+
+
 def test_parquet_photo_whose_grain_stalls_grows_on_the_gray_image():
     # Another photo of a held-out scene (seed 2), with the noise bench_calibrate gives its
     # second photo: the lattice grown on the grain stopped at a change of light (146
