@@ -87,3 +87,26 @@ def test_robust_vanishing_points_of_a_held_out_render():
         errors[cauchy_px] = [min(_max_angle_deg(v, t) for v, _ in points[:2]) for t in true]
     assert max(errors[None]) > 2.0
     assert max(errors[LF._VP_CAUCHY_PX]) < 1.0
+
+
+def test_hypotheses_are_made_when_reached_in_the_order_of_all():
+    # A tile render's gray line hypotheses: reaching the first makes only as many
+    # lattices as it takes to find one with seed centres; the whole list, made lazily,
+    # is the eager one (every lattice made, the degenerate and centreless left out,
+    # best first), in the same order.
+    r = render(**dict(scene_suite(60, seed=0))["04-tiles-moderate"])
+    gray, shape, _ = _load_gray(r.image)
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    first = _first_level(pyr)
+    seg = LF._segments(pyr.level(first), 2.0**first)
+    lazy = LF._line_hypotheses(seg, shape, "gray", np.random.default_rng(0))
+    assert lazy[:1] and lazy._pending  # one found, others not yet made
+    made_for_one = lazy.examined
+    every = list(lazy)
+    eager = LF._line_hypotheses(seg, shape, "gray", np.random.default_rng(0))._pending
+    eager = [h for h in eager if h.H is not None and len(h.nodes)]
+    assert made_for_one < lazy.examined and len(every) == len(eager) >= 2
+    assert [h.score for h in every] == [h.score for h in eager]
+    assert all(np.array_equal(a.H, b.H) and np.array_equal(a.nodes, b.nodes) for a, b in zip(every, eager))
+    keys = [(h.alternative, -h.score) for h in every]
+    assert keys == sorted(keys)

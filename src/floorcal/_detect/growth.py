@@ -4,6 +4,7 @@ the image's lattice (_find_lattice).
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass, replace
 
@@ -353,7 +354,8 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     def seed_from_lines(hypotheses, label, feature_for, centres):
         """The first hypotheses' seed centres (centres(hyp) of each) verified in turn on
         feature_for(hyp, H); each seed found grows, and ends its hypothesis."""
-        for rank, hyp in enumerate(hypotheses[:_MAX_HYPOTHESES]):
+        # (Lazily: a hypothesis's lattice is made when reached.)
+        for rank, hyp in enumerate(itertools.islice(hypotheses, _MAX_HYPOTHESES)):
             for node_rank, node in enumerate(hyp.nodes[:centres(hyp)]):
                 if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
                     continue
@@ -385,7 +387,6 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             break
         t = time.perf_counter()
         hypotheses = line_hypotheses[kind] = _hypotheses(pyr, first, kind, rng, features["orientation"])
-        diagnostics["hypotheses"] += len(hypotheses)
         seed_from_lines(hypotheses, f"{kind} lines", own_feature,
                         lambda hyp: _SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES)
         diagnostics[f"time_{kind}_lines_s"] = time.perf_counter() - t
@@ -435,6 +436,8 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         seed_from_lines(line_hypotheses["gray"], "gray lines on the grain",
                         lambda hyp, H: features["orientation"], lambda hyp: _SEED_CENTRES_ALTERNATIVE)
         diagnostics["time_gray_lines_on_grain_s"] = time.perf_counter() - t
+    # The hypotheses whose lattices were made (in the frame or not, tried or not).
+    diagnostics["hypotheses"] = sum(h.examined for h in line_hypotheses.values())
     diagnostics["seeds_tried"] = search.tried
     diagnostics["lattices_grown"] = search.grown
     return pyr, search.best

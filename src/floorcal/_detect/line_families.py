@@ -5,6 +5,7 @@ each family's lines get a periodic fit and a one-dimensional projective line map
 from __future__ import annotations
 
 import copy
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,11 +67,61 @@ _MIN_SEED_CELL_PX = 12.0
 
 @dataclass
 class _Hypothesis:
-    H: np.ndarray  # (3, 3) lattice -> level-0 px
     score: float  # weight (segment px) of the lines on it, penalized for gaps
     kind: str  # the feature whose segments made it ("gray" or "orientation")
-    nodes: np.ndarray  # (K, 2) lattice nodes ranked as seed centres, best first
+    lattice: tuple  # _lattice_homography's arguments: its H and nodes, made when asked for
     alternative: bool = False  # made with a family's second-best period
+
+    # The homography is a least-squares fit over every node in the frame (a tenth of a
+    # tile image's detection for all hypotheses), and at most _MAX_HYPOTHESES are tried.
+    @functools.cached_property
+    def _made(self):
+        return _lattice_homography(*self.lattice)
+
+    @property
+    def H(self) -> np.ndarray:
+        """(3, 3) lattice -> level-0 px, or None if degenerate."""
+        return self._made[0]
+
+    @property
+    def nodes(self) -> np.ndarray:
+        """(K, 2) lattice nodes ranked as seed centres, best first (None if degenerate)."""
+        return self._made[1]
+
+
+class _Hypotheses:
+    """Lattice hypotheses, best first, of those with seed centres (in the frame, with a
+    homography): a hypothesis's lattice is made when the list reaches it (a slice
+    [:k], iteration, or truth), and `examined` counts those made so far."""
+
+    def __init__(self, ranked: list):
+        self._pending = list(ranked)
+        self._kept: list = []
+        self.examined = 0
+
+    def _reach(self, k: float) -> None:
+        while len(self._kept) < k and self._pending:
+            hyp = self._pending.pop(0)
+            self.examined += 1
+            if hyp.H is not None and len(hyp.nodes):
+                self._kept.append(hyp)
+
+    def __getitem__(self, k):
+        self._reach(np.inf if not isinstance(k, slice) or k.stop is None else k.stop)
+        return self._kept[k]
+
+    def __iter__(self):
+        i = 0
+        while True:
+            self._reach(i + 1)
+            if i >= len(self._kept):
+                return
+            yield self._kept[i]
+            i += 1
+
+    def __bool__(self) -> bool:
+        self._reach(1)
+        return bool(self._kept)
 
 
 def _segments(image: np.ndarray, scale: float) -> np.ndarray:
@@ -111,13 +162,13 @@ def _vp_angle(v: np.ndarray, mid: np.ndarray, d: np.ndarray) -> np.ndarray:
     return cross
 
 
-def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
+def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> _Hypotheses:
     """Lattice hypotheses from segments (N, 4) in an image of `shape`, best first."""
     hgt, wid = shape[:2]
     centre = np.array([(wid - 1) / 2.0, (hgt - 1) / 2.0])
     f = max(wid, hgt) / 2.0
     if len(seg) < 8:
-        return []
+        return _Hypotheses([])
     # Normalized coordinates (centre at 0, about +-1 over the image): the homogeneous
     # lines and points below stay well scaled, vanishing points at infinity included.
     a = np.column_stack([(seg[:, :2] - centre) / f, np.ones(len(seg))])
@@ -142,11 +193,11 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> list:
             for kb in range(ka + 1, len(points)):
                 out.extend(_lattice_from_families(points[ka], points[kb], lines, mid, length_px, f, centre, shape,
                                                   kind, cauchy_px=cauchy_px if robust else None))
-    # A hypothesis without seed centres would only take a place among those tried.
-    out = [h for h in out if len(h.nodes)]
-    # The best periods first: the alternatives only where those fail.
+    # The best periods first: the alternatives only where those fail. (A stable sort:
+    # the order among those with seed centres, which _Hypotheses keeps, is theirs.)
     out.sort(key=lambda h: (h.alternative, -h.score))
-    return out
+    # A hypothesis without seed centres would only take a place among those tried.
+    return _Hypotheses(out)
 
 
 def _vanishing_points(lines, mid, d, length_px, tol, f, rng, cauchy_px=None) -> list:
@@ -238,7 +289,8 @@ def _family_direction(v: np.ndarray) -> np.ndarray:
 def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind, cauchy_px=None) -> list:
     """The lattice hypotheses of two families of segments (vanishing point, inlier
     mask; of all segments' lines (N, 3), midpoints (N, 2), lengths (N,)): one per pair
-    of the families' periodic fits (the best two periods of each)."""
+    of the families' periodic fits (the best two periods of each), each lattice made
+    when asked for (its H None if degenerate)."""
     (va, ia), (vb, ib) = fa, fb
     for rounds in range(_HORIZON_ROUNDS + 1):
         da, db = _family_direction(va), _family_direction(vb)
@@ -265,13 +317,8 @@ def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind
             va = _meeting_point(lines[ia & floor], length_px[ia & floor])
             vb = _meeting_point(lines[ib & floor], length_px[ib & floor])
     fits = [_family_fit(v, h, mid[inl], length_px[inl], f) for v, inl in ((va, ia), (vb, ib))]
-    out = []
-    for ka, a in enumerate(fits[0]):
-        for kb, b in enumerate(fits[1]):
-            H, nodes = _lattice_homography(h, (a, b), f, centre, shape)
-            if H is not None:
-                out.append(_Hypothesis(H, min(a[3], b[3]), kind, nodes, alternative=ka + kb > 0))
-    return out
+    return [_Hypothesis(min(a[3], b[3]), kind, (h, (a, b), f, centre, shape), alternative=ka + kb > 0)
+            for ka, a in enumerate(fits[0]) for kb, b in enumerate(fits[1])]
 
 
 def _family_fit(v, h, mid, length_px, f) -> list:
