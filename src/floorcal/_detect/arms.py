@@ -8,8 +8,9 @@ import functools
 
 import numpy as np
 
-from .image import _Feature, _final_level, _sample
-from .lattice_map import _crossing_ratio, _level_for, _line_spacing_px, _map, _project
+from .image import _Feature, _final_level, _sample, _sample_columns
+from .lattice_map import (_crossing_ratio, _entries, _level_for, _line_spacing_px, _map, _map_columns, _project,
+                          _project_columns)
 from .refined import _TUKEY_C, _fit_summary, _inverse, _pixel_correlation, _Refined, _weighted_median
 
 # A grout line's corner may lack one of its four arms (a segment not drawn, worn off, a
@@ -171,6 +172,7 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         t, s = t.reshape(m, K), s.reshape(m, K)
         arm = np.repeat(np.arange(4), _ARM_ALONG * _ARM_PAIRS)
         f0 = fam[arm] == 0  # (K,) samples on line i = const
+        line = fam[arm]  # (K,) the line (family) of each sample's arm
         xl = x[idx].copy()
         x_prior = (xl if prior_x is None else np.asarray(prior_x, float)[idx]).copy()
         turn = np.zeros((m, 2))
@@ -186,37 +188,40 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         spread = np.full(m, 2.0 * noise_l)
         # What the iterations do not change: the pairs' offsets across their lines, and
         # the nuisance terms' columns of the design.
-        shift = np.zeros((m, K, 2))
-        shift[..., 0] = np.where(f0[None], s, 0.0)
-        shift[..., 1] = np.where(f0[None], 0.0, s)
+        shift_i = np.where(f0[None], s, 0.0)
+        shift_j = np.where(f0[None], 0.0, s)
+        ends_i, ends_j = np.empty((m, 2 * K)), np.empty((m, 2 * K))  # the pairs' + ends, then - ends
+        h_l = _entries(Hl)
         rows = np.zeros((m, K, npar))
         rows[..., 4:] = -D
         for it in range(iterations + 1):
             # Lattice points: along family 0's arms, i = c_i + a_i t +- s, j = c_j + t.
             off = np.where(f0[None], turn[:, :1] * t, turn[:, 1:] * t)
-            base = np.empty((m, K, 2))
-            base[..., 0] = xl[:, :1] + np.where(f0[None], off, t)
-            base[..., 1] = xl[:, 1:] + np.where(f0[None], t, off)
-            # Both ends of the pairs in one call (the calls' overhead is much of their cost).
-            ends, J_ends = _map(Hl, np.concatenate([base + shift, base - shift], axis=1))
-            plus, minus, Jp, Jm = ends[:, :K], ends[:, K:], J_ends[:, :K], J_ends[:, K:]
-            inside = ((plus[..., 0] >= 0) & (plus[..., 0] <= wid - 1) & (plus[..., 1] >= 0)
-                      & (plus[..., 1] <= hgt - 1) & (minus[..., 0] >= 0) & (minus[..., 0] <= wid - 1)
-                      & (minus[..., 1] >= 0) & (minus[..., 1] <= hgt - 1))
-            samples_pm = _sample(S, ends)
+            base_i = xl[:, :1] + np.where(f0[None], off, t)
+            base_j = xl[:, 1:] + np.where(f0[None], t, off)
+            # Both ends of the pairs in one call (the calls' overhead is much of their
+            # cost), on each coordinate apart (no (m, 2K, 2) arrays to take apart).
+            np.add(base_i, shift_i, out=ends_i[:, :K])
+            np.subtract(base_i, shift_i, out=ends_i[:, K:])
+            np.add(base_j, shift_j, out=ends_j[:, :K])
+            np.subtract(base_j, shift_j, out=ends_j[:, K:])
+            (p, q), Je = _map_columns(h_l, ends_i, ends_j)
+            inside = (p >= 0) & (p <= wid - 1) & (q >= 0) & (q <= hgt - 1)
+            inside = inside[:, :K] & inside[:, K:]
+            samples_pm = _sample_columns(S, p, q)
             sp, sm = samples_pm[:, :K], samples_pm[:, K:]
             if C > 1:
                 sp, sm = sp[..., ::C], sm[..., ::C]
-            # Lattice gradients of F at both points: (grad F) . J[:, b].
-            gp = sp[..., 1:2] * Jp[..., 0, :] + sp[..., 2:3] * Jp[..., 1, :]  # (m, K, 2)
-            gm = sm[..., 1:2] * Jm[..., 0, :] + sm[..., 2:3] * Jm[..., 1, :]
-            g = gp - gm if symmetric else gp + gm
+            # Lattice gradients of F at both points: (grad F) . J[:, b], b = 0, 1.
+            gp = [sp[..., 1] * Je[0][b][:, :K] + sp[..., 2] * Je[1][b][:, :K] for b in range(2)]
+            gm = [sm[..., 1] * Je[0][b][:, K:] + sm[..., 2] * Je[1][b][:, K:] for b in range(2)]
+            g = [a - b for a, b in zip(gp, gm)] if symmetric else [a + b for a, b in zip(gp, gm)]
             value = sp[..., 0] - sm[..., 0] if symmetric else sp[..., 0] + sm[..., 0]
-            rows[..., 0] = g[..., 0]
-            rows[..., 1] = g[..., 1]
-            rows[..., 2] = np.where(f0[None], g[..., 0] * t, 0.0)
-            rows[..., 3] = np.where(f0[None], 0.0, g[..., 1] * t)
-            e = value - np.matmul(D, nu[..., None])[..., 0]
+            rows[..., 0] = g[0]
+            rows[..., 1] = g[1]
+            rows[..., 2] = np.where(f0[None], g[0] * t, 0.0)
+            rows[..., 3] = np.where(f0[None], 0.0, g[1] * t)
+            e = value - nu[:, arm]  # (D nu: D is each sample's arm, one-hot)
             w = inside.astype(float)
             if it > 0:
                 spread = np.sqrt(_weighted_median(e**2, w) / 0.455 + (2.0 * noise_l) ** 2)
@@ -229,11 +234,13 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
                 vals, ea, wa = (v.reshape(m, 4, -1) for v in (value, e, w))
                 var_a = vals.var(axis=2) + (2.0 * noise_l) ** 2
                 fit_a = (wa * ea**2).sum(axis=2) / np.maximum(wa.sum(axis=2), 1e-12) / var_a
-                for a, b in ((0, 1), (2, 3)):
-                    worse = np.where(fit_a[:, a] > fit_a[:, b], a, b)
-                    ratio = np.maximum(fit_a[:, a], fit_a[:, b]) / np.maximum(np.minimum(fit_a[:, a], fit_a[:, b]), 1e-12)
-                    drop = (ratio > _ARM_DROP_RATIO) & (np.maximum(fit_a[:, a], fit_a[:, b]) > _ARM_DROP_MIN)
-                    w = np.where(drop[:, None] & (arm[None] == worse[:, None]), 0.0, w)
+                # (Both lines at once: arms a = 0, 2 against b = 1, 3.)
+                fa, fb = fit_a[:, 0::2], fit_a[:, 1::2]
+                worse = np.where(fa > fb, [0, 2], [1, 3])  # (m, line)
+                ratio = np.maximum(fa, fb) / np.maximum(np.minimum(fa, fb), 1e-12)
+                drop = (ratio > _ARM_DROP_RATIO) & (np.maximum(fa, fb) > _ARM_DROP_MIN)
+                dropped = (drop[:, line] & (arm[None] == worse[:, line]))  # (m, K)
+                w = np.where(dropped, 0.0, w)
                 if foreign_edges:
                     w = _cut_foreign_edges(w, e, value, inside, f0, var_a, noise_l)
             Rw = rows * w[..., None]
@@ -260,9 +267,11 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             xl = xl + step[:, :2]
             turn = turn + step[:, 2:4]
             nu = nu + step[:, 4:]
+        if pixel_noise:
+            ends = np.stack([p, q], axis=-1)
+            pixels = (ends[:, :K], ends[:, K:], 1.0 if symmetric else -1.0, _pixel_correlation(int(l)))
         wsum, rss, var, cov_x, pq, cov, det, ratio, *cov_pixels = _fit_summary(
-            w, e, sp[..., 0], sm[..., 0], rows, Ainv, Hl, xl, npar,
-            (plus, minus, 1.0 if symmetric else -1.0, _pixel_correlation(int(l))) if pixel_noise else None)
+            w, e, sp[..., 0], sm[..., 0], rows, Ainv, Hl, xl, npar, pixels if pixel_noise else None)
         if pixel_noise:
             out.cov_pixels[idx] = cov_pixels[0] / scale**2
         out.x[idx] = xl
@@ -316,16 +325,16 @@ def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, rea
         t = (_ARM_GAP_PX + (end - _ARM_GAP_PX)[:, None] * frac_t) / along[:, family:family + 1]
         t = np.concatenate([t, -t], axis=1)  # (n, 2 T) cells, both arms
         u = grid[None, :] / across[:, family:family + 1]  # (n, G) cells across
-        pts = np.empty((n, t.shape[1], len(grid), 2))
-        pts[..., family] = x[:, family, None, None] + u[:, None, :]
-        pts[..., other] = x[:, other, None, None] + t[:, :, None]
-        p = _project(Hl, pts.reshape(n, -1, 2))
+        pts = [None, None]  # the lattice points' coordinates (n, 2 T G), each apart
+        pts[family] = np.broadcast_to(x[:, family, None, None] + u[:, None, :], (n, t.shape[1], len(grid)))
+        pts[other] = np.broadcast_to(x[:, other, None, None] + t[:, :, None], (n, t.shape[1], len(grid)))
+        p, q = _project_columns(Hl, pts[0].reshape(n, -1), pts[1].reshape(n, -1))
         hgt, wid = S.shape[:2]
-        inside = ((p[..., 0] >= 0) & (p[..., 0] <= wid - 1) & (p[..., 1] >= 0) & (p[..., 1] <= hgt - 1))
+        inside = (p >= 0) & (p <= wid - 1) & (q >= 0) & (q <= hgt - 1)
         inside = inside.reshape(n, 2, _ARM_ALONG, len(grid))
         # The profile along the part of the arm inside the frame; none where under half is.
         count = inside.sum(axis=2)
-        v = (_sample(S, p).reshape(n, 2, _ARM_ALONG, len(grid)) * inside).sum(axis=2) / np.maximum(count, 1)
+        v = (_sample_columns(S, p, q).reshape(n, 2, _ARM_ALONG, len(grid)) * inside).sum(axis=2) / np.maximum(count, 1)
         outside = (count < _ARM_ALONG / 2).astype(np.float32)
         flat = v.reshape(2 * n, -1).astype(np.float32)
         for b, sigma in enumerate(sigmas):

@@ -382,20 +382,26 @@ class _Feature:
 
 def _sample(image: np.ndarray, pq: np.ndarray) -> np.ndarray:
     """Bilinear samples of `image` at `pq` (..., 2); the result has shape (..., channels)."""
+    return _sample_columns(image, pq[..., 0], pq[..., 1])
+
+
+def _sample_columns(image: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """_sample at the points whose coordinates are p and q (...), apart; the result has
+    shape (..., channels)."""
     import cv2
 
-    shape = pq.shape[:-1]
-    flat = pq.reshape(-1, 2).astype(np.float32)
+    shape = p.shape
+    n = p.size
     # cv2.remap takes maps of at most 32767 columns: sample a (rows, 1024) block.
-    n = flat.shape[0]
     cols = 1024
     rows = -(-n // cols)
-    padded = np.zeros((rows * cols, 2), np.float32)
-    padded[:n] = flat
+    maps = np.zeros((2, rows * cols), np.float32)
+    maps[0, :n] = p.ravel()
+    maps[1, :n] = q.ravel()
     out = cv2.remap(
         image,
-        padded[:, 0].reshape(rows, cols),
-        padded[:, 1].reshape(rows, cols),
+        maps[0].reshape(rows, cols),
+        maps[1].reshape(rows, cols),
         cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_REPLICATE,
     )

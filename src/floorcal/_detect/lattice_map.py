@@ -112,21 +112,26 @@ def _level_for(J: np.ndarray, target: float, pyr) -> np.ndarray:
 def _project(H: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Images (N, K, 2) of lattice points x (N, K, 2) under per-corner homographies H
     (N, 3, 3): _map without the Jacobians."""
-    h, u, v = _columns(H, x)
-    w = _affine(h[2], u, v)
     out = np.empty(x.shape)
-    out[..., 0] = _affine(h[0], u, v) / w
-    out[..., 1] = _affine(h[1], u, v) / w
+    out[..., 0], out[..., 1] = _project_columns(H, x[..., 0], x[..., 1])
     return out
 
 
-def _columns(H: np.ndarray, x: np.ndarray):
-    """H's entries h[r][c] (N, 1) and x's coordinates u, v (N, K), each contiguous: the
-    operations of _map and _project on them are those on broadcast strided views, in
-    the same order, several times faster for large N K."""
+def _project_columns(H: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """_project of the points (u, v), each (N, K): their images' coordinates p, q (N, K),
+    contiguous (callers that sample them need no (N, K, 2) array)."""
+    h = _entries(H)
+    u, v = np.ascontiguousarray(u), np.ascontiguousarray(v)
+    w = _affine(h[2], u, v)
+    return _affine(h[0], u, v) / w, _affine(h[1], u, v) / w
+
+
+def _entries(H: np.ndarray) -> list:
+    """H's (N, 3, 3) entries h[r][c], each (N, 1) contiguous: the operations of _map and
+    _project on them and on contiguous coordinates are those on broadcast strided
+    views, in the same order, several times faster for large N K."""
     Hc = np.ascontiguousarray(np.asarray(H, float).reshape(-1, 9).T)[:, :, None]  # (9, N, 1)
-    return ([[Hc[3 * r + c] for c in range(3)] for r in range(3)],
-            np.ascontiguousarray(x[..., 0]), np.ascontiguousarray(x[..., 1]))
+    return [[Hc[3 * r + c] for c in range(3)] for r in range(3)]
 
 
 def _affine(hr, u, v) -> np.ndarray:
@@ -140,20 +145,35 @@ def _affine(hr, u, v) -> np.ndarray:
 def _map(H: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Images (N, K, 2) and Jacobians (N, K, 2, 2) of lattice points x (N, K, 2) under
     per-corner homographies H (N, 3, 3); the Jacobian's column b is d(pq)/d(x_b)."""
-    h, u, v = _columns(H, x)
+    (p, q), Jab = _map_columns(H, x[..., 0], x[..., 1])
+    J = np.empty(x.shape[:-1] + (2, 2))
+    for a in range(2):
+        for b in range(2):
+            J[..., a, b] = Jab[a][b]
+    return np.stack([p, q], axis=-1), J
+
+
+def _map_columns(H, u: np.ndarray, v: np.ndarray):
+    """_map of the points (u, v), each (N, K): the images' coordinates (p, q) and the
+    Jacobian's entries J[a][b] (d p_a / d x_b), each (N, K) contiguous: the same
+    arithmetic, without gathering them into (N, K, 2) and (N, K, 2, 2) arrays (the
+    refinements take them apart again). H (N, 3, 3), or its _entries (a caller that
+    maps through the same H again and again)."""
+    h = H if isinstance(H, list) else _entries(H)
+    u, v = np.ascontiguousarray(u), np.ascontiguousarray(v)
     w = _affine(h[2], u, v)
     p = _affine(h[0], u, v)
     p /= w
     q = _affine(h[1], u, v)
     q /= w
-    J = np.empty(x.shape[:-1] + (2, 2))
+    J = [[None, None], [None, None]]
     for a, (num, row) in enumerate(((p, 0), (q, 1))):
         for b in range(2):
             t = num * h[2][b]
             np.subtract(h[row][b], t, out=t)
             t /= w
-            J[..., a, b] = t
-    return np.stack([p, q], axis=-1), J
+            J[a][b] = t
+    return (p, q), J
 
 
 def _subsample(n: int, limit: int = 200) -> np.ndarray:
