@@ -36,6 +36,9 @@ _ARM_ACROSS_MIN_PX_SCALED = 2.0
 _ARM_ACROSS_SCALES = 2.0
 _ARM_ALONG = 8
 _ARM_PAIRS = 6
+# The rows' places along an arm, from its start (0) to its end (1); made once.
+_ARM_FRACTIONS = np.linspace(0.0, 1.0, _ARM_ALONG)
+_ARM_FRACTIONS.flags.writeable = False
 # Prior on each line's turn about the corner, relative to the lattice homography (cells
 # of across offset per cell along): a line seen on one arm only takes its direction
 # from the lattice, within this.
@@ -136,7 +139,7 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     along = np.stack([np.linalg.norm(J0[:, :, 1], axis=1), np.linalg.norm(J0[:, :, 0], axis=1)], axis=1)
     across = area[:, None] / np.maximum(along, 1e-12)  # (n, family): px between lines
     expected_ratio = _crossing_ratio(J0)
-    frac_t = np.linspace(0.0, 1.0, _ARM_ALONG)
+    frac_t = _ARM_FRACTIONS
     frac_s = (np.arange(_ARM_PAIRS) + 0.5) / _ARM_PAIRS
     for l in np.unique(levels):
         idx = np.flatnonzero(levels == l)
@@ -315,7 +318,7 @@ def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, rea
     sigmas = _SEARCH_SIGMAS_PX if ridge else _SEARCH_SIGMAS_PX[:1]
     pad = int(np.ceil(3.0 * max(sigmas) / step_px))
     grid = np.arange(-(nd + pad), nd + pad + 1) * step_px  # across, level px
-    frac_t = np.linspace(0.0, 1.0, _ARM_ALONG)
+    frac_t = _ARM_FRACTIONS
     out = np.zeros((n, 2, 2, len(sigmas), 2 * nd + 1))
     structure = np.zeros_like(out)
     floor = np.zeros(len(sigmas))

@@ -46,10 +46,10 @@ _TUKEY_C = 4.685
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Row-wise weighted median of (N, K) values."""
     order = np.argsort(values, axis=1)
-    c = np.cumsum(np.take_along_axis(weights, order, axis=1), axis=1)
+    rows = np.arange(len(values))
+    c = np.cumsum(weights[rows[:, None], order], axis=1)  # (take_along_axis, without its overhead)
     half = 0.5 * c[:, -1:]
     k = np.minimum((c < half).sum(axis=1), values.shape[1] - 1)
-    rows = np.arange(len(values))
     return values[rows, order[rows, k]]  # the value ranked k, not all of them sorted
 
 
