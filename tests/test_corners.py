@@ -673,6 +673,32 @@ def test_map_is_the_homography_and_its_jacobian():
         np.testing.assert_allclose(J[..., :, b], numeric, rtol=1e-5, atol=1e-9)
 
 
+def test_column_forms_are_map_project_and_sample():
+    """_map_columns, _project_columns (from H or its _entries) and _sample_columns on the
+    coordinates apart give _map's, _project's and _sample's numbers bit for bit, and
+    _sample reads the image's own pixels at integer points (bilinear, 3 channels)."""
+    from floorcal._detect.image import _sample, _sample_columns
+    from floorcal._detect.lattice_map import _entries, _map, _map_columns, _project, _project_columns
+
+    rng = np.random.default_rng(5)
+    H = rng.normal(size=(6, 3, 3))
+    H[:, 2, :2] *= 0.2
+    H[:, 2, 2] = 1.0
+    x = rng.normal(size=(6, 40, 2))
+    pq, J = _map(H, x)
+    for h in (H, _entries(H)):
+        (p, q), Jab = _map_columns(h, x[..., 0], x[..., 1])
+        assert np.array_equal(p, pq[..., 0]) and np.array_equal(q, pq[..., 1])
+        assert all(np.array_equal(Jab[a][b], J[..., a, b]) for a in range(2) for b in range(2))
+    assert all(np.array_equal(c, pq[..., k]) for k, c in enumerate(_project_columns(H, x[..., 0], x[..., 1])))
+    assert np.array_equal(_project(H, x), pq)
+    image = rng.random((30, 40, 3)).astype(np.float32)
+    pts = rng.uniform([0, 0], [39, 29], (5, 300, 2))  # 1500 points: two rows of remap's map
+    assert np.array_equal(_sample_columns(image, pts[..., 0], pts[..., 1]), _sample(image, pts))
+    ij = rng.integers(0, [40, 30], (2000, 2))
+    np.testing.assert_array_equal(_sample(image, ij.astype(float)), image[ij[:, 1], ij[:, 0]])
+
+
 def test_lattice_orientation_in_blocks_is_the_whole_image_computation(parquet, monkeypatch):
     """_lattice_orientation row block by row block (and with the pyramid's cached
     structure tensor) gives the whole image's computation bit for bit, and the field
