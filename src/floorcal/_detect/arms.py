@@ -252,8 +252,8 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             A[:, 2, 2] += lam
             A[:, 3, 3] += lam
             A += np.eye(npar) * (1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] + 1e-30)
-            Ainv = _inverse(A)  # the data and the turns' prior: the covariance's
             if it == iterations:
+                Ainv = _inverse(A)  # the data and the turns' prior: the covariance's
                 break
             lam_pos = pos_prior * spread**2
             Ap = A.copy()
