@@ -24,6 +24,16 @@ def _normalized(seg, centre=CENTRE, f=F):
     return lines, 0.5 * (a[:, :2] + b[:, :2]), d / length_px[:, None] * f, length_px
 
 
+def _render_segments(seed, name):
+    """The render of suite scene `name` (seed `seed`), its gray image's LSD segments
+    (N, 4) px as detect_grid finds them, and its shape."""
+    r = render(**dict(scene_suite(60, seed=seed))[name])
+    gray, shape, _ = _load_gray(r.image)
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    first = _first_level(pyr)
+    return r, LF._segments(pyr.level(first), 2.0**first), shape
+
+
 def _vp_px(v, centre=CENTRE, f=F):
     return v[:2] / v[2] * f + centre
 
@@ -68,11 +78,7 @@ def test_robust_vanishing_points_of_a_held_out_render():
     # 56-tiles-hard of the suite of seed 2: reflections of the ceiling lights and a
     # rug's border lie along the grout lines for a while; the plain least-squares points
     # put the lines through them 5.7 and 2.7 degrees off, the robust ones 0.8 and 0.75.
-    r = render(**dict(scene_suite(60, seed=2))["56-tiles-hard"])
-    gray, shape, _ = _load_gray(r.image)
-    pyr = _Pyramid(gray, _noise_sigma(gray))
-    first = _first_level(pyr)
-    seg = LF._segments(pyr.level(first), 2.0**first)
+    r, seg, _ = _render_segments(2, "56-tiles-hard")
     lines, mid, d, length_px = _normalized(seg)
     tol = np.maximum(np.sin(np.radians(LF._VP_TOL_DEG)), LF._VP_TOL_PX / length_px)
     Hm = r.floor_map.as_matrix()
@@ -94,11 +100,7 @@ def test_hypotheses_are_made_when_reached_in_the_order_of_all():
     # lattices as it takes to find one with seed centres; the whole list, made lazily,
     # is the eager one (every lattice made, the degenerate and centreless left out,
     # best first), in the same order.
-    r = render(**dict(scene_suite(60, seed=0))["04-tiles-moderate"])
-    gray, shape, _ = _load_gray(r.image)
-    pyr = _Pyramid(gray, _noise_sigma(gray))
-    first = _first_level(pyr)
-    seg = LF._segments(pyr.level(first), 2.0**first)
+    _, seg, shape = _render_segments(0, "04-tiles-moderate")
     lazy = LF._line_hypotheses(seg, shape, "gray", np.random.default_rng(0))
     assert lazy[:1] and lazy._pending  # one found, others not yet made
     made_for_one = lazy.examined

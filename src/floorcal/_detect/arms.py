@@ -8,9 +8,8 @@ import functools
 
 import numpy as np
 
-from .image import _Feature, _final_level, _sample, _sample_columns
-from .lattice_map import (_crossing_ratio, _entries, _level_for, _line_spacing_px, _map, _map_columns, _project,
-                          _project_columns)
+from .image import _Feature, _final_level, _sample_columns
+from .lattice_map import _crossing_ratio, _entries, _level_for, _line_spacing_px, _map, _map_columns, _project_columns
 from .refined import _TUKEY_C, _fit_summary, _inverse, _pixel_correlation, _Refined, _weighted_median
 
 # A grout line's corner may lack one of its four arms (a segment not drawn, worn off, a
@@ -224,7 +223,7 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             rows[..., 1] = g[1]
             rows[..., 2] = np.where(f0[None], g[0] * t, 0.0)
             rows[..., 3] = np.where(f0[None], 0.0, g[1] * t)
-            e = value - nu[:, arm]  # (D nu: D is each sample's arm, one-hot)
+            e = value - nu[:, arm]  # (D nu: each sample's arm's tone, D being one-hot)
             w = inside.astype(float)
             if it > 0:
                 spread = np.sqrt(_weighted_median(e**2, w) / 0.455 + (2.0 * noise_l) ** 2)
