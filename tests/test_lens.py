@@ -12,7 +12,7 @@ from floorcal.cli import main
 from floorcal.datasets import data_path
 from floorcal.fit import fit_points
 from floorcal.lens import ALPHA, MIN_CORNERS, check_distortion, distort, read_intrinsics
-from floorcal.synthetic import Render, bend_image
+from floorcal.synthetic import Render, bend_image, render, scene_suite
 
 SIGMA_PX = 0.05  # corner noise of the point-level tests, px
 
@@ -174,3 +174,14 @@ def test_a_camera_calibrated_at_another_size_is_refused(tmp_path, capsys):
     assert main(["fit", str(tiles()[0]), "--grid", "30cm", "--intrinsics", str(camera)]) == 2
     err = capsys.readouterr().err
     assert "calibrated at 1600 x 1200 px and the photo is 640 x 480" in err
+
+
+def test_a_bent_parquet_photo_is_fitted_and_flagged():
+    # Seed 0's 29-parquet-moderate through k1 = -0.04: the robust fit's first round, at
+    # the robust start's scale, once crawled past its step limit (ConvergenceError).
+    kwargs = dict(scene_suite(60, seed=0))["29-parquet-moderate"]
+    truth = render(**kwargs)
+    calibration = calibrate_image(bend_image(truth.image, -0.04), f"{truth.spacing}{truth.unit}")
+    assert calibration.fit.n_inliers >= 30
+    check = calibration.distortion
+    assert check.significant and check.k1 == pytest.approx(-0.04, rel=0.1)  # measured -0.0412

@@ -1064,9 +1064,10 @@ def _solve(problem: _Problem, theta: np.ndarray, loss: str, scale2: float, relat
         if not accepted or (steps is not None and state.iterations >= steps):
             return _with_z(state, scale2)
         if state.iterations >= MAX_ITERATIONS:
+            advice = "try loss='cauchy'" if loss == "linear" else "check the points' pairing"
             raise ConvergenceError(
                 f"the fit did not converge in {MAX_ITERATIONS} iterations (cost "
-                f"{state.cost:.6g}); the data may hold gross outliers: try loss='cauchy'", state
+                f"{state.cost:.6g}); the data may hold gross outliers: {advice}", state
             )
 
 
@@ -1709,9 +1710,15 @@ def fit_map(correspondences: Correspondences, *, loss: str = "linear",
     else:
         theta, scale2 = _dlt(problem.src, problem.dst), 1.0
     X = None
-    for _ in range(3 if robust and estimate else 1):
+    rounds = 3 if robust and estimate else 1
+    for k in range(rounds):
         solver_scale2 = scale2
-        state = _solve(problem, theta, loss, scale2, estimate and not robust, X=X)
+        # A round before the last need not converge: under the robust start's scale (the
+        # LMedS of a minimal sample's fit) the loss may crawl where a lens bends the
+        # corners (seed 0's 29-parquet-moderate at k1 = -0.04: over 100 steps), and the
+        # next round resumes from its estimate at the inliers' scale.
+        steps = MAX_ITERATIONS if k < rounds - 1 else None
+        state = _solve(problem, theta, loss, scale2, estimate and not robust, X=X, steps=steps)
         theta, X = state.theta, state.X
         if not (robust and estimate):
             break
