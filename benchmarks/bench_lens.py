@@ -36,6 +36,9 @@ from floorcal.synthetic import bend_image, render, scene_suite
 
 RESULTS = Path(__file__).with_name("results") / "bench_lens.json"
 K1S = (0.0, -0.02, -0.04, 0.02)
+# A photo whose stated k1 sigma is under this is "measurable" (the bend at the frame's
+# corners known to 0.002 R, about a pixel at 640 x 480).
+MEASURABLE_K1_STD = 0.002
 
 
 def opencv_k1(calibration, focal_px):
@@ -104,11 +107,6 @@ def summarize(rows):
             "k1_error_rms_measurable_opencv": float(np.sqrt(np.mean(theirs[measurable] ** 2))),
         }
     return out
-
-
-# A photo whose stated k1 sigma is under this is "measurable" (the bend at the frame's
-# corners known to 0.002 R, about a pixel at 640 x 480).
-MEASURABLE_K1_STD = 0.002
 
 
 def table(summary) -> str:

@@ -169,13 +169,15 @@ def check_distortion(fit, frame) -> DistortionCheck | None:
     start = (M / M[2, 2]).ravel()[:8]
     image_from_n = np.linalg.inv(T_image)
 
-    def residuals(theta):
+    def misfit(theta):  # (n, 2) px: where the map (and the lens, given k1) put the corners
         Hn = np.append(theta[:8], 1.0).reshape(3, 3)
         u = xh @ Hn.T
         u = u[:, :2] / u[:, 2:]
         u = u @ image_from_n[:2, :2].T + image_from_n[:2, 2]
-        seen = distort(u, theta[8], frame) if len(theta) > 8 else u
-        return np.einsum("nab,nb->na", W, seen - p).ravel()
+        return (distort(u, theta[8], frame) if len(theta) > 8 else u) - p
+
+    def residuals(theta):
+        return np.einsum("nab,nb->na", W, misfit(theta)).ravel()
 
     plain = least_squares(residuals, start, method="lm", x_scale="jac")
     bent = least_squares(residuals, np.append(plain.x, 0.0), method="lm", x_scale="jac")
@@ -191,8 +193,7 @@ def check_distortion(fit, frame) -> DistortionCheck | None:
     p_value = float(fdtrc(1, dof, max(statistic, 0.0)))
 
     def rms(theta):  # of the pixel residuals, px
-        w = residuals(theta).reshape(n, 2, 1)
-        return float(np.sqrt(np.mean(np.sum(np.linalg.solve(W, w)[..., 0] ** 2, axis=1))))
+        return float(np.sqrt(np.mean(np.sum(misfit(theta) ** 2, axis=1))))
 
     r_max = float(np.max(np.linalg.norm(p - centre, axis=1)))
     return DistortionCheck(
@@ -206,7 +207,6 @@ def check_distortion(fit, frame) -> DistortionCheck | None:
         n_corners=n,
         significant=bool(p_value < ALPHA and explained >= MIN_EXPLAINED),
     )
-
 
 
 @dataclass(frozen=True, eq=False)

@@ -876,6 +876,7 @@ def _residual_gain(residuals: np.ndarray, size_px: float) -> float:
     typical = float(np.percentile(np.linalg.norm(residuals, axis=1), 90)) if len(residuals) else 0.0
     if not typical > 0:
         return 1.0
+    # (_scale_bar_length rounds a fifth of the span it is given.)
     return _scale_bar_length(5.0 * 0.04 * size_px / typical)
 
 
