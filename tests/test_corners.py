@@ -231,6 +231,10 @@ def test_suite_scenes_that_once_failed(suite, scene, min_found):
     # Growth on the gray image's block corners stalled where their contrast fell under 4
     # noise sigmas (0.690 found; 0.853 accepting them down to 3).
     (2, "41-parquet-moderate", 0.8),
+    # 212 visible corners, refused: the orientation image's points were degrees off (a
+    # rug's texture, small far cells) and one family's lines fitted twice their period
+    # best; found (0.811) on the hypotheses refined on their lattice lines, last.
+    (1, "05-parquet-moderate", 0.75),
 ])
 def test_held_out_scenes_that_once_failed(seed, scene, min_found):
     # The suites of seeds 1 and 2: scenes the detector was not tuned on.

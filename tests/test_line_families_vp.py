@@ -112,3 +112,48 @@ def test_hypotheses_are_made_when_reached_in_the_order_of_all():
     assert all(np.array_equal(a.H, b.H) and np.array_equal(a.nodes, b.nodes) for a, b in zip(every, eager))
     keys = [(h.alternative, -h.score) for h in every]
     assert keys == sorted(keys)
+
+
+def test_vanishing_point_on_its_lattice_lines():
+    # A family of 12 equally spaced floor lines seen in perspective, 4 segments each
+    # (0.2 px endpoint noise), and 30 segments of clutter pointing near the vanishing
+    # point but lying between the lattice lines (grain, a rug's texture): the
+    # least-squares point of all is pulled off; named by the periodic fit, the segments
+    # on the lattice lines alone hold the point, whose lines are equally spaced.
+    rng = np.random.default_rng(5)
+    Hf = np.array([[40.0, 8.0, 100.0], [3.0, -20.0, 460.0], [0.001, 0.02, 1.0]])  # floor cells -> px
+
+    def to_px(xy):
+        p = np.column_stack([xy, np.ones(len(xy))]) @ Hf.T
+        return p[:, :2] / p[:, 2:]
+
+    segs = []
+    for k in range(12):
+        for y0 in rng.uniform(0.0, 10.0, 4):
+            segs.append(np.concatenate(to_px(np.array([[k, y0], [k, y0 + 0.6]]))))
+    for _ in range(30):  # clutter: 0.25-0.4 cells off the lines, turned a little
+        x0 = rng.integers(0, 11) + rng.uniform(0.25, 0.4)
+        y0 = rng.uniform(0.0, 10.0)
+        segs.append(np.concatenate(to_px(np.array([[x0, y0], [x0 + rng.uniform(-0.15, 0.15), y0 + 0.6]]))))
+    seg = np.array(segs) + rng.normal(0.0, 0.2, (len(segs), 4))
+    inside = (seg[:, [0, 2]] >= 0).all(axis=1) & (seg[:, [0, 2]] <= 639).all(axis=1) \
+        & (seg[:, [1, 3]] >= 0).all(axis=1) & (seg[:, [1, 3]] <= 479).all(axis=1)
+    seg = seg[inside]
+    lines, mid, _, length_px = _normalized(seg)
+
+    def normalized_point(v):
+        t = np.array([v[0] - CENTRE[0] * v[2], v[1] - CENTRE[1] * v[2], F * v[2]])
+        return t / np.linalg.norm(t)
+
+    true = normalized_point(Hf[:, 1])
+    h = np.cross(true, normalized_point(Hf[:, 0]))
+    h = h * np.sign(((mid @ h[:2] + h[2]) * length_px).sum()) / np.linalg.norm(h)
+    plain = LF._meeting_point(lines, length_px)
+    plain = plain if plain @ true >= 0 else -plain
+    fits = LF._family_fit(plain, h, mid, length_px, F)
+    assert fits
+    refined = LF._on_lattice_point(plain, h, fits[0][0], lines, mid, length_px, F)
+    err_plain, err_refined = _max_angle_deg(plain, true), _max_angle_deg(refined, true)
+    # Measured: 2.9 and 0.014 degrees.
+    assert err_plain > 1.0
+    assert err_refined < 0.2

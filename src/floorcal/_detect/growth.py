@@ -399,9 +399,9 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     # their features and labels: grown last, where no seed of nine has grown a lattice.
     eights: list = []
 
-    def seed_from_lines(hypotheses, label, feature_for, centres):
+    def seed_from_lines(hypotheses, label, feature_for, centres, done=search.done):
         """The first hypotheses' seed centres (centres(hyp) of each) verified in turn on
-        feature_for(hyp, H); each seed found grows, and ends its hypothesis."""
+        feature_for(hyp, H); each seed found grows, and ends its hypothesis; until done()."""
         # (Lazily: a hypothesis's lattice is made when reached.)
         for rank, hyp in enumerate(itertools.islice(hypotheses, _MAX_HYPOTHESES)):
             for node_rank, node in enumerate(hyp.nodes[:centres(hyp)]):
@@ -421,7 +421,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                         f"{label}: hypothesis {rank}{' (alternative period)' if hyp.alternative else ''}, "
                         f"node {node_rank}, {feat.kind} {feat.model}")
                     break
-            if search.done():
+            if done():
                 break
 
     def own_feature(hyp, H):
@@ -500,6 +500,17 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             diagnostics.setdefault("seeds", []).append(label)
             if len(search.best.ij) >= MIN_CORNERS:
                 break
+    if (search.best is None or len(search.best.ij) < MIN_CORNERS) and line_hypotheses.get("orientation"):
+        # Last, where nothing has grown a lattice: the orientation image's hypotheses
+        # with their vanishing points refined on their lattice lines (_on_lattice_point;
+        # seed 1's 05-parquet-moderate, whose grain's points are degrees off), as many
+        # seed centres as theirs. A refused image pays for them (0.02-0.05 s).
+        t = time.perf_counter()
+        seed_from_lines(line_hypotheses["orientation"].on_lattice_hypotheses(),
+                        "orientation lines on their lattice", own_feature,
+                        lambda hyp: _SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES,
+                        done=lambda: search.best is not None and len(search.best.ij) >= MIN_CORNERS)
+        diagnostics["time_orientation_on_lattice_s"] = time.perf_counter() - t
     # The hypotheses whose lattices were made (in the frame or not, tried or not).
     diagnostics["hypotheses"] = sum(h.examined for h in line_hypotheses.values())
     diagnostics["seeds_tried"] = search.tried

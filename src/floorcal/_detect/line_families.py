@@ -92,12 +92,21 @@ class _Hypothesis:
 class _Hypotheses:
     """Lattice hypotheses, best first, of those with seed centres (in the frame, with a
     homography): a hypothesis's lattice is made when the list reaches it (a slice
-    [:k], iteration, or truth), and `examined` counts those made so far."""
+    [:k], iteration, or truth), and `examined` counts those made so far. `on_lattice`, if
+    given, makes the hypotheses of the same families whose vanishing points are refined on
+    their lattice lines (on_lattice_hypotheses)."""
 
-    def __init__(self, ranked: list):
+    def __init__(self, ranked: list, on_lattice=None):
         self._pending = list(ranked)
         self._kept: list = []
         self.examined = 0
+        self._on_lattice = on_lattice
+
+    def on_lattice_hypotheses(self) -> _Hypotheses:
+        """The hypotheses of the same families with their vanishing points refined on
+        their lattice lines (_on_lattice_hypotheses; none for a kind not in
+        _ON_LATTICE_VP_KINDS)."""
+        return self._on_lattice() if self._on_lattice is not None else _Hypotheses([])
 
     def _reach(self, k: float) -> None:
         while len(self._kept) < k and self._pending:
@@ -186,18 +195,24 @@ def _line_hypotheses(seg: np.ndarray, shape, kind: str, rng) -> _Hypotheses:
     robust_rng = copy.deepcopy(rng)
     cauchy_px = _VP_CAUCHY_PX * 2.0 ** _first_level_of(shape)
     out = []
+    pairs = []
     for robust in ((False, True) if kind in _ROBUST_VP_KINDS else (False,)):
         points = _vanishing_points(lines, mid, d, length_px, tol, f, robust_rng if robust else rng,
                                    cauchy_px if robust else None)
         for ka in range(len(points)):
             for kb in range(ka + 1, len(points)):
                 out.extend(_lattice_from_families(points[ka], points[kb], lines, mid, length_px, f, centre, shape,
-                                                  kind, cauchy_px=cauchy_px if robust else None))
+                                                  kind, cauchy_px=cauchy_px if robust else None,
+                                                  families=pairs if kind in _ON_LATTICE_VP_KINDS else None))
     # The best periods first: the alternatives only where those fail. (A stable sort:
     # the order among those with seed centres, which _Hypotheses keeps, is theirs.)
     out.sort(key=lambda h: (h.alternative, -h.score))
+    on_lattice = None
+    if kind in _ON_LATTICE_VP_KINDS:
+        def on_lattice():
+            return _on_lattice_hypotheses(pairs, lines, mid, length_px, f, centre, shape, kind)
     # A hypothesis without seed centres would only take a place among those tried.
-    return _Hypotheses(out)
+    return _Hypotheses(out, on_lattice)
 
 
 def _vanishing_points(lines, mid, d, length_px, tol, f, rng, cauchy_px=None) -> list:
@@ -286,11 +301,14 @@ def _family_direction(v: np.ndarray) -> np.ndarray:
     return v[:2] if abs(v[2]) < 1e-12 else v[:2] * np.sign(v[2])
 
 
-def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind, cauchy_px=None) -> list:
+def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind, cauchy_px=None,
+                           families=None) -> list:
     """The lattice hypotheses of two families of segments (vanishing point, inlier
     mask; of all segments' lines (N, 3), midpoints (N, 2), lengths (N,)): one per pair
     of the families' periodic fits (the best two periods of each), each lattice made
-    when asked for (its H None if degenerate)."""
+    when asked for (its H None if degenerate). Given `families` (a list), the two
+    families' (point, inlier mask) pairs, horizon and fits are appended to it
+    (_on_lattice_hypotheses starts from them)."""
     (va, ia), (vb, ib) = fa, fb
     for rounds in range(_HORIZON_ROUNDS + 1):
         da, db = _family_direction(va), _family_direction(vb)
@@ -317,8 +335,92 @@ def _lattice_from_families(fa, fb, lines, mid, length_px, f, centre, shape, kind
             va = _meeting_point(lines[ia & floor], length_px[ia & floor])
             vb = _meeting_point(lines[ib & floor], length_px[ib & floor])
     fits = [_family_fit(v, h, mid[inl], length_px[inl], f) for v, inl in ((va, ia), (vb, ib))]
+    if families is not None:
+        families.append(((va, ia), (vb, ib), h, fits))
     return [_Hypothesis(min(a[3], b[3]), kind, (h, (a, b), f, centre, shape), alternative=ka + kb > 0)
             for ka, a in enumerate(fits[0]) for kb, b in enumerate(fits[1])]
+
+
+# Vanishing points refined on their lattice lines (_on_lattice_point), for the
+# orientation image's hypotheses, tried last (_find_lattice): its segments include the
+# grain's and the blocks' noise where the cells are small or a rug's texture is, which
+# pull the least-squares point by degrees (seed 1's 05-parquet-moderate: 2.0 degrees at
+# the floor's points, and its family's lines are best fitted by twice their period,
+# refused; 0.4 degrees off already tips its fit to twice the period); once the periodic
+# fit names each segment's line, the equal spacing holds the point against segments
+# between the lines (there 1.7 degrees, and the fits made again propose the floor's
+# period: 81 % found). In place of the first
+# points, the refinement from a wrong period loses more than it finds (seed 0's
+# 05-parquet-moderate 95.7 -> 1.8 %, 4 wrong), hence last.
+_ON_LATTICE_VP_KINDS = ("orientation",)
+# Only the first pair of families (of the two strongest points, where they cross) is
+# refined: a refused image pays for its fits (seed 1's 05- and 17-parquet-moderate were
+# found on theirs).
+_ON_LATTICE_PAIRS = 1
+
+
+def _on_lattice_point(v, h, line_map, lines, mid, length_px, f):
+    """Vanishing point v (3,) (homogeneous, normalized coordinates) of a family refined on
+    its lattice lines: the segments (lines (N, 3), midpoints (N, 2) normalized, lengths
+    (N,) px) on the line map (a1, c1, a) of the affine view of horizon h are named their
+    line k, and the lines l_k = A + k B (the image of equally spaced lines: a pencil
+    through A x B, linear in k) are fitted to their endpoints in the least-squares sense
+    (weighted by length). None where fewer than MIN_LINES lines have segments."""
+    a1, c1, a = line_map
+    n = np.array([-v[1], v[0]])
+    n /= max(np.linalg.norm(n), 1e-300)
+    w = mid @ h[:2] + h[2]
+    floor = w > 0
+    nm = mid @ n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = nm / w
+        k = np.round((u - c1) / (a1 - a * u))
+        pred = (a1 * k + c1) / (a * k + 1.0)
+        # u per px at each segment, as in _family_fit.
+        per_px = np.linalg.norm(n[None] / w[:, None] - nm[:, None] * h[None, :2] / w[:, None] ** 2, axis=1) / f
+        on = (floor & np.isfinite(pred) & (a * k + 1.0 > 0.2)
+              & (np.abs(pred - u) < _PERIOD_TOL_PX * per_px + _LINE_MAP_SLACK * abs(a1)))
+    if len(np.unique(k[on])) < MIN_LINES:
+        return None
+    along = np.column_stack([lines[on, 1], -lines[on, 0]]) * (0.5 * length_px[on] / f)[:, None]
+    rows = []
+    for end in (mid[on] + along, mid[on] - along):
+        p = np.column_stack([end, np.ones(len(end))])
+        rows.append(np.column_stack([p, k[on, None] * p]) * np.sqrt(length_px[on])[:, None])
+    AB = np.linalg.svd(np.vstack(rows), full_matrices=False)[2][-1]
+    out = np.cross(AB[:3], AB[3:])
+    norm = np.linalg.norm(out)
+    if not np.isfinite(norm) or norm < 1e-12:
+        return None
+    out /= norm
+    return out if out @ v >= 0 else -out
+
+
+def _on_lattice_hypotheses(families, lines, mid, length_px, f, centre, shape, kind) -> _Hypotheses:
+    """The lattice hypotheses of `families` (as _lattice_from_families appends them: two
+    (vanishing point, inlier mask), the horizon, the fits) with the points refined on the
+    lines of their best fits (_on_lattice_point) and the fits made again, best first;
+    only the pairs of periods that no pair of the first fits had (those were
+    hypotheses already); of the first _ON_LATTICE_PAIRS families."""
+    out = []
+    for (va, ia), (vb, ib), h, fits in families[:_ON_LATTICE_PAIRS]:
+        if not (fits[0] and fits[1]):
+            continue
+        va, vb = (_on_lattice_point(v, h, fit[0][0], lines[inl], mid[inl], length_px[inl], f)
+                  for v, inl, fit in ((va, ia, fits[0]), (vb, ib, fits[1])))
+        if va is None or vb is None:
+            continue
+        h = np.cross(va, vb)
+        h = h * np.sign(((mid @ h[:2] + h[2]) * length_px).sum()) / np.linalg.norm(h)
+        new = [_family_fit(v, h, mid[inl], length_px[inl], f) for v, inl in ((va, ia), (vb, ib))]
+
+        def known(a, b):
+            return any(abs(a[0][0] - x[0][0]) <= _PERIOD_DISTINCT * abs(x[0][0])
+                       and abs(b[0][0] - y[0][0]) <= _PERIOD_DISTINCT * abs(y[0][0]) for x in fits[0] for y in fits[1])
+        out.extend(_Hypothesis(min(a[3], b[3]), kind, (h, (a, b), f, centre, shape), alternative=ka + kb > 0)
+                   for ka, a in enumerate(new[0]) for kb, b in enumerate(new[1]) if not known(a, b))
+    out.sort(key=lambda h: (h.alternative, -h.score))
+    return _Hypotheses(out)
 
 
 def _family_fit(v, h, mid, length_px, f) -> list:
