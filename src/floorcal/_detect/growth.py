@@ -325,6 +325,9 @@ _MAX_HYPOTHESES = 4
 _HYPOTHESIS_UNCERTAINTY_CELLS = 0.04
 # Seeds of eight (_find_lattice, last) grown at most.
 _EIGHT_SEEDS = 3
+# The orientation image's hypotheses refined on their lattice lines tried at most (last,
+# where nothing grew: a refused image pays for their seeds, 5 ms each).
+_ON_LATTICE_HYPOTHESES = 2
 
 
 def _x_corner_candidates(pyr: _Pyramid, cand: _Candidates, cs: np.ndarray, dirs: np.ndarray) -> np.ndarray:
@@ -503,10 +506,11 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     if (search.best is None or len(search.best.ij) < MIN_CORNERS) and line_hypotheses.get("orientation"):
         # Last, where nothing has grown a lattice: the orientation image's hypotheses
         # with their vanishing points refined on their lattice lines (_on_lattice_point;
-        # seed 1's 05-parquet-moderate, whose grain's points are degrees off), as many
-        # seed centres as theirs. A refused image pays for them (0.02-0.05 s).
+        # seed 1's 05-parquet-moderate, whose grain's points are degrees off), the first
+        # _ON_LATTICE_HYPOTHESES, as many seed centres each as theirs.
         t = time.perf_counter()
-        seed_from_lines(line_hypotheses["orientation"].on_lattice_hypotheses(),
+        on_lattice = line_hypotheses["orientation"].on_lattice_hypotheses()
+        seed_from_lines(itertools.islice(on_lattice, _ON_LATTICE_HYPOTHESES),
                         "orientation lines on their lattice", own_feature,
                         lambda hyp: _SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES,
                         done=lambda: search.best is not None and len(search.best.ij) >= MIN_CORNERS)
