@@ -16,7 +16,15 @@ the main job is run on it (calibrate_image). Per k1:
   of the medians (OpenCV over floorcal: above 1, floorcal is the closer); the share of
   floorcal's errors within 2 of its stated sigmas; and over the "measurable" photos
   (stated sigma under MEASURABLE_K1_STD: grids over much of the frame), the share
-  flagged and both RMS errors.
+  flagged and both RMS errors;
+- the floor error of the map, as a user of each would get it, at 15 x 15 pixels over the
+  lower 70% of the frame that see the floor (as in bench_calibrate.py): the pinhole fit
+  of the bent photo, and calibrate_image(lens="radial") (one radial term fitted to the
+  corners, the photo undistorted with it and fitted again; a pixel of the photo is
+  undistorted with that term before the map is applied). Per k1 the median over photos
+  of the RMS floor error over the pinhole render's, and the share of pixels whose true
+  floor point lies within the stated 95% radius; for lens="radial" also the k1 error and
+  the share within 2 stated sigmas, and the corners found over the pinhole render's.
 
 Run from the repository root: python benchmarks/bench_lens.py [--seed 0] [--only tiles]
 Writes benchmarks/results/bench_lens.json (--seed N: bench_lens_seedN.json).
@@ -32,6 +40,8 @@ import cv2
 import numpy as np
 
 from floorcal import CornerDetectionError, calibrate_image
+from floorcal.fit import error_ellipse
+from floorcal.lens import distort, undistort
 from floorcal.synthetic import bend_image, render, scene_suite
 
 RESULTS = Path(__file__).with_name("results") / "bench_lens.json"
@@ -39,6 +49,11 @@ K1S = (0.0, -0.02, -0.04, 0.02)
 # A photo whose stated k1 sigma is under this is "measurable" (the bend at the frame's
 # corners known to 0.002 R, about a pixel at 640 x 480).
 MEASURABLE_K1_STD = 0.002
+# A detected corner is right when it lies within this distance (px) of the lattice point
+# its index names, seen through the lens (as in bench_detect.py).
+MATCH_PX = 3.0
+SYMMETRIES = [np.array(m) for m in ([[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]],
+                                    [[1, 0], [0, -1]], [[0, 1], [1, 0]], [[-1, 0], [0, 1]], [[0, -1], [-1, 0]])]
 
 
 def opencv_k1(calibration, focal_px):
@@ -58,6 +73,49 @@ def opencv_k1(calibration, focal_px):
     return float(dist.ravel()[0]) * (R / K[0, 0]) ** 2
 
 
+def undistorted(pixels, calibration):
+    """Photo pixels (N, 2) as the calibration's map sees them: undistorted with its
+    fitted radial term, if any."""
+    camera = calibration.intrinsics
+    return pixels if camera is None else undistort(pixels, camera.distortion[0], calibration.frame)
+
+
+def floor_errors(calibration, truth, k1):
+    """Floor error (floor units) of the calibration at the test pixels of the bent photo,
+    and whether the stated 95% radius covers it; None for a wrong lattice index.
+
+    The detector's floor frame is aligned with the lattice's by the symmetry and shift
+    that put most corners within MATCH_PX of the lattice point they name."""
+    frame = calibration.frame
+    height, width = truth.image.shape[:2]
+    p, q = np.meshgrid(np.linspace(0, width - 1, 15), np.linspace(0.3 * height, height - 1, 15))
+    pinhole = np.stack([p.ravel(), q.ravel()], axis=-1)
+    xy_true = truth.floor_map.to_floor(pinhole)
+    keep = np.isfinite(xy_true).all(axis=1)
+    seen, xy_true = distort(pinhole[keep], k1, frame), xy_true[keep]
+    ij = calibration.corners.grid_ij
+    # Where the photo shows the corners (a fitted radial term bends them back).
+    camera = calibration.intrinsics
+    photo = calibration.corners.image_pq if camera is None else distort(
+        calibration.corners.image_pq, camera.distortion[0], frame)
+    lattice = truth.floor_map.to_floor(undistort(photo, k1, frame)) / truth.spacing
+    best = None
+    for S in SYMMETRIES:
+        shift = np.median(np.rint(lattice) - ij @ S.T, axis=0).round()
+        exact = distort(truth.floor_map.to_image((ij @ S.T + shift) * truth.spacing), k1, frame)
+        right = np.count_nonzero(np.linalg.norm(photo - exact, axis=1) < MATCH_PX)
+        if best is None or right > best[0]:
+            best = (right, S, shift)
+    right, S, shift = best
+    if right < len(ij):
+        return None
+    pixels = undistorted(seen, calibration)
+    ours = calibration.map.to_floor(pixels) @ S.T + shift * truth.spacing
+    error = np.linalg.norm(ours - xy_true, axis=1)
+    radius, _, _ = error_ellipse(calibration.floor_covariance(pixels), 0.95)
+    return error, error <= radius
+
+
 def run_scene(name, kwargs):
     truth = render(**kwargs)
     rows = []
@@ -75,8 +133,64 @@ def run_scene(name, kwargs):
             row.update({"flagged": check.significant, "k1_floorcal": check.k1, "k1_std": check.k1_std,
                         "explained": check.explained,
                         "k1_opencv": opencv_k1(calibration, kwargs["camera"].focal_px)})
+        row.update(floor_row("pinhole", calibration, truth, k1))
+        try:
+            fitted = calibrate_image(image, f"{truth.spacing}{truth.unit}", lens="radial")
+        except CornerDetectionError:
+            fitted = None
+        if fitted is not None:
+            row.update({"radial_corners": len(fitted.corners), "radial_fitted": fitted.lens_fitted,
+                        "radial_k1": float(fitted.intrinsics.distortion[0]) if fitted.lens_fitted else None,
+                        "radial_k1_std": None if fitted.distortion is None else fitted.distortion.k1_std})
+            row.update(floor_row("radial", fitted, truth, k1))
         rows.append(row)
     return rows
+
+
+def floor_row(prefix, calibration, truth, k1):
+    """The floor error's RMS and coverage of one calibration, keyed by prefix."""
+    errors = floor_errors(calibration, truth, k1)
+    if errors is None:
+        return {f"{prefix}_wrong_index": True}
+    error, covered = errors
+    rms = float(np.sqrt(np.mean(error**2)))
+    # A map that puts a test pixel beyond its horizon (error NaN) counts as the worst.
+    return {f"{prefix}_floor_rms": rms if np.isfinite(rms) else None,
+            f"{prefix}_covered": float(np.mean(covered)), f"{prefix}_pixels": int(len(error))}
+
+
+def summarize_floor(rows, k1):
+    """The floor-error columns of one k1: both fits against the pinhole render's fit."""
+    pinhole = {r["scene"]: r.get("pinhole_floor_rms") for r in rows if r["k1"] == 0}
+    these = [r for r in rows if r["k1"] == k1 and pinhole.get(r["scene"])]
+    out = {}
+    for prefix in ("pinhole", "radial"):
+        done = [r for r in these if f"{prefix}_floor_rms" in r]
+        ratio = [np.inf if r[f"{prefix}_floor_rms"] is None else r[f"{prefix}_floor_rms"] / pinhole[r["scene"]]
+                 for r in done]
+        pixels = sum(r[f"{prefix}_pixels"] for r in done)
+        out[prefix] = {
+            "photos": len(done),
+            "wrong_index": sum(bool(r.get(f"{prefix}_wrong_index")) for r in these),
+            "floor_rms_over_pinhole_median": float(np.median(ratio)) if ratio else None,
+            "floor_rms_over_pinhole_p90": float(np.percentile(ratio, 90, method="higher")) if ratio else None,
+            "covered": float(sum(r[f"{prefix}_covered"] * r[f"{prefix}_pixels"] for r in done) / pixels)
+            if pixels else None,
+        }
+    radial = [r for r in these if "radial_corners" in r]
+    fitted = [r for r in radial if r["radial_fitted"]]
+    pin_corners = {r["scene"]: r.get("corners", 0) for r in rows if r["k1"] == 0}
+    error = np.array([r["radial_k1"] - k1 for r in fitted])
+    z = [abs(r["radial_k1"] - k1) / r["radial_k1_std"] for r in fitted if r["radial_k1_std"]]
+    out["radial"].update({
+        "refused": len(these) - len(radial),
+        "fitted": float(len(fitted) / len(radial)) if radial else None,
+        "corners_vs_pinhole": float(sum(r["radial_corners"] for r in radial)
+                                    / sum(pin_corners[r["scene"]] for r in radial)) if radial else None,
+        "k1_error_median": float(np.median(np.abs(error))) if len(error) else None,
+        "k1_within_2_std": float(np.mean(np.array(z) <= 2.0)) if z else None,
+    })
+    return out
 
 
 def summarize(rows):
@@ -105,8 +219,14 @@ def summarize(rows):
             "flagged_measurable": float(np.mean([r["flagged"] for r, m in zip(tested, measurable) if m])),
             "k1_error_rms_measurable_floorcal": float(np.sqrt(np.mean(ours[measurable] ** 2))),
             "k1_error_rms_measurable_opencv": float(np.sqrt(np.mean(theirs[measurable] ** 2))),
+            "floor": summarize_floor(rows, k1),
         }
     return out
+
+
+def fmt(value, spec):
+    """A number in the table, or a dash where there is none."""
+    return format(value, spec) if value is not None else format("-", f">{spec.split('.')[0]}")
 
 
 def table(summary) -> str:
@@ -120,6 +240,19 @@ def table(summary) -> str:
             f"{s['median_ratio_opencv_over_floorcal']:>6.2f} {s['within_2_std']:>8.3f} {s['measurable']:>10} "
             f"{s['flagged_measurable']:>7.3f} {s['k1_error_rms_measurable_floorcal']:>12.5f} "
             f"{s['k1_error_rms_measurable_opencv']:>7.5f}")
+    lines += ["", "floor error over the pinhole render's fit (median, p90), coverage of the stated 95% radius:",
+              f"{'k1':>6} {'pinhole fit: median':>19} {'p90':>6} {'covered':>7} {'wrong':>5}   "
+              f"{'lens=radial: median':>19} {'p90':>6} {'covered':>7} {'wrong':>5} {'refused':>7} "
+              f"{'corners':>7} {'fitted':>6} {'|dk1|':>8} {'in 2 std':>8}"]
+    for k1, s in summary.items():
+        a, b = s["floor"]["pinhole"], s["floor"]["radial"]
+        lines.append(
+            f"{float(k1):>+6.2f} {fmt(a['floor_rms_over_pinhole_median'], '19.3f')} "
+            f"{fmt(a['floor_rms_over_pinhole_p90'], '6.2f')} {fmt(a['covered'], '7.3f')} {a['wrong_index']:>5}   "
+            f"{fmt(b['floor_rms_over_pinhole_median'], '19.3f')} {fmt(b['floor_rms_over_pinhole_p90'], '6.2f')} "
+            f"{fmt(b['covered'], '7.3f')} {b['wrong_index']:>5} {b['refused']:>7} "
+            f"{fmt(b['corners_vs_pinhole'], '7.3f')} {fmt(b['fitted'], '6.3f')} {fmt(b['k1_error_median'], '8.5f')} "
+            f"{fmt(b['k1_within_2_std'], '8.3f')}")
     return "\n".join(lines)
 
 

@@ -11,7 +11,9 @@ from floorcal import calibrate_image
 from floorcal.cli import main
 from floorcal.datasets import data_path
 from floorcal.fit import fit_points
-from floorcal.lens import ALPHA, MIN_CORNERS, check_distortion, distort, read_intrinsics
+from floorcal.errors import InputError
+from floorcal.lens import (ALPHA, MIN_CORNERS, check_distortion, distort, radial_intrinsics,
+                           radial_sensitivity, read_intrinsics, undistort)
 from floorcal.synthetic import Render, bend_image, render, scene_suite
 
 SIGMA_PX = 0.05  # corner noise of the point-level tests, px
@@ -117,6 +119,94 @@ def test_the_radial_model_moves_the_frame_corners_by_k1_R_and_bend_image_inverts
     assert np.array_equal(distort(np.array(frame) / 2, 0.3, frame), np.array(frame) / 2)
     _, truth = tiles()
     assert np.array_equal(bend_image(truth.image, 0.0), truth.image)
+
+
+def test_the_radial_term_in_opencvs_terms_undoes_the_bend():
+    frame = (639.0, 479.0)
+    u = np.random.default_rng(5).uniform((0, 0), frame, (200, 2))
+    for k1 in (-0.08, 0.04):
+        camera = radial_intrinsics(k1, frame)
+        assert camera.size == (640, 480)
+        seen = distort(u, k1, frame).reshape(-1, 1, 2)
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+        back = cv2.undistortPoints(seen, camera.matrix, camera.distortion, P=camera.matrix,
+                                   criteria=criteria).reshape(-1, 2)
+        # OpenCV's iteration converges to round-off (measured 1e-12 px).
+        assert np.abs(back - u).max() < 1e-9
+    with pytest.raises(InputError):
+        radial_intrinsics(float("nan"), frame)
+
+
+@pytest.mark.slow
+def test_a_fitted_lens_term_makes_a_bent_photo_the_pinholes():
+    path, truth = tiles()
+    pinhole = calibrate_image(path, "30cm")
+    bent = calibrate_image(bend_image(truth.image, -0.05), "30cm", lens="radial")
+    k1 = bent.intrinsics.distortion[0]
+    # Measured -0.04982 +- 0.00008 (three fits: the first, on the bent corners, gives -0.0484).
+    assert k1 == pytest.approx(-0.05, abs=max(4 * bent.distortion.k1_std, 3e-4))
+    assert not bent.distortion.significant
+    # Undistorted, the detector finds the pinhole's 78 corners (70 on the bent photo) and
+    # they fit as the pinhole's do (0.035 px; bent 1.40 px).
+    assert len(bent.corners) >= len(pinhole.corners) - 2
+    assert bent.fit.rms_residual_px < 2 * pinhole.fit.rms_residual_px
+    # The same floor frame and map: the corners' pixels agree to a fraction of a pixel
+    # (resampling twice blurs the photo; measured 0.03 px).
+    xy = pinhole.floor_xy[pinhole.fit.inliers]
+    assert np.abs(bent.map.to_image(xy) - pinhole.map.to_image(xy)).max() < 0.3
+    # A pinhole photo shows no bend: it is calibrated as it is.
+    again = calibrate_image(path, "30cm", lens="radial")
+    assert again.intrinsics is None and not again.lens_fitted
+    assert np.array_equal(again.map.as_matrix(), pinhole.map.as_matrix())
+    # The term's uncertainty widens the floor's most where the grid does not reach (the
+    # frame's lower corners; measured 30-40%), little at the grid's centre.
+    pq = np.array([[0.0, 479.0], [639.0, 479.0], [320.0, 240.0]])
+    ratio = np.sqrt(np.trace(bent.floor_covariance(pq), axis1=1, axis2=2)
+                    / np.trace(bent.fit.floor_covariance(pq), axis1=1, axis2=2))
+    assert (ratio[:2] > 1.15).all() and ratio[2] < 1.05
+    assert bent.summary()["lens_fitted"] and not pinhole.summary()["lens_fitted"]
+
+
+@pytest.mark.slow
+def test_the_floor_moves_with_the_lens_term_as_its_sensitivity_says():
+    # Undistort the bent photo with a term 0.005 off and calibrate it again from scratch
+    # (detection too): the floor points move as radial_sensitivity predicts.
+    _, truth = tiles()
+    photo = bend_image(truth.image, -0.05)
+    base = calibrate_image(radial_intrinsics(-0.05, frame_of(photo.shape)).undistort(photo), "30cm")
+    moved = calibrate_image(radial_intrinsics(-0.045, frame_of(photo.shape)).undistort(photo), "30cm")
+    pq = np.array([[0.0, 479.0], [639.0, 479.0], [0.0, 300.0], [639.0, 300.0]])
+    seen = distort(pq, -0.05, frame_of(photo.shape))
+    change = (moved.map.to_floor(undistort(seen, -0.045, frame_of(photo.shape)))
+              - base.map.to_floor(pq)) / 0.005
+    predicted = radial_sensitivity(base.fit, -0.05, frame_of(photo.shape), pq)
+    # The re-detected corners differ by their noise (0.04 px RMS) besides the term's
+    # effect (2 px at the frame's corners), which moves these floor points by 0.2-0.4 cm
+    # against the floor's 0.005 cm uncertainty there: agreement to a fifth.
+    assert (np.linalg.norm(change - predicted, axis=1) < 0.2 * np.linalg.norm(predicted, axis=1)).all()
+
+
+def test_cli_fits_the_lens_and_says_so(tmp_path, capsys):
+    _, truth = tiles()
+    bent = tmp_path / "wide.png"
+    cv2.imwrite(str(bent), bend_image(truth.image, -0.05))
+    assert main(["fit", str(bent), "--grid", "30cm", "--lens", "radial", "--json"]) == 0
+    document = json.loads(capsys.readouterr().out)
+    assert "radial term" in document["intrinsics"]["source"]
+    assert document["intrinsics"]["distortion"][0] == pytest.approx(-0.05, abs=1e-3)
+    assert not document["lens_distortion"]["significant"] and document["rms_residual_px"] < 0.1
+    assert main(["fit", str(bent), "--grid", "30cm", "--lens", "radial"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert any(line.startswith("lens: radial distortion k1 = -0.0") for line in lines)
+    assert any(line.startswith("lens: after undistorting, no lens distortion shows") for line in lines)
+    assert main(["fit", str(tiles()[0]), "--grid", "30cm", "--lens", "radial"]) == 0
+    assert "--lens radial left the photo as it is" in capsys.readouterr().out
+    camera = write_camera(tmp_path / "camera.yml", -0.05, truth.image.shape)
+    assert main(["fit", str(bent), "--grid", "30cm", "--lens", "radial", "--intrinsics", str(camera)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "use one" in err[0]
+    with pytest.raises(InputError, match="lens must be"):
+        calibrate_image(bent, "30cm", lens="fisheye")
 
 
 def write_camera(path, k1, shape, focal_px=500.0, size=True):

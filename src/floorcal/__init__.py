@@ -33,7 +33,7 @@ from .errors import (
 )
 from .exact import closed_form, exact_map, four_point_map, triangular_complexes
 from .fit import CramerRaoBound, FitResult, UncertaintyField, cramer_rao_bound, fit_map, fit_points
-from .lens import DistortionCheck, Intrinsics, check_distortion, read_intrinsics
+from .lens import DistortionCheck, Intrinsics, check_distortion, radial_intrinsics, read_intrinsics
 from .posterior import Posterior, PosteriorField, gaussian_radius, sample_posterior
 from .projective import PARAMETER_NAMES, LineMap, ProjectiveMap, cross_ratio
 from .units import Length, parse_length
@@ -85,6 +85,7 @@ __all__ = [
     "gaussian_radius",
     "majorant",
     "parse_length",
+    "radial_intrinsics",
     "read_intrinsics",
     "rectangle_scan",
     "sample_posterior",

@@ -12,16 +12,18 @@ import dataclasses
 import functools
 import itertools
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from ._hull import convex_hull_indices
 from .corners import GridCorners, detect_grid
-from .errors import DegenerateGeometryError, InputError
+from .errors import CornerDetectionError, DegenerateGeometryError, InputError
 from .exact import four_point_map
-from .fit import FitResult, fit_points
-from .lens import DistortionCheck, check_distortion
+from .fit import FitResult, UncertaintyField, fit_points
+from .lens import (DistortionCheck, Intrinsics, check_distortion, radial_intrinsics,
+                   radial_sensitivity)
 from .projective import ProjectiveMap
 from .units import Length, parse_length
 
@@ -29,6 +31,13 @@ from .units import Length, parse_length
 #: spread over the lattice when there are more): enough for a stable RMS, cheap enough
 #: to run on every photo.
 MAX_LEFT_OUT = 60
+
+#: Fits of calibrate_image(lens="radial") after the first, at most: each undistorts the
+#: photo with the radial term found so far and adds the term its corners still show,
+#: until that is within its own standard deviation (the first fit's corners, detected
+#: on the bent photo, understate the bend: on the bundled tiles bent by k1 = -0.05 the
+#: first term is -0.0484, the second adds -0.0015).
+LENS_ROUNDS = 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,6 +109,13 @@ class Calibration:
         Whether one radial lens-distortion term explains the inlier corners' residuals
         (:func:`floorcal.lens.check_distortion`; None with too few corners to test).
         Made when first asked for.
+    intrinsics : Intrinsics or None
+        The lens the photo was undistorted with before the corners were detected (given,
+        or fitted with ``lens="radial"``); every pixel is then the undistorted photo's
+        (``intrinsics.undistort(photo)``). None: the photo as it is.
+    lens_fitted : bool
+        True when `intrinsics` is a radial term fitted to the photo's corners
+        (``lens="radial"``): its uncertainty is then part of :meth:`floor_covariance`.
 
     The floor frame is the grid frame of :mod:`floorcal.corners`: x forward (the grid
     direction closest to the viewing direction), y to the left, origin at the detected
@@ -111,6 +127,8 @@ class Calibration:
     fit: FitResult
     exact_corners: np.ndarray
     exact_map: ProjectiveMap
+    intrinsics: Intrinsics | None = None
+    lens_fitted: bool = False
 
     @functools.cached_property
     def cross_validation(self) -> CrossValidation:
@@ -142,11 +160,22 @@ class Calibration:
         height, width = self.corners.image_shape[:2]
         return float(width - 1), float(height - 1)
 
+    def floor_covariance(self, image_pq) -> np.ndarray:
+        """Covariance of the floor point seen at each pixel (..., 2), (..., 2, 2) floor
+        units^2: the map's (:meth:`FitResult.floor_covariance`) and, with a fitted lens
+        term, the term's (:func:`floorcal.lens.radial_sensitivity`, scaled by the
+        variance the corners leave it)."""
+        covariance = self.fit.floor_covariance(image_pq)
+        if self.lens_fitted and self.distortion is not None:
+            g = radial_sensitivity(self.fit, self.intrinsics.distortion[0], self.frame, image_pq)
+            covariance = covariance + self.distortion.k1_std**2 * g[..., :, None] * g[..., None, :]
+        return covariance
+
     def uncertainty_field(self, step: float | None = None):
-        """The fit's uncertainty at every pixel (:meth:`FitResult.uncertainty_field`),
-        every `step` px (default: about 200 steps across the longer side)."""
+        """The uncertainty (:meth:`floor_covariance`) at every pixel, every `step` px
+        (default: about 200 steps across the longer side): an UncertaintyField."""
         step = max(self.frame) / 200.0 if step is None else step
-        return self.fit.uncertainty_field(self.frame, step)
+        return UncertaintyField.of(self.floor_covariance, self.frame, step)
 
     def birdseye(self, image: np.ndarray, *, size_px: int = 800, margin: float = 1.0):
         """The floor under the detected grid seen from straight above.
@@ -220,6 +249,8 @@ class Calibration:
             },
             "cross_validation": self.cross_validation.summary(),
             "lens_distortion": None if self.distortion is None else self.distortion.summary(),
+            "intrinsics": None if self.intrinsics is None else self.intrinsics.summary(),
+            "lens_fitted": self.lens_fitted,
         }
 
 
@@ -324,7 +355,8 @@ def cross_validate(floor_xy, image_pq, covariance, inliers) -> CrossValidation:
 
 
 def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
-                    source: str | None = None) -> Calibration:
+                    source: str | None = None, intrinsics: Intrinsics | None = None,
+                    lens: str = "pinhole") -> Calibration:
     """Calibrate the camera from one photo of a floor grid.
 
     Parameters
@@ -342,6 +374,17 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
         Called with a short message as each stage starts (the CLI prints them).
     source : str, optional
         The file `image` was read from, when it is given as an array, for the record.
+    intrinsics : Intrinsics, optional
+        The camera's calibration (:func:`floorcal.read_intrinsics`): the photo is
+        undistorted with it first.
+    lens : {"pinhole", "radial"}
+        "radial": for a camera without a calibration. Where the corners show a bend
+        (the lens test, :func:`floorcal.check_distortion`, is significant), the photo is
+        undistorted with the radial term fitted to them and calibrated again, up to
+        LENS_ROUNDS times while the corners still show a bend beyond its noise; the
+        result's ``intrinsics`` holds the term and ``lens_fitted`` is True. Where they
+        show none (a term the corners do not determine would only add its noise), the
+        photo is calibrated as it is.
 
     Returns
     -------
@@ -350,7 +393,7 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
     Raises
     ------
     InputError
-        Not an image, or a malformed `grid`.
+        Not an image, a malformed `grid`, or both `intrinsics` and ``lens="radial"``.
     CornerDetectionError
         No floor grid in the image.
 
@@ -359,9 +402,46 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
     The corners are weighted by their covariances from the detector, scaled by a factor
     estimated from the residuals: the covariance of the map then reflects how well the
     corners really fit (lens distortion, a warped floor), not only the detector's view.
+    With a fitted lens term, the map's covariance is the undistorted photo's, given the
+    term; :meth:`Calibration.floor_covariance` adds the term's own uncertainty.
     """
+    if lens not in ("pinhole", "radial"):
+        raise InputError(f"lens must be 'pinhole' or 'radial', got {lens!r}")
+    if lens == "radial" and intrinsics is not None:
+        raise InputError("intrinsics give the lens and lens='radial' fits it to the corners: use one")
     grid = grid if isinstance(grid, Length) else parse_length(grid)
     say = progress or (lambda message: None)
+    photo = image
+    if intrinsics is not None or lens == "radial":
+        if not isinstance(image, np.ndarray):
+            from .images import read_image
+
+            source = str(image) if source is None and isinstance(image, (str, os.PathLike)) else source
+            photo = read_image(image) if isinstance(image, (str, os.PathLike)) else np.asarray(image)
+    calibration = _calibrate(photo if intrinsics is None else intrinsics.undistort(photo),
+                             grid, loss, rng, say, source, intrinsics)
+    if lens == "radial":
+        k1 = 0.0
+        for round_ in range(LENS_ROUNDS):
+            check = calibration.distortion
+            if check is None:  # too few inliers to test: no bend shows
+                break
+            settled = abs(check.k1) <= check.k1_std if round_ else not check.significant
+            if settled:
+                break
+            say(f"undistorting the photo with the radial term k1 = {k1 + check.k1:.4g}")
+            fitted = radial_intrinsics(k1 + check.k1, calibration.frame)
+            try:
+                calibration = _calibrate(fitted.undistort(photo), grid, loss, rng, say, source,
+                                         fitted, lens_fitted=True)
+            except CornerDetectionError:  # (keep what the last photo gave)
+                break
+            k1 += check.k1
+    return calibration
+
+
+def _calibrate(image, grid, loss, rng, say, source, intrinsics, lens_fitted=False) -> Calibration:
+    """calibrate_image on the photo as given (undistorted with `intrinsics`, if any)."""
     say("detecting the grid's corners")
     corners = detect_grid(image)
     if source is not None:
@@ -373,4 +453,4 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
     inliers = np.flatnonzero(fit.inliers)
     four = inliers[well_spread_four(corners.image_pq[inliers])]
     exact = four_point_map(floor_xy[four], corners.image_pq[four])
-    return Calibration(corners, grid, fit, four, exact)
+    return Calibration(corners, grid, fit, four, exact, intrinsics, lens_fitted)

@@ -1285,6 +1285,16 @@ class UncertaintyField:
         for name in ("grid", "covariance", "std_x", "std_y", "radius95"):
             getattr(self, name).flags.writeable = False
 
+    @classmethod
+    def of(cls, floor_covariance, frame, step: float = 1.0) -> "UncertaintyField":
+        """The field of `floor_covariance` (pixels (..., 2) -> (..., 2, 2) floor
+        units^2) over a frame (P, Q), every `step` pixels."""
+        grid = frame_grid(frame, step)
+        covariance = floor_covariance(grid)
+        radius, _, _ = error_ellipse(covariance, 0.95)
+        return cls((float(frame[0]), float(frame[1])), float(step), grid, covariance,
+                   np.sqrt(covariance[..., 0, 0]), np.sqrt(covariance[..., 1, 1]), radius)
+
 
 class _PropagatesCovariance:
     """Propagation of the parameters' covariance to the floor points seen at pixels.
@@ -1342,13 +1352,7 @@ class _PropagatesCovariance:
         step : float
             Grid spacing, pixels.
         """
-        grid = frame_grid(frame, step)
-        covariance = self.floor_covariance(grid)
-        std_x = np.sqrt(covariance[..., 0, 0])
-        std_y = np.sqrt(covariance[..., 1, 1])
-        radius, _, _ = error_ellipse(covariance, 0.95)
-        return UncertaintyField((float(frame[0]), float(frame[1])), float(step), grid,
-                                covariance, std_x, std_y, radius)
+        return UncertaintyField.of(self.floor_covariance, frame, step)
 
 
 @dataclass(frozen=True, eq=False)

@@ -4,8 +4,10 @@ The floor-to-image map is exact for a pinhole camera. A real lens also bends str
 lines about the image centre, which no projective map can follow: the fit then spreads
 the bend over its residuals, and floor points away from the grid come out wrong by more
 than the stated uncertainty says. :func:`check_distortion` fits the corners again with
-one radial term and says whether it explains them; :func:`read_intrinsics` reads a camera's
-calibration from OpenCV, whose :meth:`Intrinsics.undistort` makes the photo a pinhole's.
+one radial term and says whether it explains them. :func:`read_intrinsics` reads a camera's
+calibration from OpenCV, and :func:`radial_intrinsics` makes one of the test's radial term
+(for a camera without a calibration); :meth:`Intrinsics.undistort` makes the photo a
+pinhole's.
 """
 
 from __future__ import annotations
@@ -50,6 +52,23 @@ def distort(image_pq, k1: float, frame) -> np.ndarray:
     """
     centre = 0.5 * np.asarray(frame, float)
     return centre + (np.asarray(image_pq, float) - centre) * radial_factor(image_pq, k1, frame)
+
+
+def undistort(image_pq, k1: float, frame) -> np.ndarray:
+    """The pinhole's pixels of pixels a lens of radial coefficient k1 shows: the inverse
+    of :func:`distort` (fixed-point iteration), (..., 2) px."""
+    centre = 0.5 * np.asarray(frame, float)
+    seen = np.asarray(image_pq, float)
+    u = seen.copy()
+    # u = c + (seen - c) / radial_factor(u): a contraction for |k1| well under 1.
+    for _ in range(_UNDISTORT_ITERATIONS):
+        u = centre + (seen - centre) / radial_factor(u, k1, frame)
+    return u
+
+
+# Fixed-point steps of undistort: each shrinks the error by at most about 2 |k1| (to
+# 1e-12 px after 20 steps at |k1| = 0.1).
+_UNDISTORT_ITERATIONS = 20
 
 
 def radial_factor(image_pq, k1: float, frame) -> np.ndarray:
@@ -112,7 +131,8 @@ class DistortionCheck:
                 f"explains {100 * self.explained:.0f}% of the residuals (RMS {before:.3g} -> "
                 f"{after:.3g} px). A projective map cannot follow it, so floor points away from "
                 f"the grid are off by more than stated: undistort the photo with the camera's "
-                f"calibration first (floorcal fit --intrinsics FILE, or cv2.undistort) and fit again")
+                f"calibration first (floorcal fit --intrinsics FILE, or cv2.undistort) and fit again, "
+                f"or let floorcal fit --lens radial undistort it with this term")
 
     def summary(self) -> dict:
         """JSON-ready: every attribute, with units in the names."""
@@ -209,6 +229,50 @@ def check_distortion(fit, frame) -> DistortionCheck | None:
     )
 
 
+def radial_sensitivity(fit, k1: float, frame, image_pq, step: float = 1e-3) -> np.ndarray:
+    """How the floor point seen at a pixel moves with the radial term a photo was
+    undistorted with, the map refitted to the corners: floor units per unit of k1.
+
+    `fit` is a map fitted to corners of the photo undistorted with k1 (pixels of that
+    undistorted photo). Were the lens k1 + dk, every pixel would be undistorted
+    differently, the corners too, and the refitted map would follow them: the floor
+    point of `image_pq` changes by ``dk * radial_sensitivity(...)``. With the term's
+    standard deviation s, ``s^2 g g^T`` is its share of the floor covariance (the rest,
+    the map's given the term, is independent of it: the Schur complement of the joint
+    least squares).
+
+    Parameters
+    ----------
+    fit : FitResult
+        The map of the undistorted photo; its inlier corners are refitted (linear loss,
+        their stated covariances as weights).
+    k1 : float
+        The radial term the photo was undistorted with.
+    frame : (P, Q)
+        The image's extent in pixel centres, px.
+    image_pq : (..., 2) array_like, px
+        Pixels of the undistorted photo.
+    step : float
+        Half the central difference's span in k1 (the floor point is smooth in k1).
+
+    Returns
+    -------
+    (..., 2) ndarray, floor units per unit k1
+    """
+    from .fit import fit_points
+
+    corr, used = fit.correspondences, fit.inliers
+    covariance = None if corr.cov_px is None else np.broadcast_to(corr.cov_px, (len(used), 2, 2))[used]
+    photo = distort(corr.image_pq[used], k1, frame)
+    seen = distort(np.asarray(image_pq, float), k1, frame)
+
+    def floor(dk):  # the floor points of `image_pq` with the lens k1 + dk, the map refitted
+        refit = fit_points(corr.floor_xy[used], undistort(photo, k1 + dk, frame), sigma_px=covariance)
+        return refit.map.to_floor(undistort(seen, k1 + dk, frame))
+
+    return (floor(step) - floor(-step)) / (2.0 * step)
+
+
 @dataclass(frozen=True, eq=False)
 class Intrinsics:
     """A camera's intrinsics from OpenCV's calibration, to undistort its photos with.
@@ -255,6 +319,36 @@ class Intrinsics:
         return {"source": self.source, "matrix": self.matrix.tolist(),
                 "distortion": self.distortion.tolist(),
                 "size": None if self.size is None else list(self.size)}
+
+
+def radial_intrinsics(k1: float, frame) -> Intrinsics:
+    """The camera of :func:`distort`'s radial model in OpenCV's terms, to undistort with.
+
+    OpenCV measures the radius in focal lengths; with the focal length set to R (the
+    frame's half-diagonal) and the principal point at the frame's centre, its k1 is ours,
+    and ``Intrinsics.undistort`` moves every pixel back to where the pinhole saw it.
+
+    Parameters
+    ----------
+    k1 : float
+        The radial coefficient (e.g. ``DistortionCheck.k1``).
+    frame : (P, Q)
+        The image's extent in pixel centres, (width - 1, height - 1), px.
+
+    Returns
+    -------
+    Intrinsics
+        Its focal length is a unit of the model, not the camera's: only the bend is known.
+    """
+    k1 = float(k1)
+    if not np.isfinite(k1):
+        raise InputError(f"k1 must be a finite number, got {k1!r}")
+    centre = 0.5 * np.asarray(frame, float)
+    R = float(np.hypot(*centre))
+    matrix = np.array([[R, 0.0, centre[0]], [0.0, R, centre[1]], [0.0, 0.0, 1.0]])
+    size = (int(round(frame[0])) + 1, int(round(frame[1])) + 1)
+    return Intrinsics(matrix, np.array([k1, 0.0, 0.0, 0.0, 0.0]), size,
+                      f"floorcal's radial term k1 = {k1:.4g}")
 
 
 def read_intrinsics(path) -> Intrinsics:

@@ -2286,20 +2286,10 @@ def bend_image(image: np.ndarray, k1: float) -> np.ndarray:
     """
     import cv2
 
-    from .lens import radial_factor
+    from .lens import undistort
 
     frame = (image.shape[1] - 1.0, image.shape[0] - 1.0)
-    centre = 0.5 * np.asarray(frame)
     q, p = np.mgrid[0 : image.shape[0], 0 : image.shape[1]].astype(float)
-    seen = np.stack([p, q], axis=-1)
-    u = seen.copy()
-    # u = c + (seen - c) / radial_factor(u): a contraction for |k1| well under 1.
-    for _ in range(_BEND_ITERATIONS):
-        u = centre + (seen - centre) / radial_factor(u, k1, frame)
+    u = undistort(np.stack([p, q], axis=-1), k1, frame)
     return cv2.remap(image, u[..., 0].astype(np.float32), u[..., 1].astype(np.float32),
                      cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
-
-
-# Fixed-point steps of bend_image: each shrinks the error by at most about 2 |k1| (to
-# 1e-12 px after 20 steps at |k1| = 0.1).
-_BEND_ITERATIONS = 20

@@ -25,6 +25,9 @@ with --mcmc also:
 With --intrinsics FILE (the camera's OpenCV calibration) the photo is undistorted first,
 and every pixel is the undistorted photo's. Without it, a photo whose corners bend as a
 lens bends straight lines gets a warning: the projective map cannot follow the bend.
+--lens radial is for a camera without a calibration: where the corners bend, the radial
+term fitted to them with the map undistorts the photo, which is fitted again (the term's
+uncertainty is part of every floor point's); where they do not, the photo is left as it is.
 
 example:
   floorcal fit data/examples/tiles.jpg --grid 30cm --out calib/
@@ -51,6 +54,11 @@ def add_parser(subparsers) -> None:
                         help="the camera's calibration from OpenCV (XML or YAML with camera_matrix "
                         "and distortion_coefficients): the photo is undistorted with it first, "
                         "and every pixel reported is the undistorted photo's")
+    parser.add_argument("--lens", default="pinhole", choices=("pinhole", "radial"),
+                        help="pinhole (default): fit the projective map to the photo as it is, and "
+                        "warn if the corners bend as a lens does; radial: where they bend, "
+                        "undistort the photo with one radial term fitted to them and fit again "
+                        "(every pixel reported is then the undistorted photo's)")
     parser.add_argument("--loss", default="cauchy", choices=("cauchy", "huber", "linear"),
                         help="loss of the fit (default: cauchy, robust to bad corners)")
     parser.add_argument("--seed", type=int, default=0,
@@ -66,26 +74,27 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     from ..calibrate import calibrate_image
+    from ..errors import InputError
     from ..images import read_image
     from ..lens import read_intrinsics
     from ..units import parse_length
 
     grid = parse_length(args.grid)
+    if args.lens == "radial" and args.intrinsics is not None:
+        raise InputError("--intrinsics gives the lens and --lens radial fits it to the corners: use one")
     files = list(FILES) + (list(MCMC_FILES) if args.mcmc else [])
     out = prepare_out_dir(args.out, files, args.force, create=False)
     intrinsics = None if args.intrinsics is None else read_intrinsics(args.intrinsics)
     image = read_image(args.image)
-    if intrinsics is not None:
-        image = intrinsics.undistort(image)
     progress = DelayedProgress("floorcal fit")
     posterior = None
     try:
-        calibration = calibrate_image(image, grid, loss=args.loss, rng=args.seed,
-                                      progress=progress, source=args.image)
+        calibration = calibrate_image(image, grid, loss=args.loss, rng=args.seed, progress=progress,
+                                      source=args.image, intrinsics=intrinsics, lens=args.lens)
+        if calibration.intrinsics is not None:
+            image = calibration.intrinsics.undistort(image)
         progress("cross-validating (corners left out in turn)")
         document = calibration.summary()
-        if intrinsics is not None:
-            document["intrinsics"] = intrinsics.summary()
         if args.mcmc:
             from ..posterior import sample_posterior
 
@@ -100,7 +109,7 @@ def run(args) -> int:
     if args.json:
         print_json(document)
     else:
-        print(_text(calibration, intrinsics, out, files))
+        print(_text(calibration, out, files, radial=args.lens == "radial"))
         if posterior is not None:
             print(posterior.format(calibration.unit))
     return 0
@@ -130,7 +139,7 @@ def _write_outputs(out, image, calibration, document, posterior) -> None:
         write_posterior_figures(posterior, out, frame=calibration.frame, unit=calibration.unit)
 
 
-def _text(calibration, intrinsics, out, files) -> str:
+def _text(calibration, out, files, radial: bool) -> str:
     import math
 
     import numpy as np
@@ -138,6 +147,7 @@ def _text(calibration, intrinsics, out, files) -> str:
     from ..report import format_map
 
     corners, fit, unit = calibration.corners, calibration.fit, calibration.unit
+    intrinsics, check, fitted_lens = calibration.intrinsics, calibration.distortion, calibration.lens_fitted
     height, width = corners.image_shape[:2]
     origin = corners.image_pq[np.flatnonzero((corners.grid_ij == 0).all(axis=1))[0]]
     lines = [
@@ -148,14 +158,20 @@ def _text(calibration, intrinsics, out, files) -> str:
         f"(pixel {origin[0]:.1f}, {origin[1]:.1f})",
         *([f"intrinsics: the photo undistorted with {intrinsics.source} (OpenCV's model, "
            f"distortion {', '.join(f'{d:.4g}' for d in intrinsics.distortion)}); every pixel here "
-           f"is the undistorted photo's"] if intrinsics is not None else []),
+           f"is the undistorted photo's"] if intrinsics is not None and not fitted_lens else []),
+        *([f"lens: radial distortion k1 = {intrinsics.distortion[0]:.4g}"
+           + (f" +- {check.k1_std:.2g}" if check is not None else "")
+           + f" fitted to the corners (it moves the frame's corners by "
+           f"{abs(intrinsics.distortion[0]) * intrinsics.matrix[0, 0]:.3g} px); the photo undistorted "
+           f"with it, so every pixel here is the undistorted photo's"] if fitted_lens else []),
         f"corners: {len(corners)} found ({corners.kind}), {fit.n_inliers} used"
         + (f", {len(corners) - fit.n_inliers} set aside as outliers" if fit.n_inliers < len(corners) else "")
         + f"; RMS residual {fit.rms_residual_px:.3g} px",
     ]
-    check = calibration.distortion
     if check is not None:
-        lines.append(("warning: " if check.significant else "lens: ") + check.message())
+        lines.append(("warning: " if check.significant else "lens: ")
+                     + ("after undistorting, " if fitted_lens else "") + check.message()
+                     + ("; --lens radial left the photo as it is" if radial and not fitted_lens else ""))
     std = fit.std
     lines.append(format_map(fit.map, unit, frame=calibration.frame,
                             std=None if np.isnan(std).any() else std))
@@ -167,7 +183,7 @@ def _text(calibration, intrinsics, out, files) -> str:
         f"  exact map from 4 well-spread corners:     RMS {exact['rms']:.3g} {unit}, max {exact['max']:.3g} {unit}",
     ]
     centre = (calibration.frame[0] / 2, calibration.frame[1] / 2)
-    C = fit.floor_covariance(centre)
+    C = calibration.floor_covariance(centre)
     if np.isfinite(C).all():
         from ..fit import error_ellipse
 
