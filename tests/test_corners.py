@@ -243,6 +243,23 @@ def test_held_out_scenes_that_once_failed(seed, scene, min_found):
     assert s["found"] >= min_found
 
 
+def test_faint_far_lines_are_fitted_on_longer_arms():
+    # Seed 2's 24-tiles-easy: the far rows' grout lines, thin at a grazing angle, show
+    # 1.1-2.5 times the tiles' texture on a corner's own arms (half a cell each), and
+    # growth turned 22 of their corners down (0.763 found, RMS 0.130 px); on arms
+    # through the neighbouring corners they show, and fit there within 0.01-0.3 px
+    # where their own arms put them up to 1.6 px off (0.931 found, RMS 0.137 px).
+    from floorcal.synthetic import scene_suite
+
+    r = render(**dict(scene_suite(60, seed=2))["24-tiles-easy"])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0
+    assert s["found"] >= 0.9
+    assert s["rms_px"] <= 0.16
+    assert np.max(s["errors_px"]) <= 1.0
+
+
 @pytest.mark.parametrize("seed, min_found", [(1, 0.65), (2, 0.6)])
 def test_a_seed_of_eight_grows_where_no_seed_has_nine(seed, min_found):
     # 20-tiles-hard of the held-out suites: a table over the near cells, far lines

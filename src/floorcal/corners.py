@@ -311,7 +311,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     # (The lines' presence, a test of growth, is not asked for here.)
     ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX,
                        foreign_edges=True, polarity=_ridge_polarity(feat, best.H, x0), presence=False,
-                       pixel_noise=feat.kind == "gray")
+                       pixel_noise=feat.kind == "gray", faint_lines=best.faint)
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)

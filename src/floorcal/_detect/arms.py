@@ -100,7 +100,8 @@ def _cut_foreign_edges(w, e, value, inside, f0, var_a, noise_l):
 def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
                  iterations: int = 4, level: int | None = None,
                  max_radius_px: float = np.inf, prior_cells=None, prior_x=None,
-                 line_scale_px=None, foreign_edges: bool = False, pixel_noise: bool = False) -> _Refined:
+                 line_scale_px=None, foreign_edges: bool = False, pixel_noise: bool = False,
+                 arm_end_cells: float = _ARM_END_CELLS) -> _Refined:
     """Locate each corner as the crossing of its two lattice lines, each fitted to the
     profile across it on its arms (see _refine for the parameters and the result).
 
@@ -161,7 +162,7 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             half = np.clip(_ARM_ACROSS_SCALES * width + 0.5, _ARM_ACROSS_MIN_PX_SCALED, _ARM_ACROSS_MAX_PX)
         half = np.minimum(half, 0.5 * max_radius_px * scale)
         start = np.full((m, 2), _ARM_GAP_PX)
-        end = np.minimum(_ARM_END_CELLS * alo_px, max_radius_px * scale)
+        end = np.minimum(arm_end_cells * alo_px, max_radius_px * scale)
         usable = (end - start >= 2.0).all(axis=1)
         t_cells = (start[:, :, None] + (end - start)[:, :, None] * frac_t) / alo_px[:, :, None]  # (m, 2, T)
         s_cells = half[:, :, None] * frac_s / acr_px[:, :, None]  # (m, 2, P)
@@ -291,7 +292,7 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
 
 
 def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, reach_px: float,
-                   max_radius_px: float = np.inf, families=(0, 1)):
+                   max_radius_px: float = np.inf, families=(0, 1), arm_end_cells: float = _ARM_END_CELLS):
     """The response of each arm of each corner's two lines across +-`reach_px` (level-0
     px) of the line: the profile across it, averaged along the arm, filtered for a
     ridge (the scale-normalized second derivative at each of _SEARCH_SIGMAS_PX, signed)
@@ -323,7 +324,7 @@ def _line_profiles(feat: _Feature, H: np.ndarray, x: np.ndarray, level: int, rea
     floor = np.zeros(len(sigmas))
     for family in families:
         other = 1 - family
-        end = np.minimum(_ARM_END_CELLS * along[:, family], max_radius_px * scale)
+        end = np.minimum(arm_end_cells * along[:, family], max_radius_px * scale)
         t = (_ARM_GAP_PX + (end - _ARM_GAP_PX)[:, None] * frac_t) / along[:, family:family + 1]
         t = np.concatenate([t, -t], axis=1)  # (n, 2 T) cells, both arms
         u = grid[None, :] / across[:, family:family + 1]  # (n, G) cells across
@@ -435,7 +436,8 @@ def _ridge_polarity(feat: _Feature, H: np.ndarray, x: np.ndarray) -> float | Non
     return None if total == 0.0 else float(np.sign(total))
 
 
-def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray, only: np.ndarray | None = None) -> np.ndarray:
+def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray, only: np.ndarray | None = None,
+                   arm_end_cells: float = _ARM_END_CELLS) -> np.ndarray:
     """(N, 2) how strongly each corner's two lines show: on the arm where it shows best,
     the response at the line over the median of the responses farther than
     _PRESENCE_AWAY_CELLS of a cell (and 3 px) away, within +-_PRESENCE_REACH_CELLS
@@ -461,7 +463,8 @@ def _line_presence(feat: _Feature, H: np.ndarray, x: np.ndarray, only: np.ndarra
         idx = idx[only[idx]]
         if len(idx) == 0:
             continue
-        response, offsets, across, structure, floor = _line_profiles(feat, H[idx], x[idx], finest, reach)
+        response, offsets, across, structure, floor = _line_profiles(feat, H[idx], x[idx], finest, reach,
+                                                                     arm_end_cells=arm_end_cells)
         response = np.abs(response)  # (m, family, arm, scale, G)
         c = len(offsets) // 2
         at = response[..., c - 1:c + 2].max(axis=4)  # (m, family, arm, scale)
@@ -495,6 +498,20 @@ _PRESENCE_AWAY_SIGMAS = 3.0
 _PRESENCE_REACH_CELLS = 0.3
 _PRESENCE_REACH_MAX_PX = 16.0
 _MIN_PRESENCE = 2.5
+# A grout crossing whose lines do not show on its own arms (_MIN_PRESENCE) is fitted
+# again on arms this long (cells: through the neighbouring corners, to the middle of the
+# next cells), and kept if its lines show there (growth._faint_lines, and the final
+# refinement: refine._faint_arms), with at least this share of its samples in the
+# frame (at the frame's edge a long arm is a short one, and the line is taken from the
+# other arm alone: seed 2's 24-tiles-easy, 0.4-1.3 px off at 0.61-0.71).
+_FAINT_ARM_CELLS = 1.45
+_FAINT_MIN_VALID = 0.85
+# ... and only where the long fit stays within this (px) of its start (growth's
+# prediction; the final refinement's, growth's corner): a faint line gives a good
+# prediction little to move by, and a fit that moves it farther has found something
+# else along the long arms (a rug's border, a highlight). On the three suites, the long
+# fits within it were 0.01-0.46 px off; of those beyond, most were 0.5-2 px off.
+_FAINT_MAX_MOVE_PX = 0.4
 
 
 # Line searches reach at most this far (level px) at the level they run, with cells of

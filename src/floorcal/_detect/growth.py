@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from . import MIN_CORNERS
-from .arms import _MIN_PRESENCE, _line_presence, _ridge_polarity
+from .arms import _FAINT_ARM_CELLS, _FAINT_MAX_MOVE_PX, _FAINT_MIN_VALID, _MIN_PRESENCE, _line_presence, _refine_arms, _ridge_polarity
 from .corner_tests import (
     _BOARD_STEP,
     _correlate,
@@ -26,6 +26,7 @@ from .image import _Feature, _final_level, _first_level, _noise_sigma, _Pyramid
 from .lattice_map import _apply, _cell_px, _fit_lattice, _jacobian, _line_spacing_px, _to_lattice, _translated
 from .line_families import _SEED_CENTRES, _SEED_CENTRES_ALTERNATIVE, _line_hypotheses, _segments
 from .refine import _refine, _refine_fine
+from .refined import _REFINED_FIELDS
 from .seeds import (
     _DIRECTIONS_AHEAD,
     _SEED_IJ,
@@ -48,6 +49,7 @@ class _Grid:
         size = 2 * radius + 1
         self.state = np.zeros((size, size), np.int8)
         self.pq = np.full((size, size, 2), np.nan)
+        self.faint = np.zeros((size, size), bool)  # accepted on long arms (_faint_lines)
 
     def ensure(self, ij: np.ndarray) -> None:
         while True:
@@ -61,7 +63,9 @@ class _Grid:
             pq = np.full(tuple(size + 2 * grow) + (2,), np.nan)
             state[grow:grow + size[0], grow:grow + size[1]] = self.state
             pq[grow:grow + size[0], grow:grow + size[1]] = self.pq
-            self.state, self.pq, self.offset = state, pq, self.offset + grow
+            faint = np.zeros(state.shape, bool)
+            faint[grow:grow + size[0], grow:grow + size[1]] = self.faint
+            self.state, self.pq, self.faint, self.offset = state, pq, faint, self.offset + grow
 
     def set(self, ij: np.ndarray, state: int, pq: np.ndarray | None = None) -> None:
         if len(ij) == 0:
@@ -71,6 +75,15 @@ class _Grid:
         self.state[k[:, 0], k[:, 1]] = state
         if pq is not None:
             self.pq[k[:, 0], k[:, 1]] = pq
+
+    def set_faint(self, ij: np.ndarray) -> None:
+        if len(ij):
+            k = ij + self.offset
+            self.faint[k[:, 0], k[:, 1]] = True
+
+    def accepted_faint(self) -> np.ndarray:
+        """Whether each accepted node (in the order of accepted()) was accepted on long arms."""
+        return self.faint[self.state == _ACCEPTED]
 
     def get(self, ij: np.ndarray) -> np.ndarray:
         """State of nodes (N, 2); nodes outside the storage are unseen."""
@@ -156,6 +169,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         x0 = _to_lattice(H, pred)
         # Prediction uncertainty: twice the recent moves, and at least 3 % of a cell.
         uncertainty = np.maximum(2.0 * float(np.sqrt(np.mean(np.square(moves)))), 0.03 * _cell_px(J[inside]))
+        faint_found = np.zeros((0, 2), int)
         ref = _refine_fine(feat, H, x0, uncertainty_px=uncertainty, polarity=polarity,
                            final_level=max(settings.growth_level, _final_level(feat)), presence=False)
         # Look like the corners found so far: as symmetric (within a factor), as
@@ -170,7 +184,16 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             ok = _local_tests(replace(ref, lines=np.full(len(x0), np.inf)), x0, local)
             ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
             ref.lines = _line_presence(feat, H, ref.x, only=ok).min(axis=1)
+            faint = ok & (ref.lines < _MIN_PRESENCE)
             ok &= ref.lines >= _MIN_PRESENCE
+            if faint.any():
+                # A line too faint on the corner's own arms may show along the cell
+                # beyond (_faint_lines).
+                found = _faint_lines(feat, H, x0, np.flatnonzero(faint), uncertainty, _cell_px(J[inside]),
+                                     max(settings.growth_level, _final_level(feat)), local, ref,
+                                     settings.min_contrast_ratio * float(np.median(contrasts)))
+                ok[found] = True
+                faint_found = front[found]
         else:
             ok = _local_tests(ref, x0, local)
             ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
@@ -194,6 +217,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             ok[ok] = _x_corners(feat.pyr, H, ref.x[ok])
         grid.set(front[ok], _ACCEPTED, ref.pq[ok])
         grid.set(front[~ok], _REJECTED)
+        grid.set_faint(faint_found)
         if feat.model == "point":
             templates.add(patches[ok], parity[ok])
         contrasts.extend(ref.contrast[ok][:100])
@@ -203,6 +227,31 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             moves = list(np.linalg.norm(ref.pq[ok] - pred[ok], axis=1)[:200]) + moves[:200]
     grid.x_corners = x_corners
     return grid, rounds
+
+
+def _faint_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, idx: np.ndarray, uncertainty,
+                 cell_px: np.ndarray, level: int, local: _Settings, ref, min_contrast: float) -> np.ndarray:
+    """The nodes `idx` of a growth round (predictions x0 (N, 2), lattice units) whose
+    lines do not show on their own arms, fitted again on arms of _FAINT_ARM_CELLS at
+    `level`, from their predictions with the prediction's uncertainty (level-0 px,
+    scalar or (N,)) as a prior (cell_px (N,) px per cell). The far lines of a row seen
+    at a grazing angle are thin and faint, and the tiles' texture over half a cell
+    answers as strongly (seed 2's 24-tiles-easy: 22 of its far corners, presence
+    1.1-2.5, predicted to 0.02-0.2 px, fitted 0.03-1.5 px off on their own arms). Those
+    that pass every test of growth there (`local`, `min_contrast`, and the presence on
+    the long arms)
+    replace their entries in `ref` (_Refined, N); returns them (indices into N)."""
+    u = np.broadcast_to(np.asarray(uncertainty, float), (len(x0),))[idx]
+    long = _refine_arms(feat, H, x0[idx], level=level, iterations=3, prior_cells=u / np.maximum(cell_px[idx], 1e-9),
+                        prior_x=x0[idx], arm_end_cells=_FAINT_ARM_CELLS)
+    long.lines = _line_presence(feat, H, long.x, arm_end_cells=_FAINT_ARM_CELLS).min(axis=1)
+    keep = (_local_tests(long, x0[idx], local) & (long.contrast >= min_contrast) & (long.lines >= _MIN_PRESENCE)
+            & (long.valid >= _FAINT_MIN_VALID)
+            & (np.linalg.norm(long.pq - _apply(H, x0[idx]), axis=1) <= _FAINT_MAX_MOVE_PX))
+    for name in _REFINED_FIELDS:
+        if getattr(long, name) is not None and getattr(ref, name) is not None:
+            getattr(ref, name)[idx[keep]] = getattr(long, name)[keep]
+    return idx[keep]
 
 
 # Parquet's block corners in the gray image (the point model, not a printed board's
@@ -240,6 +289,8 @@ class _Lattice:
     rounds: int
     templates: _Templates
     x_corners: bool = False
+    # (N,) bool: corners whose lines showed on long arms only (_faint_lines).
+    faint: np.ndarray | None = None
 
 
 def _orientation_image(feat: _Feature, level: int) -> np.ndarray:
@@ -314,7 +365,7 @@ class _Search:
         ij, pq = grid.accepted()
         if self.best is None or len(ij) > (_SECOND_GROWTH_GAIN if measure else 1.0) * len(self.best.ij):
             self.best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates,
-                                 grid.x_corners)
+                                 grid.x_corners, grid.accepted_faint())
 
     def done(self) -> bool:
         return (self.best is not None and len(self.best.ij) >= MIN_CORNERS) or self.grown >= 3

@@ -6,7 +6,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from .arms import _SEARCH_CELL_PX, _SEARCH_REACH_PX, _line_presence, _refine_arms, _search_lines
+from .arms import (
+    _FAINT_ARM_CELLS,
+    _FAINT_MAX_MOVE_PX,
+    _FAINT_MIN_VALID,
+    _MIN_PRESENCE,
+    _SEARCH_CELL_PX,
+    _SEARCH_REACH_PX,
+    _line_presence,
+    _refine_arms,
+    _search_lines,
+)
 from .image import _Feature, _sample
 from .lattice_map import _cell_px, _crossing_ratio, _level_for, _map
 from .refined import (
@@ -218,7 +228,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
                  final_level: int = 0, radius: float = 8.0, samples: int = 24,
                  iterations: int = 3, uncertainty_px=None, foreign_edges: bool = False,
                  polarity: float | None = None, presence: bool = True,
-                 coarse_test=None, pixel_noise: bool = False) -> _Refined | None:
+                 coarse_test=None, pixel_noise: bool = False, faint_lines=None) -> _Refined | None:
     """Coarse to fine: refine at a coarse level, then at every finer level down to
     `final_level`, in windows of at most `radius` px of that level.
 
@@ -230,7 +240,10 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     `polarity` is the lattice's ridge sign for the line search (_search_lines). Without
     `presence`, the arms models leave `lines` (_line_presence) to the caller. Given
     `coarse_test` (a function of the _Refined at the coarsest level, before the finer
-    ones), the refinement stops there, returning None, if it says False.
+    ones), the refinement stops there, returning None, if it says False. The corners
+    `faint_lines` ((N,) bool, arms models) names, accepted by growth on long arms, are
+    fitted again at `final_level` on long arms where their lines do not show on their
+    own (_faint_arms).
     """
     n = len(x0)
     H = np.broadcast_to(np.asarray(H, float), (n, 3, 3))
@@ -289,7 +302,33 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         for name in _REFINED_FIELDS:
             if getattr(sub, name) is not None:
                 getattr(ref, name)[idx] = getattr(sub, name)
+    if faint_lines is not None and feat.model != "point" and np.any(faint_lines):
+        _faint_arms(feat, H, x_prior, ref, np.asarray(faint_lines, bool), final_level, iterations, foreign_edges,
+                    pixel_noise, prior.get("prior_cells"))
     if feat.model != "point" and n and presence:
         # Both lines must show at the corner (a line crossed by nothing gives no corner).
         ref.lines = _line_presence(feat, H, ref.x).min(axis=1)
     return ref
+
+
+def _faint_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, ref: _Refined, which: np.ndarray, level: int,
+                iterations: int, foreign_edges: bool, pixel_noise: bool, prior_cells) -> None:
+    """The corners `which` (N,) bool of `ref` (from starts x0 (N, 2), lattice units)
+    whose lines do not show on their own arms, fitted again from x0 at `level` on arms
+    of _FAINT_ARM_CELLS (as growth accepted them: growth._faint_lines); where the lines
+    show there, that fit replaces theirs in `ref`. (Only the corners growth accepted on
+    long arms: on seed 0's 52-tiles-moderate, corners whose own arms showed in growth
+    but not here came out 1.7-2 px off on long arms.)"""
+    short = _line_presence(feat, H, ref.x, only=which).min(axis=1)
+    idx = np.flatnonzero(which & (short < _MIN_PRESENCE))
+    if len(idx) == 0:
+        return
+    prior = {} if prior_cells is None else {"prior_cells": np.asarray(prior_cells)[idx], "prior_x": x0[idx]}
+    long = _refine_arms(feat, H[idx], x0[idx], level=level, iterations=iterations, foreign_edges=foreign_edges,
+                        pixel_noise=pixel_noise, arm_end_cells=_FAINT_ARM_CELLS, **prior)
+    start = _map(H[idx], x0[idx, None, :])[0][:, 0]
+    shows = long.ok & (long.valid >= _FAINT_MIN_VALID) & (np.linalg.norm(long.pq - start, axis=1) <= _FAINT_MAX_MOVE_PX)
+    shows &= (_line_presence(feat, H[idx], long.x, arm_end_cells=_FAINT_ARM_CELLS).min(axis=1) >= _MIN_PRESENCE)
+    for name in _REFINED_FIELDS:
+        if getattr(long, name) is not None and getattr(ref, name) is not None:
+            getattr(ref, name)[idx[shows]] = getattr(long, name)[shows]
