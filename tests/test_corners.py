@@ -248,7 +248,7 @@ def test_faint_far_lines_are_fitted_on_longer_arms():
     # 1.1-2.5 times the tiles' texture on a corner's own arms (half a cell each), and
     # growth turned 22 of their corners down (0.763 found, RMS 0.130 px); on arms
     # through the neighbouring corners they show, and fit there within 0.01-0.3 px
-    # where their own arms put them up to 1.6 px off (0.931 found, RMS 0.137 px).
+    # where their own arms put them up to 1.6 px off (0.931 found, RMS 0.142 px).
     from floorcal.synthetic import scene_suite
 
     r = render(**dict(scene_suite(60, seed=2))["24-tiles-easy"])

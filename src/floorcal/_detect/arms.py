@@ -509,8 +509,9 @@ _FAINT_MIN_VALID = 0.85
 # ... and only where the long fit stays within this (px) of its start (growth's
 # prediction; the final refinement's, growth's corner): a faint line gives a good
 # prediction little to move by, and a fit that moves it farther has found something
-# else along the long arms (a rug's border, a highlight). On the three suites, the long
-# fits within it were 0.01-0.46 px off; of those beyond, most were 0.5-2 px off.
+# else along the long arms (a rug's border, a highlight). On seed 0's 32-, 44-tiles-hard
+# and 52-tiles-moderate and seed 2's 24-tiles-easy and 56-tiles-hard, the long fits
+# within it were 0.01-0.5 px off; most of those beyond, 0.5-2 px.
 _FAINT_MAX_MOVE_PX = 0.4
 
 

@@ -11,7 +11,15 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from . import MIN_CORNERS
-from .arms import _FAINT_ARM_CELLS, _FAINT_MAX_MOVE_PX, _FAINT_MIN_VALID, _MIN_PRESENCE, _line_presence, _refine_arms, _ridge_polarity
+from .arms import (
+    _FAINT_ARM_CELLS,
+    _FAINT_MAX_MOVE_PX,
+    _FAINT_MIN_VALID,
+    _MIN_PRESENCE,
+    _line_presence,
+    _refine_arms,
+    _ridge_polarity,
+)
 from .corner_tests import (
     _BOARD_STEP,
     _correlate,
@@ -184,12 +192,12 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             ok = _local_tests(replace(ref, lines=np.full(len(x0), np.inf)), x0, local)
             ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
             ref.lines = _line_presence(feat, H, ref.x, only=ok).min(axis=1)
-            faint = ok & (ref.lines < _MIN_PRESENCE)
+            weak = ok & (ref.lines < _MIN_PRESENCE)
             ok &= ref.lines >= _MIN_PRESENCE
-            if faint.any():
+            if weak.any():
                 # A line too faint on the corner's own arms may show along the cell
                 # beyond (_faint_lines).
-                found = _faint_lines(feat, H, x0, np.flatnonzero(faint), uncertainty, _cell_px(J[inside]),
+                found = _faint_lines(feat, H, x0, np.flatnonzero(weak), uncertainty, _cell_px(J[inside]),
                                      max(settings.growth_level, _final_level(feat)), local, ref,
                                      settings.min_contrast_ratio * float(np.median(contrasts)))
                 ok[found] = True
@@ -238,9 +246,10 @@ def _faint_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, idx: np.ndarray,
     at a grazing angle are thin and faint, and the tiles' texture over half a cell
     answers as strongly (seed 2's 24-tiles-easy: 22 of its far corners, presence
     1.1-2.5, predicted to 0.02-0.2 px, fitted 0.03-1.5 px off on their own arms). Those
-    that pass every test of growth there (`local`, `min_contrast`, and the presence on
-    the long arms)
-    replace their entries in `ref` (_Refined, N); returns them (indices into N)."""
+    that pass every test of growth there (`local`, `min_contrast`, the presence on the
+    long arms), with _FAINT_MIN_VALID of the samples in the frame and within
+    _FAINT_MAX_MOVE_PX of the prediction, replace their entries in `ref` (_Refined, N);
+    returns them (indices into N)."""
     u = np.broadcast_to(np.asarray(uncertainty, float), (len(x0),))[idx]
     long = _refine_arms(feat, H, x0[idx], level=level, iterations=3, prior_cells=u / np.maximum(cell_px[idx], 1e-9),
                         prior_x=x0[idx], arm_end_cells=_FAINT_ARM_CELLS)

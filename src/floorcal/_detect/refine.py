@@ -316,9 +316,11 @@ def _faint_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, ref: _Refined, wh
     """The corners `which` (N,) bool of `ref` (from starts x0 (N, 2), lattice units)
     whose lines do not show on their own arms, fitted again from x0 at `level` on arms
     of _FAINT_ARM_CELLS (as growth accepted them: growth._faint_lines); where the lines
-    show there, that fit replaces theirs in `ref`. (Only the corners growth accepted on
-    long arms: on seed 0's 52-tiles-moderate, corners whose own arms showed in growth
-    but not here came out 1.7-2 px off on long arms.)"""
+    show there, that fit replaces theirs in `ref` (elsewhere their own stays, for the
+    consistency check to judge: dropping them lost 2 right corners of seed 2's
+    24-tiles-easy, its RMS the same). (Only the corners growth accepted on long arms: on
+    seed 0's 52-tiles-moderate, corners whose own arms showed in growth but not here
+    came out 1.7-2 px off on long arms.)"""
     short = _line_presence(feat, H, ref.x, only=which).min(axis=1)
     idx = np.flatnonzero(which & (short < _MIN_PRESENCE))
     if len(idx) == 0:
