@@ -1,6 +1,7 @@
 """The command line: output, JSON, help and one-line errors with exit status 2."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -100,6 +101,18 @@ def test_help_explains_the_vertex_order():
         for line in ("0 near-right", "1 near-left", "2 far-right", "3 far-left"):
             assert line in done.stdout
         assert "(P, Q)" in done.stdout and "(0, 0)" in done.stdout
+
+
+def test_a_closed_pipe_stops_the_output_quietly():
+    # `floorcal exact ... | head -1`: the reader goes away before everything is written.
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        done = subprocess.run([sys.executable, "-m", "floorcal", "exact", "--quad", "44,-21,44,22,198,-83,182,34",
+                               "--frame", "176x144"], stdout=write_end, stderr=subprocess.PIPE, text=True)
+    finally:
+        os.close(write_end)
+    assert done.returncode == 1 and done.stderr == ""
 
 
 def test_usage_error_from_the_shell_is_one_line():

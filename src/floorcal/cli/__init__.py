@@ -7,6 +7,7 @@ so ``--help`` is instant.
 
 from __future__ import annotations
 
+import os
 import sys
 
 from ..errors import FloorcalError
@@ -63,10 +64,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(_attach_negative_values(sys.argv[1:] if argv is None else argv))
     try:
-        return args.run(args)
+        status = args.run(args)
+        sys.stdout.flush()  # (a pipe's reader gone shows here, not at exit)
+        return status
     except FloorcalError as exc:
         print(f"floorcal {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"floorcal {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of the output went away (`| head`): stop quietly, as Unix tools do;
+        # stdout goes to the null device so that Python's flush at exit cannot fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
