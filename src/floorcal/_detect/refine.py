@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from .arms import _SEARCH_CELL_PX, _SEARCH_REACH_PX, _line_presence, _refine_arms, _search_lines
-from .image import _Feature, _sample
-from .lattice_map import _cell_px, _crossing_ratio, _level_for, _map
+from .image import _Feature, _sample_columns
+from .lattice_map import _cell_px, _crossing_ratio, _entries, _level_for, _map, _map_columns
 from .refined import (
     _REFINED_FIELDS,
     _TUKEY_C,
@@ -127,16 +127,18 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         rows[..., 3] = quadrant - 1.0
         rows[..., 4:] = -2.0 * delta
         theta = np.zeros((m, 6))
+        # The lattice-to-level map's entries, and the window's offsets per coordinate
+        # (contiguous): _map_columns's arithmetic on them is _map's on (m, 2K, 2) points,
+        # without gathering its images and Jacobians into arrays and taking them apart.
+        h = _entries(Hl)
+        du_l, dv_l = np.ascontiguousarray(dl[..., 0]), np.ascontiguousarray(dl[..., 1])
         for it in range(iterations + 1):
             # Both ends of the pairs in one call (the calls' overhead is much of their cost).
-            ends, J_ends = _map(Hl, np.concatenate([xl[:, None, :] + dl, xl[:, None, :] - dl], axis=1))
-            plus, minus, Jp, Jm = ends[:, :K], ends[:, K:], J_ends[:, :K], J_ends[:, K:]
-            inside = (
-                (plus[..., 0] >= 0) & (plus[..., 0] <= wid - 1) & (plus[..., 1] >= 0)
-                & (plus[..., 1] <= hgt - 1) & (minus[..., 0] >= 0) & (minus[..., 0] <= wid - 1)
-                & (minus[..., 1] >= 0) & (minus[..., 1] <= hgt - 1)
-            )
-            samples_pm = _sample(S, ends)
+            (p, q), Je = _map_columns(h, np.concatenate([xl[:, 0:1] + du_l, xl[:, 0:1] - du_l], axis=1),
+                                      np.concatenate([xl[:, 1:2] + dv_l, xl[:, 1:2] - dv_l], axis=1))
+            in_frame = (p >= 0) & (p <= wid - 1) & (q >= 0) & (q <= hgt - 1)  # (m, 2K)
+            inside = in_frame[:, :K] & in_frame[:, K:]
+            samples_pm = _sample_columns(S, p, q)
             sp, sm = samples_pm[:, :K], samples_pm[:, K:]
             if C > 1:
                 if project is None:
@@ -150,10 +152,10 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
                 pr = project[:, None, None, :]
                 sp, sm = _projected(sp.reshape(m, K, 3, C), pr), _projected(sm.reshape(m, K, 3, C), pr)
             # d r / d x: image gradients pulled back through the homography.
-            rows[..., 0] = (sp[..., 1] * Jp[..., 0, 0] + sp[..., 2] * Jp[..., 1, 0]
-                            - sm[..., 1] * Jm[..., 0, 0] - sm[..., 2] * Jm[..., 1, 0])
-            rows[..., 1] = (sp[..., 1] * Jp[..., 0, 1] + sp[..., 2] * Jp[..., 1, 1]
-                            - sm[..., 1] * Jm[..., 0, 1] - sm[..., 2] * Jm[..., 1, 1])
+            rows[..., 0] = (sp[..., 1] * Je[0][0][:, :K] + sp[..., 2] * Je[1][0][:, :K]
+                            - sm[..., 1] * Je[0][0][:, K:] - sm[..., 2] * Je[1][0][:, K:])
+            rows[..., 1] = (sp[..., 1] * Je[0][1][:, :K] + sp[..., 2] * Je[1][1][:, :K]
+                            - sm[..., 1] * Je[0][1][:, K:] - sm[..., 2] * Je[1][1][:, K:])
             e = sp[..., 0] - sm[..., 0] + _row_sum(rows, theta, 2)
             w = weight[None, :] * inside
             if it > 0:
@@ -179,7 +181,8 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
             theta[:, 2:] += step[:, 2:]
         wsum, rss, var, cov_x, pq, cov, det, ratio, *cov_pixels = _fit_summary(
             w, e, sp[..., 0], sm[..., 0], rows, Ainv, Hl, xl, 6,
-            (plus, minus, 1.0, _pixel_correlation(int(l))) if pixel_noise else None)
+            (np.stack([p[:, :K], q[:, :K]], axis=-1), np.stack([p[:, K:], q[:, K:]], axis=-1), 1.0,
+             _pixel_correlation(int(l))) if pixel_noise else None)
         if pixel_noise:
             out.cov_pixels[idx] = cov_pixels[0] / scale**2
         out.x[idx] = xl
