@@ -392,6 +392,12 @@ def _sample_columns(image: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarr
 
     shape = p.shape
     n = p.size
+    if 0 < n <= _REMAP_ROW_MAX:
+        # One row of maps: no padding to fill, and no threads to start for a few
+        # thousand samples (remap spreads rows over threads); the same samples.
+        out = cv2.remap(image, p.reshape(1, n).astype(np.float32), q.reshape(1, n).astype(np.float32),
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(*shape, 1 if out.ndim == 2 else out.shape[2])
     # cv2.remap takes maps of at most 32767 columns: sample a (rows, 1024) block.
     cols = 1024
     rows = -(-n // cols)
@@ -407,6 +413,11 @@ def _sample_columns(image: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarr
     )
     channels = 1 if out.ndim == 2 else out.shape[2]
     return out.reshape(rows * cols, channels)[:n].reshape(*shape, channels)
+
+
+# _sample_columns samples up to this many points in one row of maps (cv2.remap takes
+# maps of at most 32767 columns).
+_REMAP_ROW_MAX = 16384
 
 
 def _final_level(feat: _Feature) -> int:

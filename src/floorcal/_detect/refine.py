@@ -4,6 +4,8 @@ pyramid for both corner models (symmetry, and arms: arms.py).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .arms import _SEARCH_CELL_PX, _SEARCH_REACH_PX, _line_presence, _refine_arms, _search_lines
@@ -101,13 +103,8 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     steps = np.stack([np.linalg.norm(J0[:, :, 0], axis=1), np.linalg.norm(J0[:, :, 1], axis=1)], axis=1)
     reach = np.minimum(max_radius_px, 2.0 * steps.min(axis=1, keepdims=True) * _WINDOW_CELLS)
     shrink = np.minimum(1.0, reach / (_WINDOW_CELLS * steps))  # (n, 2)
-    u = (np.arange(samples) + 0.5) / samples * 2 * _WINDOW_CELLS - _WINDOW_CELLS
-    du, dv = np.meshgrid(u, u, indexing="ij")
-    half = du > 0  # one of each symmetric pair
-    delta = np.column_stack([du[half], dv[half]])  # (K, 2) cells
+    delta, weight, quadrant = _symmetric_window(samples)
     K = len(delta)
-    weight = np.exp(-0.5 * (delta**2).sum(axis=1) / _WEIGHT_CELLS**2)
-    quadrant = (delta[:, 0] * delta[:, 1] > 0).astype(float)
     expected_ratio = _crossing_ratio(J0)
     for l in np.unique(levels):
         idx = np.flatnonzero(levels == l)
@@ -196,6 +193,23 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         out.valid[idx] = inside.mean(axis=1)
         out.ok[idx] = np.isfinite(xl).all(axis=1) & (det > 0) & np.isfinite(cov).all(axis=(1, 2))
     return out
+
+
+@functools.lru_cache(maxsize=None)
+def _symmetric_window(samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """_refine's window of `samples` x `samples` points over +-_WINDOW_CELLS, one of each
+    symmetric pair: their offsets delta (K, 2) (cells), Gaussian weights (K,) and
+    quadrant flags (K,) (1 where delta's coordinates have one sign); read-only, made
+    once per size (every refinement uses the same)."""
+    u = (np.arange(samples) + 0.5) / samples * 2 * _WINDOW_CELLS - _WINDOW_CELLS
+    du, dv = np.meshgrid(u, u, indexing="ij")
+    half = du > 0  # one of each symmetric pair
+    delta = np.column_stack([du[half], dv[half]])  # (K, 2) cells
+    weight = np.exp(-0.5 * (delta**2).sum(axis=1) / _WEIGHT_CELLS**2)
+    quadrant = (delta[:, 0] * delta[:, 1] > 0).astype(float)
+    for a in (delta, weight, quadrant):
+        a.setflags(write=False)
+    return delta, weight, quadrant
 
 
 def _projected(samples: np.ndarray, project: np.ndarray) -> np.ndarray:
