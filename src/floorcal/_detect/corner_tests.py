@@ -56,7 +56,7 @@ def _patches(feat: _Feature, H: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, 
         mask[idx] = (pts[..., 0] >= 0) & (pts[..., 0] <= wid - 1) & (pts[..., 1] >= 0) & (pts[..., 1] <= hgt - 1)
     # Bring every patch to the same blur in cell units, _PATCH_BLUR_CELLS: a far corner,
     # seen a few px wide, is already that blurred; a near one is smoothed to match.
-    step = np.array([_cell_px(J0[k:k + 1, 0])[0] * 2.0 ** -levels[k] for k in range(n)])
+    step = _cell_px(J0[:, 0]) * 2.0 ** -levels.astype(float)  # (each corner's own: row by row)
     have = _PIXEL_BLUR_PX / np.maximum(step, 1e-9)
     extra = np.sqrt(np.maximum(_PATCH_BLUR_CELLS**2 - have**2, 0.0)) * m  # patch samples
     grid_k = np.arange(m)
@@ -96,9 +96,24 @@ def _correlate(patches: np.ndarray, mask: np.ndarray, templates: np.ndarray) -> 
     mask = mask & np.repeat(_PATCH_CENTRE, mask.shape[1] // _PATCH_CENTRE.size)[None, :]
     corr, P, T = once(mask)
     resid = np.abs(P - corr[:, None] * T)
-    spread = np.array([np.median(r[m]) if m.any() else 0.0 for r, m in zip(resid, mask)]) / 0.6745
+    spread = _masked_median(resid, mask) / 0.6745
     keep = mask & (resid <= 3.0 * spread[:, None] + 1e-12)
     return np.maximum(corr, once(keep)[0])
+
+
+def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Each row's median of `values` (N, K) where `mask` (N, K) holds, 0 where it holds
+    nowhere: np.median's (the middle value, or the mean of the middle two) for all rows
+    at once."""
+    n = len(values)
+    count = mask.sum(axis=1)
+    ordered = np.sort(np.where(mask, values, np.inf), axis=1)
+    rows = np.arange(n)
+    lo = ordered[rows, np.maximum(count - 1, 0) // 2]
+    hi = ordered[rows, np.maximum(count, 1) // 2 - (count == 0)]
+    middle = np.where(count % 2 == 1, lo, (lo + hi) / 2.0)
+    middle = np.where((np.isnan(values) & mask).any(axis=1), np.nan, middle)  # (as np.median)
+    return np.where(count > 0, middle, 0.0)
 
 
 def _line_energy(feat: _Feature, H: np.ndarray, x: np.ndarray,

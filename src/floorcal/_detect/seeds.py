@@ -141,12 +141,13 @@ def _directions_batch(feat: _Feature, pq: np.ndarray, level: int, radius: float)
     normals = np.zeros((n, 2))
     share = np.zeros(n)
     total = np.maximum(weight.sum(axis=1), 1e-30)
+    sin_double, cos_double = np.sin(double), np.cos(double)  # (the same for both peaks)
     for col, peak in enumerate((first, second)):
         centre = (peak + 0.5) * 2 * np.pi / bins
         near = np.cos(double - centre[:, None]) > np.cos(np.radians(24))
         wn = weight * near
-        normals[:, col] = 0.5 * np.arctan2((wn * np.sin(double)).sum(axis=1), (wn * np.cos(double)).sum(axis=1))
-        share += (weight * near).sum(axis=1) / total
+        normals[:, col] = 0.5 * np.arctan2((wn * sin_double).sum(axis=1), (wn * cos_double).sum(axis=1))
+        share += wn.sum(axis=1) / total
     # A line runs perpendicular to its gradients.
     dirs = np.stack([-np.sin(normals), np.cos(normals)], axis=-1)  # (n, 2 lines, 2)
     dirs[weak] = np.nan
