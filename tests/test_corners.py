@@ -815,6 +815,89 @@ def test_point_model_sums_are_the_plain_sums():
     assert np.array_equal(_row_sum(rows, theta, 2), (rows[..., 2:] * theta[:, None, 2:]).sum(axis=2))
 
 
+# A synthetic board's corners, refined by point symmetry from 0.05 cells off, land
+# within this of the truth (px; measured 0.045 px at most, 0.013 px median: the image's
+# noise of 0.01 and its 0.7 px blur).
+BOARD_REFINE_MAX_PX = 0.08
+
+
+def test_point_model_refines_a_board_to_its_true_corners():
+    """The point-symmetry refinement (_refine, one level) of the corners of a board
+    drawn through a known homography (4 x 4 supersampled, area-averaged, blurred, with
+    noise), from starts 0.05 cells off: every corner within BOARD_REFINE_MAX_PX of its
+    true position (the area average shifts the pixel grid by 3/8 px)."""
+    import cv2
+
+    from floorcal._detect.image import _Feature, _noise_sigma, _Pyramid
+    from floorcal._detect.lattice_map import _apply
+    from floorcal._detect.refine import _refine, _symmetric_window
+
+    H = np.array([[30.0, 6.0, 300.0], [-4.0, 26.0, 220.0], [2e-4, 6e-4, 1.0]])
+    hgt, wid, ss = 480, 640, 4
+    qq, pp = np.mgrid[0:hgt * ss, 0:wid * ss].astype(float) / ss
+    X = np.stack([pp, qq, np.ones_like(pp)], -1) @ np.linalg.inv(H).T
+    board = (np.floor(X[..., 0] / X[..., 2]) + np.floor(X[..., 1] / X[..., 2])) % 2
+    img = cv2.resize(board.astype(np.float32), (wid, hgt), interpolation=cv2.INTER_AREA) * 0.6 + 0.2
+    img = cv2.GaussianBlur(img, (0, 0), 0.7) + np.random.default_rng(1).normal(0, 0.01, img.shape).astype(np.float32)
+    img = np.ascontiguousarray(img, np.float32)
+    ij = np.array([(a, b) for a in range(-7, 8) for b in range(-6, 7)], float)
+    pq = _apply(H, ij) - (ss - 1) / (2 * ss)
+    inside = (pq[:, 0] > 30) & (pq[:, 0] < wid - 30) & (pq[:, 1] > 30) & (pq[:, 1] < hgt - 30)
+    ij, pq = ij[inside], pq[inside]
+    assert len(ij) > 100
+    ref = _refine(_Feature(_Pyramid(img, _noise_sigma(img)), "gray"), H,
+                  ij + np.random.default_rng(0).uniform(-0.05, 0.05, ij.shape))
+    assert ref.ok.all()
+    assert np.linalg.norm(ref.pq - pq, axis=1).max() < BOARD_REFINE_MAX_PX
+    # The window, made once per size: one of each symmetric pair, read-only.
+    delta, weight, quadrant = _symmetric_window(24)
+    assert _symmetric_window(24)[0] is delta and not delta.flags.writeable
+    assert delta.shape == (288, 2) and (delta[:, 0] > 0).all() and len(np.unique(delta, axis=0)) == 288
+
+
+def test_sample_in_one_row_is_the_block_of_rows(monkeypatch):
+    """_sample_columns's one row of maps (up to _REMAP_ROW_MAX points) and its block of
+    rows of 1024 give the same samples bit for bit, of 1, 3 and 6 channels, strided or
+    not, and both read the image's pixels at integer points."""
+    import floorcal._detect.image as image
+
+    rng = np.random.default_rng(11)
+    for channels in (1, 3, 6):
+        img = rng.random((48, 64, channels)).astype(np.float32)
+        img = img[:, :, 0] if channels == 1 else img
+        for shape in [(7,), (9, 576), (3, 16, 101), (1, image._REMAP_ROW_MAX)]:
+            p, q = rng.uniform(-3, 66, shape), rng.uniform(-3, 50, shape)
+            if len(shape) == 2:
+                p = np.asfortranarray(p)  # a strided layout
+            one = image._sample_columns(img, p, q)
+            with monkeypatch.context() as m:
+                m.setattr(image, "_REMAP_ROW_MAX", 0)
+                block = image._sample_columns(img, p, q)
+            assert one.shape == shape + (channels,) and np.array_equal(one, block)
+        ij = rng.integers(0, [64, 48], (500, 2))
+        got = image._sample_columns(img, ij[:, 0].astype(float), ij[:, 1].astype(float))
+        np.testing.assert_array_equal(got.reshape(500, channels), img[ij[:, 1], ij[:, 0]].reshape(500, channels))
+
+
+def test_masked_median_is_numpys():
+    """_masked_median, all rows at once, is np.median of each row's masked values bit
+    for bit (odd and even counts, ties), 0 for a row with none, NaN where one is."""
+    from floorcal._detect.corner_tests import _masked_median
+
+    rng = np.random.default_rng(2)
+    for trial in range(300):
+        n, k = rng.integers(1, 12), rng.integers(1, 40)
+        values = np.abs(rng.normal(size=(n, k)))
+        if trial % 2:
+            values = np.round(values, 1)
+        mask = rng.random((n, k)) < rng.random()
+        plain = np.array([np.median(v[m]) if m.any() else 0.0 for v, m in zip(values, mask)])
+        assert np.array_equal(_masked_median(values, mask), plain)
+    values = np.array([[1.0, np.nan, 3.0], [1.0, np.nan, 3.0]])
+    got = _masked_median(values, np.array([[True, True, True], [True, False, True]]))
+    assert np.isnan(got[0]) and got[1] == 2.0
+
+
 def test_board_candidates_x_corner_tests_in_one_batch(checkerboard):
     """The board stage's X-corner tests of the strongest saddles in one batch are each
     candidate's test alone, and the board's corners among them pass."""

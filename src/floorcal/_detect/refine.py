@@ -231,6 +231,19 @@ def _row_sum(rows: np.ndarray, theta: np.ndarray, first: int) -> np.ndarray:
     return out
 
 
+def _spread(ref: _Refined, rows: np.ndarray, n: int) -> _Refined:
+    """The _Refined of corners `rows` (indices into n) as one of n corners, the others'
+    entries zero (for the caller to fill in)."""
+    out = _Refined(*(None,) * 8)
+    for name in _REFINED_FIELDS:
+        value = getattr(ref, name)
+        if value is not None:
+            full = np.zeros((n,) + value.shape[1:], value.dtype)
+            full[rows] = value
+            setattr(out, name, full)
+    return out
+
+
 def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float = 12.0,
                  final_level: int = 0, radius: float = 8.0, samples: int = 24,
                  iterations: int = 3, uncertainty_px=None, foreign_edges: bool = False,
@@ -277,10 +290,23 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     if feat.model != "point" and uncertainty_px is not None and n:
         prior = {"prior_cells": u / np.maximum(_cell_px(J[:, 0]), 1e-9), "prior_x": x_prior,
                  "line_scale_px": widths}
-    ref = _refine(feat, H, x0, iterations=iterations, samples=samples, foreign_edges=foreign_edges, **prior,
-                  pixel_noise=pixel_noise,
-                  level=None if uncertainty_px is None else int(start.max()),
-                  target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
+    first = None
+    if uncertainty_px is not None and coarse_test is None and not pixel_noise and (start < start.max()).any():
+        # The corners that start finer than the coarsest start are redone at their own
+        # level below: the coarsest level refines those that start there alone (each
+        # corner's refinement depends on it alone, given the level and the window; the
+        # pixels' covariance and a coarse test look at the whole batch).
+        first = np.flatnonzero(start == start.max())
+    if first is None:
+        ref = _refine(feat, H, x0, iterations=iterations, samples=samples, foreign_edges=foreign_edges, **prior,
+                      pixel_noise=pixel_noise,
+                      level=None if uncertainty_px is None else int(start.max()),
+                      target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
+    else:
+        ref = _spread(_refine(feat, H[first], x0[first], iterations=iterations, samples=samples,
+                              foreign_edges=foreign_edges, **{k: v[first] for k, v in prior.items()},
+                              level=int(start.max()), target=target, max_radius_px=radius * 2.0 ** start.max()),
+                      first, n)
     if coarse_test is not None and not coarse_test(ref):
         return None
     if uncertainty_px is not None:
