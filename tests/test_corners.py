@@ -898,6 +898,30 @@ def test_masked_median_is_numpys():
     assert np.isnan(got[0]) and got[1] == 2.0
 
 
+def test_periodic_fit_finds_the_period_of_lines_with_gaps_and_a_stray():
+    """_periodic_fit on line positions every 0.7 (from 0.3, a few missing, 0.004 of
+    jitter, one stray line between): the best period is 0.7 at one of the lines'
+    phases, its score is the weight on it times the square of the share of the lines it
+    predicts that are there (n lines of weight 50 on, of the span's), and a second
+    period, if any, differs from it by more than a tenth."""
+    from floorcal._detect.line_families import _periodic_fit
+
+    rng = np.random.default_rng(4)
+    k = np.array([0, 1, 2, 4, 5, 6, 7, 9])
+    U = np.sort(np.concatenate([0.3 + 0.7 * k + rng.normal(0, 0.004, len(k)), [0.3 + 0.7 * 2.5]]))
+    W = np.full(len(U), 50.0)
+    S = np.full(len(U), 0.01)  # u per px: cells of 70 px
+    fits = _periodic_fit(U, W, S)
+    T, phase, score = fits[0]
+    assert T == pytest.approx(0.7, abs=0.01)
+    assert np.min(np.abs((U - phase) / 0.7 - np.round((U - phase) / 0.7))) < 0.02
+    z = (U - phase) / T
+    on = np.abs(z - np.round(z)) * T < 0.01 * 2.0 + 0.06 * T
+    span = np.ptp(np.round(z[on])) + 1
+    assert on.sum() >= 7 and score == pytest.approx(50.0 * on.sum() * (len(np.unique(np.round(z[on]))) / span) ** 2)
+    assert all(abs(t - T) > 0.1 * T for t, _, _ in fits[1:])
+
+
 def test_board_candidates_x_corner_tests_in_one_batch(checkerboard):
     """The board stage's X-corner tests of the strongest saddles in one batch are each
     candidate's test alone, and the board's corners among them pass."""

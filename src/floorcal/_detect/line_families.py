@@ -399,9 +399,12 @@ def _periodic_fit(U, W, S) -> list:
     on = (r < _PERIOD_TOL_PX * S + _PERIOD_SLACK * Tc) & (Tc / S >= _MIN_SUPPORT_CELL_PX)
     total = (on * W).sum(axis=2)
     big = 1e12
-    ks = np.sort(np.where(on, k, big), axis=2)
-    distinct = ((np.diff(ks, axis=2) != 0) & (ks[..., 1:] < big)).sum(axis=2) + (ks[..., 0] < big)
-    span = np.max(np.where(on, k, -big), axis=2) - ks[..., 0] + 1
+    # The lines' k rise with U (sorted, _family_fit; T > 0): the distinct k of those on
+    # are the ones that differ from the last on before them (no sort needed).
+    last = np.maximum.accumulate(np.where(on, k, -big), axis=2)
+    before = np.concatenate([np.full(last.shape[:2] + (1,), -big), last[..., :-1]], axis=2)
+    distinct = (on & (k != before)).sum(axis=2)
+    span = last[..., -1] - np.min(np.where(on, k, big), axis=2) + 1
     score = np.where(distinct >= MIN_LINES, total * (distinct / np.maximum(span, 1)) ** 2, 0.0)
     best = score.max(axis=1)
     phase = phases[np.argmax(score, axis=1)]
