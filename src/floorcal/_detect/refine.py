@@ -4,6 +4,8 @@ pyramid for both corner models (symmetry, and arms: arms.py).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .arms import (
@@ -17,8 +19,8 @@ from .arms import (
     _refine_arms,
     _search_lines,
 )
-from .image import _Feature, _sample
-from .lattice_map import _cell_px, _crossing_ratio, _level_for, _map
+from .image import _Feature, _sample_columns
+from .lattice_map import _cell_px, _crossing_ratio, _entries, _level_for, _map, _map_columns
 from .refined import (
     _REFINED_FIELDS,
     _TUKEY_C,
@@ -111,13 +113,8 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     steps = np.stack([np.linalg.norm(J0[:, :, 0], axis=1), np.linalg.norm(J0[:, :, 1], axis=1)], axis=1)
     reach = np.minimum(max_radius_px, 2.0 * steps.min(axis=1, keepdims=True) * _WINDOW_CELLS)
     shrink = np.minimum(1.0, reach / (_WINDOW_CELLS * steps))  # (n, 2)
-    u = (np.arange(samples) + 0.5) / samples * 2 * _WINDOW_CELLS - _WINDOW_CELLS
-    du, dv = np.meshgrid(u, u, indexing="ij")
-    half = du > 0  # one of each symmetric pair
-    delta = np.column_stack([du[half], dv[half]])  # (K, 2) cells
+    delta, weight, quadrant = _symmetric_window(samples)
     K = len(delta)
-    weight = np.exp(-0.5 * (delta**2).sum(axis=1) / _WEIGHT_CELLS**2)
-    quadrant = (delta[:, 0] * delta[:, 1] > 0).astype(float)
     expected_ratio = _crossing_ratio(J0)
     for l in np.unique(levels):
         idx = np.flatnonzero(levels == l)
@@ -137,16 +134,18 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         rows[..., 3] = quadrant - 1.0
         rows[..., 4:] = -2.0 * delta
         theta = np.zeros((m, 6))
+        # The lattice-to-level map's entries, and the window's offsets per coordinate
+        # (contiguous): _map_columns's arithmetic on them is _map's on (m, 2K, 2) points,
+        # without gathering its images and Jacobians into arrays and taking them apart.
+        h = _entries(Hl)
+        du_l, dv_l = np.ascontiguousarray(dl[..., 0]), np.ascontiguousarray(dl[..., 1])
         for it in range(iterations + 1):
             # Both ends of the pairs in one call (the calls' overhead is much of their cost).
-            ends, J_ends = _map(Hl, np.concatenate([xl[:, None, :] + dl, xl[:, None, :] - dl], axis=1))
-            plus, minus, Jp, Jm = ends[:, :K], ends[:, K:], J_ends[:, :K], J_ends[:, K:]
-            inside = (
-                (plus[..., 0] >= 0) & (plus[..., 0] <= wid - 1) & (plus[..., 1] >= 0)
-                & (plus[..., 1] <= hgt - 1) & (minus[..., 0] >= 0) & (minus[..., 0] <= wid - 1)
-                & (minus[..., 1] >= 0) & (minus[..., 1] <= hgt - 1)
-            )
-            samples_pm = _sample(S, ends)
+            (p, q), Je = _map_columns(h, np.concatenate([xl[:, 0:1] + du_l, xl[:, 0:1] - du_l], axis=1),
+                                      np.concatenate([xl[:, 1:2] + dv_l, xl[:, 1:2] - dv_l], axis=1))
+            in_frame = (p >= 0) & (p <= wid - 1) & (q >= 0) & (q <= hgt - 1)  # (m, 2K)
+            inside = in_frame[:, :K] & in_frame[:, K:]
+            samples_pm = _sample_columns(S, p, q)
             sp, sm = samples_pm[:, :K], samples_pm[:, K:]
             if C > 1:
                 if project is None:
@@ -160,10 +159,10 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
                 pr = project[:, None, None, :]
                 sp, sm = _projected(sp.reshape(m, K, 3, C), pr), _projected(sm.reshape(m, K, 3, C), pr)
             # d r / d x: image gradients pulled back through the homography.
-            rows[..., 0] = (sp[..., 1] * Jp[..., 0, 0] + sp[..., 2] * Jp[..., 1, 0]
-                            - sm[..., 1] * Jm[..., 0, 0] - sm[..., 2] * Jm[..., 1, 0])
-            rows[..., 1] = (sp[..., 1] * Jp[..., 0, 1] + sp[..., 2] * Jp[..., 1, 1]
-                            - sm[..., 1] * Jm[..., 0, 1] - sm[..., 2] * Jm[..., 1, 1])
+            rows[..., 0] = (sp[..., 1] * Je[0][0][:, :K] + sp[..., 2] * Je[1][0][:, :K]
+                            - sm[..., 1] * Je[0][0][:, K:] - sm[..., 2] * Je[1][0][:, K:])
+            rows[..., 1] = (sp[..., 1] * Je[0][1][:, :K] + sp[..., 2] * Je[1][1][:, :K]
+                            - sm[..., 1] * Je[0][1][:, K:] - sm[..., 2] * Je[1][1][:, K:])
             e = sp[..., 0] - sm[..., 0] + _row_sum(rows, theta, 2)
             w = weight[None, :] * inside
             if it > 0:
@@ -189,7 +188,8 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
             theta[:, 2:] += step[:, 2:]
         wsum, rss, var, cov_x, pq, cov, det, ratio, *cov_pixels = _fit_summary(
             w, e, sp[..., 0], sm[..., 0], rows, Ainv, Hl, xl, 6,
-            (plus, minus, 1.0, _pixel_correlation(int(l))) if pixel_noise else None)
+            (np.stack([p[:, :K], q[:, :K]], axis=-1), np.stack([p[:, K:], q[:, K:]], axis=-1), 1.0,
+             _pixel_correlation(int(l))) if pixel_noise else None)
         if pixel_noise:
             out.cov_pixels[idx] = cov_pixels[0] / scale**2
         out.x[idx] = xl
@@ -203,6 +203,23 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         out.valid[idx] = inside.mean(axis=1)
         out.ok[idx] = np.isfinite(xl).all(axis=1) & (det > 0) & np.isfinite(cov).all(axis=(1, 2))
     return out
+
+
+@functools.lru_cache(maxsize=None)
+def _symmetric_window(samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """_refine's window of `samples` x `samples` points over +-_WINDOW_CELLS, one of each
+    symmetric pair: their offsets delta (K, 2) (cells), Gaussian weights (K,) and
+    quadrant flags (K,) (1 where delta's coordinates have one sign); read-only, made
+    once per size (every refinement uses the same)."""
+    u = (np.arange(samples) + 0.5) / samples * 2 * _WINDOW_CELLS - _WINDOW_CELLS
+    du, dv = np.meshgrid(u, u, indexing="ij")
+    half = du > 0  # one of each symmetric pair
+    delta = np.column_stack([du[half], dv[half]])  # (K, 2) cells
+    weight = np.exp(-0.5 * (delta**2).sum(axis=1) / _WEIGHT_CELLS**2)
+    quadrant = (delta[:, 0] * delta[:, 1] > 0).astype(float)
+    for a in (delta, weight, quadrant):
+        a.setflags(write=False)
+    return delta, weight, quadrant
 
 
 def _projected(samples: np.ndarray, project: np.ndarray) -> np.ndarray:
@@ -221,6 +238,19 @@ def _row_sum(rows: np.ndarray, theta: np.ndarray, first: int) -> np.ndarray:
     out = rows[..., first] * theta[:, None, first]
     for c in range(first + 1, rows.shape[2]):
         out += rows[..., c] * theta[:, None, c]
+    return out
+
+
+def _spread(ref: _Refined, rows: np.ndarray, n: int) -> _Refined:
+    """The _Refined of corners `rows` (indices into n) as one of n corners, the others'
+    entries zero (for the caller to fill in)."""
+    out = _Refined(*(None,) * 8)
+    for name in _REFINED_FIELDS:
+        value = getattr(ref, name)
+        if value is not None:
+            full = np.zeros((n,) + value.shape[1:], value.dtype)
+            full[rows] = value
+            setattr(out, name, full)
     return out
 
 
@@ -273,10 +303,23 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
     if feat.model != "point" and uncertainty_px is not None and n:
         prior = {"prior_cells": u / np.maximum(_cell_px(J[:, 0]), 1e-9), "prior_x": x_prior,
                  "line_scale_px": widths}
-    ref = _refine(feat, H, x0, iterations=iterations, samples=samples, foreign_edges=foreign_edges, **prior,
-                  pixel_noise=pixel_noise,
-                  level=None if uncertainty_px is None else int(start.max()),
-                  target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
+    first = None
+    if uncertainty_px is not None and coarse_test is None and not pixel_noise and (start < start.max()).any():
+        # The corners that start finer than the coarsest start are redone at their own
+        # level below: the coarsest level refines those that start there alone (each
+        # corner's refinement depends on it alone, given the level and the window; the
+        # pixels' covariance and a coarse test look at the whole batch).
+        first = np.flatnonzero(start == start.max())
+    if first is None:
+        ref = _refine(feat, H, x0, iterations=iterations, samples=samples, foreign_edges=foreign_edges, **prior,
+                      pixel_noise=pixel_noise,
+                      level=None if uncertainty_px is None else int(start.max()),
+                      target=target, max_radius_px=np.inf if uncertainty_px is None else radius * 2.0 ** start.max())
+    else:
+        ref = _spread(_refine(feat, H[first], x0[first], iterations=iterations, samples=samples,
+                              foreign_edges=foreign_edges, **{k: v[first] for k, v in prior.items()},
+                              level=int(start.max()), target=target, max_radius_px=radius * 2.0 ** start.max()),
+                      first, n)
     if coarse_test is not None and not coarse_test(ref):
         return None
     if uncertainty_px is not None:
