@@ -275,3 +275,81 @@ def test_a_bent_parquet_photo_is_fitted_and_flagged():
     assert calibration.fit.n_inliers >= 30
     check = calibration.distortion
     assert check.significant and check.k1 == pytest.approx(-0.04, rel=0.1)  # measured -0.0412
+
+
+def test_a_bend_the_f_test_finds_is_fitted_though_it_explains_under_half():
+    # Seed 0's 42-checkerboard-moderate through k1 = +0.02: the corners determine the
+    # bend (measured k1 = 0.0170 +- 0.0017, p = 2e-17), but the map absorbs most of it
+    # and it explains 47% of the residuals, under the warning's MIN_EXPLAINED. Left as
+    # it is, the floor over the lower frame was off by 0.51 cm RMS and the stated 95%
+    # radius held 1% of it; undistorted, 0.006 cm and all of it (measured).
+    kwargs = dict(scene_suite(60, seed=0))["42-checkerboard-moderate"]
+    truth, k1 = render(**kwargs), 0.02
+    grid, photo = f"{truth.spacing}{truth.unit}", bend_image(truth.image, k1)
+    plain = calibrate_image(photo, grid)
+    assert plain.distortion.p_value < ALPHA and not plain.distortion.significant
+    fitted = calibrate_image(photo, grid, lens="radial")
+    assert fitted.lens_fitted
+    assert fitted.intrinsics.distortion[0] == pytest.approx(k1, abs=4 * fitted.distortion.k1_std)
+    # The reference: the pinhole render's own calibration (the same floor frame), at the
+    # pinhole pixels the bent photo's pixels show.
+    pinhole = calibrate_image(truth.image, grid)
+    frame = pinhole.frame
+    p, q = np.meshgrid(np.linspace(0, frame[0], 15), np.linspace(0.3 * frame[1], frame[1], 15))
+    seen = np.column_stack([p.ravel(), q.ravel()])
+    reference = pinhole.map.to_floor(undistort(seen, k1, frame))
+    from floorcal.fit import error_ellipse
+
+    def error_and_coverage(calibration, pixels):
+        error = np.linalg.norm(calibration.map.to_floor(pixels) - reference, axis=1)
+        radius, _, _ = error_ellipse(calibration.floor_covariance(pixels), 0.95)
+        return np.sqrt(np.mean(error**2)), np.mean(error <= radius)
+
+    rms_plain, covered_plain = error_and_coverage(plain, seen)
+    rms_fitted, covered_fitted = error_and_coverage(
+        fitted, undistort(seen, fitted.intrinsics.distortion[0], frame))
+    assert rms_fitted < 0.05 * rms_plain and covered_plain < 0.1 and covered_fitted > 0.9
+
+
+def test_cli_says_why_radial_kept_a_bent_photo(tmp_path, capsys, monkeypatch):
+    # Where no grid is found in the undistorted photo (seed 0's 17-parquet-moderate
+    # through k1 = +0.02: the pincushion's undistortion leaves black corners), the
+    # photo is calibrated as it is: the text says why, not that no bend showed.
+    import floorcal.calibrate as calibrate
+    from floorcal.errors import CornerDetectionError
+
+    _, truth = tiles()
+    bent = tmp_path / "wide.png"
+    cv2.imwrite(str(bent), bend_image(truth.image, -0.05))
+    detect, calls = calibrate.detect_grid, []
+
+    def detect_once(image):
+        calls.append(1)
+        if len(calls) > 1:
+            raise CornerDetectionError("no floor grid found (test)")
+        return detect(image)
+
+    monkeypatch.setattr(calibrate, "detect_grid", detect_once)
+    assert main(["fit", str(bent), "--grid", "30cm", "--lens", "radial"]) == 0
+    warning = [line for line in capsys.readouterr().out.splitlines() if line.startswith("warning:")]
+    assert len(warning) == 1 and "found no grid in the photo undistorted with this term" in warning[0]
+    assert "left the photo as it is" not in warning[0]
+
+
+@pytest.mark.slow
+def test_cli_samples_the_posterior_of_a_fitted_lens(tmp_path, capsys):
+    # The robust fit's estimate on the undistorted tiles lies 1.07 of its standard
+    # deviations from the Gaussian likelihood's mode; sampling starts from the linear fit
+    # to the inliers, the mode.
+    _, truth = tiles()
+    bent = tmp_path / "wide.png"
+    cv2.imwrite(str(bent), bend_image(truth.image, -0.05))
+    status = main(["fit", str(bent), "--grid", "30cm", "--lens", "radial", "--mcmc", "--json",
+                   "--out", str(tmp_path / "out")])
+    captured = capsys.readouterr()
+    assert status == 0, captured.err
+    document = json.loads(captured.out)
+    assert document["lens_fitted"]
+    for name, interval in document["posterior"]["parameters"].items():
+        assert interval["low"] <= document["coefficients"][name] <= interval["high"], name
+    assert (tmp_path / "out" / "posterior_field.png").stat().st_size > 0

@@ -22,7 +22,7 @@ from .corners import GridCorners, detect_grid
 from .errors import CornerDetectionError, DegenerateGeometryError, InputError
 from .exact import four_point_map
 from .fit import FitResult, UncertaintyField, fit_points
-from .lens import (DistortionCheck, Intrinsics, check_distortion, radial_intrinsics,
+from .lens import (ALPHA, DistortionCheck, Intrinsics, check_distortion, radial_intrinsics,
                    radial_sensitivity)
 from .projective import ProjectiveMap
 from .units import Length, parse_length
@@ -379,12 +379,13 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
         undistorted with it first.
     lens : {"pinhole", "radial"}
         "radial": for a camera without a calibration. Where the corners show a bend
-        (the lens test, :func:`floorcal.check_distortion`, is significant), the photo is
+        (the F test of :func:`floorcal.check_distortion`, ``p_value < ALPHA``: the
+        term need not explain most of the residuals, as the warning asks), the photo is
         undistorted with the radial term fitted to them and calibrated again, up to
         LENS_ROUNDS times while the corners still show a bend beyond its noise; the
         result's ``intrinsics`` holds the term and ``lens_fitted`` is True. Where they
-        show none (a term the corners do not determine would only add its noise), the
-        photo is calibrated as it is.
+        show none (a term the corners do not determine would only add its noise), or
+        no grid is found in the undistorted photo, the photo is calibrated as it is.
 
     Returns
     -------
@@ -426,7 +427,12 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
             check = calibration.distortion
             if check is None:  # too few inliers to test: no bend shows
                 break
-            settled = abs(check.k1) <= check.k1_std if round_ else not check.significant
+            # The first round asks the F test alone, not the warning's share explained
+            # (MIN_EXPLAINED): a bend the corners determine but that explains less than
+            # half of their residuals (a far or small grid: the map absorbs most of it)
+            # still biases the floor away from the grid beyond the stated uncertainty,
+            # while a fitted term carries its own uncertainty into floor_covariance.
+            settled = abs(check.k1) <= check.k1_std if round_ else not check.p_value < ALPHA
             if settled:
                 break
             say(f"undistorting the photo with the radial term k1 = {k1 + check.k1:.4g}")

@@ -99,7 +99,7 @@ def run(args) -> int:
             from ..posterior import sample_posterior
 
             progress("sampling the posterior (emcee)")
-            posterior = sample_posterior(calibration.fit, seed=args.seed)
+            posterior = sample_posterior(_gaussian_fit(calibration.fit), seed=args.seed)
             document["posterior"] = posterior.summary()
         if out is not None:
             progress("writing the figures")
@@ -113,6 +113,23 @@ def run(args) -> int:
         if posterior is not None:
             print(posterior.format(calibration.unit))
     return 0
+
+
+def _gaussian_fit(fit):
+    """The fit the posterior starts from: its likelihood is Gaussian over the fit's
+    inliers, so its mode is the linear fit to them. A robust fit's estimate weighs the
+    corners by their residuals and lies up to a standard deviation or more from it
+    (1.13 on the bundled tiles photo), which sample_posterior refuses as unconverged."""
+    import numpy as np
+
+    from ..fit import fit_points
+
+    if fit.loss == "linear":
+        return fit
+    corr, used = fit.correspondences, fit.inliers
+    covariance = None if corr.cov_px is None else np.broadcast_to(corr.cov_px, (corr.n, 2, 2))[used]
+    return fit_points(corr.floor_xy[used], corr.image_pq[used], sigma_px=covariance,
+                      estimate_scale=fit.scale_estimated)
 
 
 def _write_outputs(out, image, calibration, document, posterior) -> None:
@@ -171,7 +188,7 @@ def _text(calibration, out, files, radial: bool) -> str:
     if check is not None:
         lines.append(("warning: " if check.significant else "lens: ")
                      + ("after undistorting, " if fitted_lens else "") + check.message()
-                     + ("; --lens radial left the photo as it is" if radial and not fitted_lens else ""))
+                     + (_radial_left(check) if radial and not fitted_lens else ""))
     std = fit.std
     lines.append(format_map(fit.map, unit, frame=calibration.frame,
                             std=None if np.isnan(std).any() else std))
@@ -193,3 +210,15 @@ def _text(calibration, out, files, radial: bool) -> str:
     if out is not None:
         lines.append(f"wrote {', '.join(str(out / name) for name in files)}")
     return "\n".join(lines)
+
+
+def _radial_left(check) -> str:
+    """Why --lens radial calibrated the photo as it is: no bend, or a bend whose
+    undistorted photo showed no grid (calibrate_image's two ways to keep the photo)."""
+    from ..lens import ALPHA
+
+    if check.p_value < ALPHA:
+        return ("; --lens radial found no grid in the photo undistorted with this term, so the "
+                "photo is calibrated as it is (floor points away from the grid are off by more "
+                "than stated)")
+    return "; --lens radial left the photo as it is"
