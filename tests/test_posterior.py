@@ -214,6 +214,24 @@ def test_robust_fit_samples_its_inliers():
     np.testing.assert_allclose(post.std, fit.std * np.sqrt(0.95), rtol=0.12)
 
 
+def test_a_photos_robust_fit_is_sampled_from_its_inliers_mode():
+    # The bundled tiles photo: the Cauchy estimate lies 1.13 sd from the mode of its
+    # inliers' Gaussian likelihood, which the mode check refused before the chain
+    # started from the inliers' linear fit.
+    from floorcal import calibrate_image
+    from floorcal.datasets import data_path
+
+    robust = calibrate_image(data_path("examples", "tiles.jpg"), "30cm").fit
+    post = sample_posterior(robust, n_steps=1500, seed=2)
+    assert post.fit.loss == "linear" and post.fit.correspondences.n == robust.n_inliers
+    low, median, high = post.intervals(0.95).T
+    # The chain is centred on the mode it started from (measured within 0.03 sd; the
+    # medians of about 2000 independent samples scatter by 0.02), and the robust
+    # estimate lies within the 95% intervals (measured 0.03-0.33 sd from the medians).
+    assert np.all(np.abs(median - post.fit.map.as_vector()) < 0.1 * post.std)
+    assert np.all((low <= robust.map.as_vector()) & (robust.map.as_vector() <= high))
+
+
 # -- honesty near the horizon ----------------------------------------------------------
 
 

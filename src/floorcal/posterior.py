@@ -269,6 +269,24 @@ def _check_fit(fit) -> None:
                          f"{type(fit).__name__}{hint}")
 
 
+def _gaussian_fit(fit: FitResult) -> FitResult:
+    """The fit the chain starts from: a robust fit's likelihood here is Gaussian over its
+    inliers, whose mode is the linear fit to them. The robust estimate weighs the points
+    by their residuals and lies up to a standard deviation or more from that mode (1.13
+    on the bundled tiles photo), which the mode check would refuse as unconverged."""
+    if fit.loss == "linear":
+        return fit
+    from .fit import fit_points
+
+    corr, used = fit.correspondences, np.asarray(fit.inliers, dtype=bool)
+
+    def of_inliers(cov):
+        return None if cov is None else np.broadcast_to(cov, (corr.n, 2, 2))[used]
+
+    return fit_points(corr.floor_xy[used], corr.image_pq[used], sigma_px=of_inliers(corr.cov_px),
+                      sigma_floor=of_inliers(corr.cov_floor), estimate_scale=fit.scale_estimated)
+
+
 def _mode_offset(logpost: _LogPosterior) -> float:
     """How far the fit's estimate is from the posterior's mode, in standard deviations.
 
@@ -852,7 +870,8 @@ def sample_posterior(fit: FitResult, *, n_walkers: int = 32, n_steps: int | None
       profile one; the two differ by O(sigma_floor^2 * curvature) per point).
 
     Robust fits (Huber, Cauchy) use this Gaussian likelihood on their inliers (the
-    outliers they flag are left out, as in their covariance).
+    outliers they flag are left out, as in their covariance), and the chain starts from
+    its mode, the linear fit to the inliers (the returned posterior's ``fit``).
 
     The prior is flat in the normalized parameters theta_n: the entries of the map's
     matrix in coordinates where the floor points and the pixels have their centroid at 0
@@ -904,6 +923,7 @@ def sample_posterior(fit: FitResult, *, n_walkers: int = 32, n_steps: int | None
     import emcee
 
     _check_fit(fit)
+    fit = _gaussian_fit(fit)
     n_walkers = _check_count(n_walkers, "n_walkers", 2 * NDIM)
     if n_steps is not None:
         n_steps = _check_count(n_steps, "n_steps", 1)

@@ -99,7 +99,7 @@ def run(args) -> int:
             from ..posterior import sample_posterior
 
             progress("sampling the posterior (emcee)")
-            posterior = sample_posterior(_gaussian_fit(calibration.fit), seed=args.seed)
+            posterior = sample_posterior(calibration.fit, seed=args.seed)
             document["posterior"] = posterior.summary()
         if out is not None:
             progress("writing the figures")
@@ -113,23 +113,6 @@ def run(args) -> int:
         if posterior is not None:
             print(posterior.format(calibration.unit))
     return 0
-
-
-def _gaussian_fit(fit):
-    """The fit the posterior starts from: its likelihood is Gaussian over the fit's
-    inliers, so its mode is the linear fit to them. A robust fit's estimate weighs the
-    corners by their residuals and lies up to a standard deviation or more from it
-    (1.13 on the bundled tiles photo), which sample_posterior refuses as unconverged."""
-    import numpy as np
-
-    from ..fit import fit_points
-
-    if fit.loss == "linear":
-        return fit
-    corr, used = fit.correspondences, fit.inliers
-    covariance = None if corr.cov_px is None else np.broadcast_to(corr.cov_px, (corr.n, 2, 2))[used]
-    return fit_points(corr.floor_xy[used], corr.image_pq[used], sigma_px=covariance,
-                      estimate_scale=fit.scale_estimated)
 
 
 def _write_outputs(out, image, calibration, document, posterior) -> None:
