@@ -176,10 +176,25 @@ def test_missing_file(tmp_path):
     (np.zeros((10, 10, 2), np.uint8), "shape"),
     (np.zeros((64, 64), bool), "dtype"),
     (np.full((64, 64), np.nan), "NaN"),
+    (np.full((64, 64), -1, np.int32), "0..255 or 0..65535"),
 ])
 def test_bad_arrays(array, message):
     with pytest.raises(InputError, match=message):
         detect_grid(array)
+
+
+def test_an_integer_array_of_other_type_reads_as_8_or_16_bit():
+    # np.array of a list of 0..255 values is int64: once scaled by int64's largest value
+    # (no grid found); it is the uint8 image.
+    from floorcal.datasets import data_path
+    from floorcal.images import read_image
+
+    photo = read_image(data_path("examples", "tiles.jpg"))
+    as_uint8 = detect_grid(photo)
+    for array in (photo.astype(np.int64), photo.astype(np.uint16) * 257, (photo.astype(np.int32) * 257)):
+        corners = detect_grid(array)
+        assert np.array_equal(corners.grid_ij, as_uint8.grid_ij)
+        assert np.allclose(corners.image_pq, as_uint8.image_pq, atol=1e-3)
 
 
 @pytest.fixture(scope="module")

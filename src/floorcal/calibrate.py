@@ -183,7 +183,9 @@ class Calibration:
         Parameters
         ----------
         image : (H, W[, C]) ndarray
-            The photo the corners were detected in.
+            The photo the corners were detected in: with `intrinsics`, the undistorted
+            photo (``calibration.intrinsics.undistort(photo)``), whose pixels the map's
+            are.
         size_px : int
             Length of the top view's longer side, pixels.
         margin : float

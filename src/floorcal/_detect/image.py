@@ -43,8 +43,7 @@ def _load_gray(image) -> tuple[np.ndarray, tuple[int, ...], str | None]:
             f"(at least {MIN_IMAGE_SIDE_PX} x {MIN_IMAGE_SIDE_PX} px needed)"
         )
     if np.issubdtype(array.dtype, np.integer):
-        scale = 1.0 / max(float(np.iinfo(array.dtype).max), 1.0)
-        gray = array.astype(np.float32) * np.float32(scale)
+        gray = array.astype(np.float32) * np.float32(1.0 / _integer_white(array))
     else:
         gray = array.astype(np.float32)
         if not np.isfinite(gray).all():
@@ -53,6 +52,18 @@ def _load_gray(image) -> tuple[np.ndarray, tuple[int, ...], str | None]:
         # Equal channel weights: the result does not depend on RGB or BGR order.
         gray = cv2.transform(gray[:, :, :3], np.full((1, 3), 1.0 / 3.0, np.float32))
     return np.ascontiguousarray(gray), shape, source
+
+
+def _integer_white(array: np.ndarray) -> float:
+    """White of an integer image: its type's largest value for uint8 and uint16 (what
+    image files hold); for other integer types (an array built from a list is int64),
+    255 or 65535, whichever holds the values, as 8- or 16-bit data."""
+    if array.dtype in (np.uint8, np.uint16):
+        return float(np.iinfo(array.dtype).max)
+    low, high = int(array.min()), int(array.max())
+    if low < 0 or high > 65535:
+        raise InputError(f"integer pixel values must lie in 0..255 or 0..65535, got {low}..{high}")
+    return 255.0 if high <= 255 else 65535.0
 
 
 def _noise_sigma(gray: np.ndarray) -> float:
