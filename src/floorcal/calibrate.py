@@ -434,7 +434,7 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
             # half of their residuals (a far or small grid: the map absorbs most of it)
             # still biases the floor away from the grid beyond the stated uncertainty,
             # while a fitted term carries its own uncertainty into floor_covariance.
-            settled = abs(check.k1) <= check.k1_std if round_ else not check.p_value < ALPHA
+            settled = abs(check.k1) <= check.k1_std if round_ else check.p_value >= ALPHA
             if settled:
                 break
             say(f"undistorting the photo with the radial term k1 = {k1 + check.k1:.4g}")
