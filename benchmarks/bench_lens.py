@@ -44,16 +44,13 @@ from floorcal.fit import error_ellipse
 from floorcal.lens import distort, undistort
 from floorcal.synthetic import bend_image, render, scene_suite
 
+from bench_calibrate import MATCH_PX, SYMMETRIES, test_pixels  # (the script's folder is on the path)
+
 RESULTS = Path(__file__).with_name("results") / "bench_lens.json"
 K1S = (0.0, -0.02, -0.04, 0.02)
 # A photo whose stated k1 sigma is under this is "measurable" (the bend at the frame's
 # corners known to 0.002 R, about a pixel at 640 x 480).
 MEASURABLE_K1_STD = 0.002
-# A detected corner is right when it lies within this distance (px) of the lattice point
-# its index names, seen through the lens (as in bench_detect.py).
-MATCH_PX = 3.0
-SYMMETRIES = [np.array(m) for m in ([[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]],
-                                    [[1, 0], [0, -1]], [[0, 1], [1, 0]], [[-1, 0], [0, 1]], [[0, -1], [-1, 0]])]
 
 
 def opencv_k1(calibration, focal_px):
@@ -87,12 +84,8 @@ def floor_errors(calibration, truth, k1):
     The detector's floor frame is aligned with the lattice's by the symmetry and shift
     that put most corners within MATCH_PX of the lattice point they name."""
     frame = calibration.frame
-    height, width = truth.image.shape[:2]
-    p, q = np.meshgrid(np.linspace(0, width - 1, 15), np.linspace(0.3 * height, height - 1, 15))
-    pinhole = np.stack([p.ravel(), q.ravel()], axis=-1)
-    xy_true = truth.floor_map.to_floor(pinhole)
-    keep = np.isfinite(xy_true).all(axis=1)
-    seen, xy_true = distort(pinhole[keep], k1, frame), xy_true[keep]
+    pinhole, xy_true = test_pixels(truth)
+    seen = distort(pinhole, k1, frame)
     ij = calibration.corners.grid_ij
     # Where the photo shows the corners (a fitted radial term bends them back).
     camera = calibration.intrinsics

@@ -415,12 +415,13 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
     grid = grid if isinstance(grid, Length) else parse_length(grid)
     say = progress or (lambda message: None)
     photo = image
-    if intrinsics is not None or lens == "radial":
-        if not isinstance(image, np.ndarray):
+    if intrinsics is not None or lens == "radial":  # the pixels themselves, to undistort
+        if isinstance(image, (str, os.PathLike)):
             from .images import read_image
 
-            source = str(image) if source is None and isinstance(image, (str, os.PathLike)) else source
-            photo = read_image(image) if isinstance(image, (str, os.PathLike)) else np.asarray(image)
+            source, photo = source or str(image), read_image(image)
+        else:
+            photo = np.asarray(image)
     calibration = _calibrate(photo if intrinsics is None else intrinsics.undistort(photo),
                              grid, loss, rng, say, source, intrinsics)
     if lens == "radial":

@@ -175,8 +175,7 @@ def check_distortion(fit, frame) -> DistortionCheck | None:
     n = len(x)
     if n < MIN_CORNERS:
         return None
-    covariance = np.eye(2) if corr.cov_px is None else corr.cov_px
-    covariance = np.broadcast_to(covariance, (len(used), 2, 2))[used]
+    covariance = np.broadcast_to(np.eye(2), (n, 2, 2)) if corr.cov_px is None else corr.cov_px[used]
     centre = 0.5 * np.asarray(frame, float)
     R = float(np.hypot(*centre))
     # Whitened residuals: each corner's error in units of its own covariance.
@@ -262,7 +261,7 @@ def radial_sensitivity(fit, k1: float, frame, image_pq, step: float = 1e-3) -> n
     from .fit import fit_points
 
     corr, used = fit.correspondences, fit.inliers
-    covariance = None if corr.cov_px is None else np.broadcast_to(corr.cov_px, (len(used), 2, 2))[used]
+    covariance = None if corr.cov_px is None else corr.cov_px[used]
     photo = distort(corr.image_pq[used], k1, frame)
     seen = distort(np.asarray(image_pq, float), k1, frame)
 

@@ -279,12 +279,11 @@ def _gaussian_fit(fit: FitResult) -> FitResult:
     from .fit import fit_points
 
     corr, used = fit.correspondences, np.asarray(fit.inliers, dtype=bool)
-
-    def of_inliers(cov):
-        return None if cov is None else np.broadcast_to(cov, (corr.n, 2, 2))[used]
-
-    return fit_points(corr.floor_xy[used], corr.image_pq[used], sigma_px=of_inliers(corr.cov_px),
-                      sigma_floor=of_inliers(corr.cov_floor), estimate_scale=fit.scale_estimated)
+    # (The stated covariances are (N, 2, 2) or None.)
+    return fit_points(corr.floor_xy[used], corr.image_pq[used],
+                      sigma_px=None if corr.cov_px is None else corr.cov_px[used],
+                      sigma_floor=None if corr.cov_floor is None else corr.cov_floor[used],
+                      estimate_scale=fit.scale_estimated)
 
 
 def _mode_offset(logpost: _LogPosterior) -> float:
