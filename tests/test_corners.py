@@ -1107,3 +1107,56 @@ def test_a_photo_whose_lattice_is_every_third_parquet_line_is_refused():
     kwargs = dict(scene_suite(60, seed=1))["17-parquet-moderate"]
     with pytest.raises(CornerDetectionError, match="a third of a cell"):
         detect_grid(render(**kwargs, noise_seed=1000 * kwargs["seed"] + 3).image)
+
+
+def test_a_grout_seed_that_stops_at_its_coarse_level_says_so(tiles, parquet):
+    """_verify_seed's `stopped`: a gray-line hypothesis whose first seed centre stops at
+    its coarse level is abandoned (growth._find_lattice). A lattice of the tiles' period
+    half a cell off (its nodes at the tiles' centres) stops there, for want of crossings;
+    the true tile seed, and a parquet's block seams taken for grout (they stop later, at
+    the lines' presence), do not say so."""
+    import floorcal._detect.seeds as seeds
+    from floorcal._detect.corner_tests import _Settings
+    from floorcal._detect.image import _Feature, _Pyramid, _load_gray, _noise_sigma
+    from floorcal._detect.lattice_map import _translated
+
+    def verify(r, offset):
+        gray, _, _ = _load_gray(r.image)
+        pyr = _Pyramid(gray, _noise_sigma(gray))
+        H = r.floor_map.as_matrix() @ np.diag([r.spacing, r.spacing, 1.0])
+        node = r.corners_ij[np.argmin(np.linalg.norm(r.corners_pq - [320.0, 300.0], axis=1))]
+        stopped: list = []
+        seed = seeds._verify_seed(_Feature(pyr, "gray").with_model("ridge"), _translated(H, node + offset),
+                                  _Settings(), first_uncertainty_cells=0.04, stopped=stopped)
+        return seed, stopped
+
+    seed, stopped = verify(tiles, np.array([0.5, 0.5]))
+    assert seed is None and stopped == [True]
+    seed, stopped = verify(tiles, np.zeros(2))
+    assert seed is not None and stopped == []
+    seed, stopped = verify(parquet, np.zeros(2))
+    assert seed is None and stopped == []
+
+
+def test_parquet_corners_are_stated_with_their_edges_covariance_alone(suite, monkeypatch):
+    """A parquet lattice grown on the gray image (05-parquet-moderate: its grain is not
+    resolved) is stated with its block edges' covariances: the pixels' covariance of the
+    final refinement (_pixel_sandwich), which the gray image's tiles and boards state, is
+    not made for it; its corners are right."""
+    import floorcal._detect.refined as refined
+
+    calls = []
+    sandwich = refined._pixel_sandwich
+
+    def counted(*a, **k):
+        calls.append(1)
+        return sandwich(*a, **k)
+
+    monkeypatch.setattr(refined, "_pixel_sandwich", counted)
+    r = render(**suite["05-parquet-moderate"])
+    corners = detect_grid(r.image)
+    assert corners.kind == "parquet" and corners.diagnostics["feature"] == "gray"
+    assert calls == []
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0 and s["found"] >= 0.9
+    assert corners.diagnostics["edge_corners"] >= 0.8 * len(corners)

@@ -308,10 +308,13 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
         # finished one level finer, that level's field computed around them only.
         final = feat.base - 1
         feat = feat.with_windows(final, best.pq, radius=_WINDOW_RADIUS_PX + 2.0)
+    # Parquet's corners are stated with their block edges' covariances (below): the
+    # pixels' covariance of the gray image's corners is made for the others only.
+    parquet = _kind(pyr, best, best.H, best.ij) == "parquet"
     # (The lines' presence, a test of growth, is not asked for here.)
     ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX,
                        foreign_edges=True, polarity=_ridge_polarity(feat, best.H, x0), presence=False,
-                       pixel_noise=feat.kind == "gray", faint_lines=best.faint)
+                       pixel_noise=feat.kind == "gray" and not parquet, faint_lines=best.faint)
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
@@ -325,11 +328,10 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     # The covariances stated: from the pixels' noise (_pixel_sandwich) for the gray
     # feature's corners; the tests below keep the fit's own (they were tuned on it).
     stated = None
-    if feat.kind == "gray":
+    if feat.kind == "gray" and not parquet:
         stated = ref.cov_pixels[keep] + _COVARIANCE_FLOOR_PX2 * np.eye(2)
         stated = np.where(np.isfinite(stated).all(axis=(1, 2))[:, None, None], stated, cov)
     chosen = np.zeros(len(ij), bool)
-    parquet = _kind(pyr, best, best.H, best.ij) == "parquet"
     if parquet:
         stated = None  # (the parquet's edge covariances and inflation are tuned as they are)
         # Parquet: its block edges locate the corners better than the grain's field

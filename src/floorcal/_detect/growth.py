@@ -380,6 +380,16 @@ class _Search:
         return (self.best is not None and len(self.best.ij) >= MIN_CORNERS) or self.grown >= 3
 
 
+# A line hypothesis of grout crossings (the arms models) whose first seed centre tried
+# (most lines seen, the largest cells) stops at its coarsest level for want of
+# _SEED_COARSE_MIN nodes is abandoned: its other centres are not tried (its lattice is
+# not the floor's, or not there: the gray image's lines of a parquet, whose block seams
+# are steps, not ridges, a period that is off, planks). On the three suites (seeds 0, 1,
+# 2) no seed of nine or of eight follows such a first centre in its hypothesis; 146 of
+# the parquet renders' 541 gray-line seeds and 110 of the planks' 374 did, and are not
+# verified now (about 15 ms of a parquet render's 0.4 s). (The point model's seeds have
+# no such rule: seed 0's 17-parquet-moderate grows from its hypothesis's fourth centre,
+# after a first with 5 of 9 at its coarse level.)
 # Line hypotheses tried, and the uncertainty of their nodes (cells) when refined as seeds.
 _MAX_HYPOTHESES = 4
 _HYPOTHESIS_UNCERTAINTY_CELLS = 0.04
@@ -467,6 +477,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         feature_for(hyp, H); each seed found grows, and ends its hypothesis; until done()."""
         # (Lazily: a hypothesis's lattice is made when reached.)
         for rank, hyp in enumerate(itertools.islice(hypotheses, _MAX_HYPOTHESES)):
+            verified = 0
             for node_rank, node in enumerate(hyp.nodes[:centres(hyp)]):
                 if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
                     continue
@@ -474,8 +485,10 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                 H = _translated(hyp.H, node)
                 feat = feature_for(hyp, H)
                 eight: list = []
-                seed = _verify_seed(feat, H, settings, one_may_fail=True, eight=eight,
+                stopped: list = []
+                seed = _verify_seed(feat, H, settings, one_may_fail=True, eight=eight, stopped=stopped,
                                     first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
+                verified += 1
                 eights.extend((feat, s, f"{label}: hypothesis {rank}, node {node_rank}, {feat.kind} {feat.model}, "
                                "eight of nine") for s in eight)
                 if seed is not None:
@@ -483,6 +496,10 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                     diagnostics.setdefault("seeds", []).append(
                         f"{label}: hypothesis {rank}{' (alternative period)' if hyp.alternative else ''}, "
                         f"node {node_rank}, {feat.kind} {feat.model}")
+                    break
+                if stopped and verified == 1 and feat.model != "point":
+                    # Grout crossings (see _MAX_HYPOTHESES): the first seed centre
+                    # stopped at its coarse level ends the hypothesis.
                     break
             if done():
                 break

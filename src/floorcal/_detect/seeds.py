@@ -286,7 +286,7 @@ def _seed_rays(feat: _Feature, cand: _Candidates, by_level: dict, c: int, settin
 
 def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
                  first_uncertainty_cells: float, one_may_fail: bool = False,
-                 eight: list | None = None) -> _Seed | None:
+                 eight: list | None = None, stopped: list | None = None) -> _Seed | None:
     """The 3 x 3 patch of lattice nodes around node (0, 0) of the lattice H (lattice ->
     level-0 px), refined and tested, or None.
 
@@ -301,7 +301,9 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     reaches _FAINT_SNR of settings.min_snr. Given `eight` (a list), a seed of grout
     crossings (an arms model) with `one_may_fail` whose ninth node fails some other test,
     and which passes every test after that, is appended to it (without the ninth), and
-    None is returned: a last resort (_find_lattice) where no seed has nine.
+    None is returned: a last resort (_find_lattice) where no seed has nine. Given
+    `stopped` (a list), True is appended to it when the refinement stops at its coarsest
+    level for want of _SEED_COARSE_MIN nodes.
     """
     x1 = _SEED_IJ.copy()
     cell = _cell_px(_jacobian(H, x1))
@@ -316,6 +318,8 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
         passing = _local_tests(ref if feat.model == "point" else replace(ref, lines=np.full(len(x1), np.inf)),
                                x1, settings)
         if int((passing | (ref.valid < settings.min_valid)).sum()) < _SEED_COARSE_MIN:
+            if stopped is not None:
+                stopped.append(True)
             return False
         if feat.model == "point":
             return True
