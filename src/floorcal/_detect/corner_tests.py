@@ -11,7 +11,7 @@ import numpy as np
 from .arms import _MIN_PRESENCE
 from .image import _Feature, _orientation_field, _Pyramid, _sample
 from .lattice_map import _cell_px, _level_for, _map
-from .refined import _inverse, _Refined
+from .refined import _Refined
 
 _PATCH = 10  # rectified patches are _PATCH x _PATCH samples over one cell
 # Patches are compared at this blur (Gaussian sigma, cells); a level px is taken to be
@@ -156,8 +156,13 @@ def _line_energy(feat: _Feature, H: np.ndarray, x: np.ndarray,
                     y[..., 1 - family] = x[idx, 1 - family, None, None] + t[None, :, None]
                     pts, Jp = _map(H[idx], y.reshape(m, -1, 2))
                     g = _sample(S, pts * scale)
-                    # Image normal of the line: the gradient of the lattice coordinate.
-                    normal = _inverse(Jp * scale)[..., family, :]
+                    # Image normal of the line: the gradient of the lattice coordinate,
+                    # row `family` of J's inverse, whose direction is that of the
+                    # adjugate's row (the determinant's sign squares away below).
+                    if family == 0:
+                        normal = np.stack([Jp[..., 1, 1], -Jp[..., 0, 1]], axis=-1)
+                    else:
+                        normal = np.stack([-Jp[..., 1, 0], Jp[..., 0, 0]], axis=-1)
                     normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
                     d = g[..., C:2 * C] * normal[..., :1] + g[..., 2 * C:] * normal[..., 1:]
                     total += (d**2).mean(axis=(1, 2)) / len(lines)
