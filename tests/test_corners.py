@@ -1160,3 +1160,19 @@ def test_parquet_corners_are_stated_with_their_edges_covariance_alone(suite, mon
     s = bench.score(corners.grid_ij, corners.image_pq, r)
     assert s["wrong"] == 0 and s["found"] >= 0.9
     assert corners.diagnostics["edge_corners"] >= 0.8 * len(corners)
+
+
+def test_line_normal_is_the_inverse_jacobians_row():
+    """_line_normal: the unit gradient of lattice coordinate `family` in the image (row
+    `family` of the inverse Jacobian), up to sign, perpendicular to the line's own image
+    direction (column 1 - family of the Jacobian)."""
+    from floorcal._detect.corner_tests import _line_normal
+
+    J = np.random.default_rng(4).normal(size=(50, 3, 2, 2)) * [[30.0, 5.0], [2.0, 20.0]]
+    for family in (0, 1):
+        n = _line_normal(J, family)
+        row = np.linalg.inv(J)[..., family, :]
+        row /= np.linalg.norm(row, axis=-1, keepdims=True)
+        assert np.allclose(np.abs((n * row).sum(axis=-1)), 1.0, atol=1e-12)
+        assert np.allclose((n * J[..., :, 1 - family]).sum(axis=-1), 0.0, atol=1e-9)
+        assert np.allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-12)

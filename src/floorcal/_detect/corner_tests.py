@@ -156,18 +156,25 @@ def _line_energy(feat: _Feature, H: np.ndarray, x: np.ndarray,
                     y[..., 1 - family] = x[idx, 1 - family, None, None] + t[None, :, None]
                     pts, Jp = _map(H[idx], y.reshape(m, -1, 2))
                     g = _sample(S, pts * scale)
-                    # Image normal of the line: the gradient of the lattice coordinate,
-                    # row `family` of J's inverse, whose direction is that of the
-                    # adjugate's row (the determinant's sign squares away below).
-                    if family == 0:
-                        normal = np.stack([Jp[..., 1, 1], -Jp[..., 0, 1]], axis=-1)
-                    else:
-                        normal = np.stack([-Jp[..., 1, 0], Jp[..., 0, 0]], axis=-1)
-                    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+                    # Image normal of the line (its sign squares away below).
+                    normal = _line_normal(Jp, family)
                     d = g[..., C:2 * C] * normal[..., :1] + g[..., 2 * C:] * normal[..., 1:]
                     total += (d**2).mean(axis=(1, 2)) / len(lines)
                 out[idx, family, k] = total
     return out
+
+
+def _line_normal(J: np.ndarray, family: int) -> np.ndarray:
+    """Unit image normals (..., 2) of the lattice lines of `family` (coordinate `family`
+    constant) where the lattice-to-image Jacobian is J (..., 2, 2): the gradient of that
+    coordinate, row `family` of J's inverse, up to the sign of J's determinant (the
+    adjugate's row: no inverse of the stack)."""
+    if family == 0:
+        normal = np.stack([J[..., 1, 1], -J[..., 0, 1]], axis=-1)
+    else:
+        normal = np.stack([-J[..., 1, 0], J[..., 0, 0]], axis=-1)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    return normal
 
 
 # -- tests of a corner ---------------------------------------------------------------
