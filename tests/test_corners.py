@@ -420,38 +420,6 @@ def test_close_parquet_corners_whose_edges_were_turned_down(suite):
     assert MAHALANOBIS2_MEDIAN_RANGE[0] <= np.median(m2) <= MAHALANOBIS2_MEDIAN_RANGE[1]
 
 
-@pytest.mark.parametrize("seed, scene, before_px, max_rms_px", [
-    # Cells of 40-60 px whose grain's field put the starting estimates 1-6 px off: the
-    # first edge fits, from there, locked onto slat seams beside the edges.
-    (1, "41-parquet-moderate", 1.076, 0.8),  # 0.642 px measured
-    # A corner 3 px off once pulled its neighbours' second starts until it passed the
-    # consistency check (a wrong corner); the starts are predicted without it now.
-    (2, "17-parquet-moderate", 0.715, 0.5),  # 0.340 px measured
-])
-def test_parquet_edges_fitted_again_from_the_neighbours(seed, scene, before_px, max_rms_px):
-    from floorcal.synthetic import scene_suite
-
-    r = render(**dict(scene_suite(60, seed=seed))[scene])
-    corners = detect_grid(r.image)
-    s = bench.score(corners.grid_ij, corners.image_pq, r)
-    assert corners.kind == "parquet"
-    assert s["wrong"] == 0 and s["wrong_index"] == 0
-    assert s["rms_px"] <= max_rms_px < before_px
-    assert corners.diagnostics["edge_corners"] >= 0.8 * len(corners)
-
-
-def test_parquet_edges_again_need_a_lattice_of_edge_corners():
-    from floorcal._detect.image import _Pyramid
-    from floorcal._detect.parquet import _EDGE_AGAIN_MIN_CORNERS, _edge_corners_again
-
-    ij, pq = _lattice_image(4)
-    cov = np.broadcast_to(0.1 * np.eye(2), (len(ij), 2, 2))
-    chosen = np.zeros(len(ij), bool)
-    chosen[:_EDGE_AGAIN_MIN_CORNERS - 1] = True
-    pyr = _Pyramid(np.zeros((200, 300), np.float32), 0.01)
-    assert _edge_corners_again(pyr, ij, pq, cov, chosen, 0) is None
-
-
 @pytest.mark.slow
 def test_parquet_whose_sheen_alone_alternates_is_parquet(suite):
     # 11 px cells whose grain the image does not resolve: the lattice grows on the gray

@@ -52,7 +52,6 @@ from ._detect.parquet import (
     _EDGE_RESCUE_MAX_SIGMA_PX,
     _choose_edges,
     _edge_corners,
-    _edge_corners_again,
     _grain_alternation,
     _rescue_edges,
 )
@@ -344,21 +343,6 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
                                         _EDGE_AGREE_PX * 2.0**final, _EDGE_MAX_SIGMA_PX * 2.0**final)
         pq, cov, chosen = _rescue_edges(ij, pq, cov, chosen, pq_e, cov_e, ok_e,
                                         _EDGE_RESCUE_MAX_SIGMA_PX * 2.0**final)
-        # (From the neighbours that took their edges and that their own neighbours
-        # accept: a corner 3 px off would pull the starts of those around it, and
-        # their edges, until it passed the check.)
-        again = _edge_corners_again(pyr, ij, pq, cov, chosen & _consistent(ij, pq, cov), final)
-        if again is not None:
-            # The edges again, each from its neighbours' prediction: they replace the
-            # first estimate (the first edges' or the start's) as the first edges did
-            # the start; a corner that took either edges' estimate is an edge corner.
-            pq_e, cov_e, ok_e = again
-            cov_e = cov_e + _COVARIANCE_FLOOR_PX2 * np.eye(2)
-            pq, cov, again_chosen = _choose_edges(pq_e, cov_e, ok_e, pq, cov, _EDGE_AGREE_PX * 2.0**final,
-                                                  _EDGE_MAX_SIGMA_PX * 2.0**final)
-            pq, cov, again_chosen = _rescue_edges(ij, pq, cov, chosen | again_chosen, pq_e, cov_e, ok_e,
-                                                  _EDGE_RESCUE_MAX_SIGMA_PX * 2.0**final)
-            chosen = chosen | again_chosen
     consistent = _consistent(ij, pq, cov)
     back = chosen & ~consistent
     if back.any():

@@ -8,7 +8,7 @@ import numpy as np
 
 from .consistency import _CHECK_RADIUS, _neighbour_predictions
 from .image import _orientation_field, _Pyramid, _sample
-from .lattice_map import _apply, _fit_lattice, _level_for, _map, _to_lattice
+from .lattice_map import _apply, _level_for, _map
 from .refined import _TUKEY_C, _inverse, _weighted_median
 
 # A parquet corner is where two lattice lines cross, and each line is a block edge from
@@ -258,33 +258,6 @@ def _rescue_edges(ij, pq, cov, chosen, pq_e, cov_e, ok_e, max_sigma_px):
     pq, cov = pq.copy(), cov.copy()
     pq[take], cov[take] = pq_e[take], cov_e[take]
     return pq, cov, chosen | take
-
-
-# The second pass of the block-edge fit (_edge_corners_again) needs a homography of at
-# least this many corners that took their edges' estimate.
-_EDGE_AGAIN_MIN_CORNERS = 8
-
-
-def _edge_corners_again(pyr: _Pyramid, ij: np.ndarray, pq: np.ndarray, cov: np.ndarray,
-                        chosen: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """The block edges fitted again (_edge_corners), each corner's from where its
-    neighbours put it: the first fit starts at the starting estimate (the grain's field
-    or the gray image's symmetry), which is 1-6 px off on some renders (seed 1's
-    41-parquet-moderate, cells of 40-60 px), and from there the +-2 px profiles lock
-    onto a slat's seam or the grain beside the edge. Here a corner's start is the
-    prediction of the homography of its neighbours within _CHECK_RADIUS cells that took
-    their edges' estimate, fitted without it (_neighbour_predictions: a lens's bend stays
-    in it); where too few are near, the homography of all of them. The arms run along
-    that global homography (ij (N, 2) lattice nodes, pq (N, 2) and cov (N, 2, 2) level-0
-    px, chosen (N,) as _choose_edges and _rescue_edges return them). Returns pq, cov,
-    ok as _edge_corners does, or None where fewer than _EDGE_AGAIN_MIN_CORNERS chose
-    their edges."""
-    if chosen.sum() < _EDGE_AGAIN_MIN_CORNERS:
-        return None
-    H = _fit_lattice(ij[chosen], pq[chosen])
-    pred, _ = _neighbour_predictions(ij, pq, cov, chosen, _CHECK_RADIUS)
-    start = np.where(np.isfinite(pred).all(axis=1)[:, None], pred, _apply(H, ij.astype(float)))
-    return _edge_corners(pyr, H, _to_lattice(H, start), level)
 
 
 def _grain_alternation(pyr: _Pyramid, H: np.ndarray, ij: np.ndarray) -> float:
