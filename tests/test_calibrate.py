@@ -226,6 +226,7 @@ def test_fit_json(capsys):
                 "n_points", "n_inliers", "grid_spacing", "n_corners", "corners", "cross_validation"):
         assert key in result, key
     assert result["unit"] == "mm" and result["grid_spacing"] == 40.0
+    assert result["covariance_method"] == "sandwich"
     assert result["n_corners"] == len(result["corners"]) >= 40
     corner = result["corners"][0]
     assert set(corner) >= {"p", "q", "i", "j", "sigma_px"}

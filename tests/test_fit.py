@@ -496,3 +496,64 @@ def test_monte_carlo_accuracy_and_coverage(scene, kwargs):
     spread = 0.5 * squared.std() / squared.mean() / math.sqrt(trials)
     assert abs(ratio - 1.0) < 4 * spread + 0.01
     assert abs(covered.mean() - 0.95) < 4 * covered.std() / math.sqrt(trials) + 0.005
+
+
+def test_sandwich_covariance_is_never_under_the_model_and_near_it_when_the_noise_is_as_stated(scene):
+    """With the noise as stated, covariance="sandwich" is the model's covariance raised
+    by the sandwich's own noise only: never below it (Loewner order, to rounding), about
+    a fifth more variance on the 36 points of the worked example's view."""
+    H, xy, pq, frame = scene
+    grid = frame_grid(frame, 22.0).reshape(-1, 2)
+    test = grid[grid[:, 1] >= 0.2 * frame[1]]
+    rng = np.random.default_rng(22)
+    ratios, lowest = [], []
+    for _ in range(50):
+        noisy = pq + 0.3 * rng.standard_normal(pq.shape)
+        model = fit_points(xy, noisy, sigma_px=0.3, estimate_scale=True)
+        sandwich = fit_points(xy, noisy, sigma_px=0.3, estimate_scale=True, covariance="sandwich")
+        assert sandwich.covariance_method == "sandwich" and model.covariance_method == "model"
+        np.testing.assert_array_equal(sandwich.map.as_vector(), model.map.as_vector())
+        L_inv = np.linalg.inv(np.linalg.cholesky(model.covariance))
+        lowest.append(np.linalg.eigvalsh(L_inv @ sandwich.covariance @ L_inv.T).min())
+        ratios.append(np.trace(sandwich.floor_covariance(test), axis1=1, axis2=2).mean()
+                      / np.trace(model.floor_covariance(test), axis1=1, axis2=2).mean())
+    assert min(lowest) > 1.0 - 1e-9
+    assert 1.0 < np.median(ratios) < 1.4
+
+
+def test_sandwich_covariance_covers_points_noisier_than_stated_where_they_carry_weight(scene):
+    """The farthest eighth of the points have 5 times the stated noise: the model's
+    covariance (scaled by the residuals, as one factor for all) holds the truth at some
+    pixels only ~80% of the time; the sandwich's, at least 92% everywhere (300 seeded
+    trials: a pixel's coverage has a standard error of ~1.3% at 95%)."""
+    H, xy, pq, frame = scene
+    far = xy[:, 0] >= np.sort(xy[:, 0])[-len(xy) // 8]
+    sigma = np.where(far, 1.5, 0.3)[:, None]
+    grid = frame_grid(frame, 22.0).reshape(-1, 2)
+    test = grid[grid[:, 1] >= 0.2 * frame[1]]
+    truth = H.to_floor(test)
+    rng = np.random.default_rng(21)
+    covered = {"model": [], "sandwich": []}
+    for _ in range(300):
+        noisy = pq + sigma * rng.standard_normal(pq.shape)
+        for method, hits in covered.items():
+            fit = fit_points(xy, noisy, sigma_px=0.3, estimate_scale=True, covariance=method)
+            e = fit.map.to_floor(test) - truth
+            hits.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(fit.floor_covariance(test)), e) <= CHI2_95)
+    model, sandwich = (np.mean(covered[m], axis=0) for m in ("model", "sandwich"))
+    assert model.min() < 0.85
+    assert sandwich.min() >= 0.92
+
+
+def test_sandwich_covariance_input():
+    xy = np.array([[x, y] for x in range(3) for y in range(3)], float) * 30 + [60, -30]
+    pq = xy * [2.0, -1.5] + [300, 400]
+    with pytest.raises(InputError, match="covariance must be one of"):
+        fit_points(xy, pq, covariance="robust")
+    with pytest.raises(InputError, match="not both"):
+        fit_points(xy, pq, sigma_px=0.3, sigma_floor=0.1, covariance="sandwich")
+    # Four points leave no scatter to measure: the model's covariance.
+    four = fit_points(xy[[0, 2, 6, 8]], pq[[0, 2, 6, 8]], sigma_px=0.3, covariance="sandwich")
+    model = fit_points(xy[[0, 2, 6, 8]], pq[[0, 2, 6, 8]], sigma_px=0.3)
+    np.testing.assert_allclose(four.covariance, model.covariance)
+    assert four.covariance_method == "model"

@@ -86,6 +86,21 @@ def test_per_point_sigmas_from_the_file(tmp_path, capsys, grid):
     assert status == 2 and "per-point sigma_px" in err
 
 
+def test_sandwich_covariance_from_the_command_line(tmp_path, capsys, grid):
+    H, xy, pq = grid
+    rng = np.random.default_rng(3)
+    path = write_points(tmp_path / "points.csv", xy, pq + rng.normal(0, 0.3, pq.shape))
+    status, out, _ = run(capsys, "fit-points", path, "--sigma-px", "0.3", "--json")
+    model = json.loads(out)
+    status, out, _ = run(capsys, "fit-points", path, "--sigma-px", "0.3", "--covariance", "sandwich", "--json")
+    sandwich = json.loads(out)
+    assert status == 0 and model["covariance_method"] == "model" and sandwich["covariance_method"] == "sandwich"
+    assert model["coefficients"] == sandwich["coefficients"]
+    assert all(s >= m * (1 - 1e-9) for m, s in zip(model["std"].values(), sandwich["std"].values()))
+    status, out, _ = run(capsys, "fit-points", path, "--sigma-px", "0.3", "--covariance", "sandwich")
+    assert status == 0 and "raised where the residuals scatter more" in out
+
+
 def test_four_points_without_noise_have_no_covariance(tmp_path, capsys, grid):
     H, xy, pq = grid
     quad = [0, 5, len(xy) - 6, len(xy) - 1]

@@ -405,6 +405,10 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
     The corners are weighted by their covariances from the detector, scaled by a factor
     estimated from the residuals: the covariance of the map then reflects how well the
     corners really fit (lens distortion, a warped floor), not only the detector's view.
+    It is the sandwich-bounded one (``fit_points(..., covariance="sandwich")``): where
+    the corners that carry the map's weight scatter more than their stated covariances
+    say (parquet's grain, far corners), the map's covariance grows there
+    (docs/calibrate.md, "Measured end to end").
     With a fitted lens term, the map's covariance is the undistorted photo's, given the
     term; :meth:`Calibration.floor_covariance` adds the term's own uncertainty.
     """
@@ -458,7 +462,7 @@ def _calibrate(image, grid, loss, rng, say, source, intrinsics, lens_fitted=Fals
     floor_xy = corners.floor_xy(grid.value)
     say(f"fitting the map to {len(corners)} corners")
     fit = fit_points(floor_xy, corners.image_pq, sigma_px=corners.covariance, loss=loss,
-                     estimate_scale=True, rng=rng)
+                     estimate_scale=True, covariance="sandwich", rng=rng)
     inliers = np.flatnonzero(fit.inliers)
     four = inliers[well_spread_four(corners.image_pq[inliers])]
     exact = four_point_map(floor_xy[four], corners.image_pq[four])

@@ -56,6 +56,9 @@ def _chi2_2dof(probability: float) -> float:
 #: Losses, applied to each point's squared normalized residual z (chi-square with 2
 #: degrees of freedom for a correct model): see :func:`fit_points`.
 LOSSES = ("linear", "huber", "cauchy")
+#: How a fit's covariance is made (:func:`fit_points`): from the stated noise alone, or
+#: never less than what the residuals' own scatter shows.
+COVARIANCES = ("model", "sandwich")
 
 #: Loss constants, in units of the noise scale: the radial Huber and Cauchy losses with
 #: these keep 95% of the least-squares efficiency on 2-D Gaussian residuals
@@ -1418,6 +1421,8 @@ class FitResult(_PropagatesCovariance):
     scale_estimated : bool
         Whether `noise_scale` was estimated from the residuals.
     convergence : Convergence
+    covariance_method : {"model", "sandwich"}
+        How `covariance` was made (:func:`fit_points`' `covariance`).
 
     The residuals, the fitted points and ``std`` are computed when first asked for.
     """
@@ -1438,6 +1443,7 @@ class FitResult(_PropagatesCovariance):
     _T_image: np.ndarray = field(repr=False)
     _front_n: float = field(repr=False)
     _X_n: np.ndarray | None = field(repr=False)
+    covariance_method: str = "model"
 
     def __post_init__(self):
         for name in ("covariance", "chi2", "inliers", "_theta_n", "_cov_n", "_T_floor", "_T_image"):
@@ -1607,7 +1613,7 @@ def _profile_floor_points(theta: np.ndarray, problem: _Problem, k: int, iteratio
 
 
 def fit_points(floor_xy, image_pq, *, sigma_px=None, sigma_floor=None, loss: str = "linear",
-               estimate_scale: bool | None = None, rng=0) -> FitResult:
+               estimate_scale: bool | None = None, covariance: str = "model", rng=0) -> FitResult:
     """Fit the map to N >= 4 pairs of floor points and pixels, with its covariance.
 
     Parameters
@@ -1633,6 +1639,12 @@ def fit_points(floor_xy, image_pq, *, sigma_px=None, sigma_floor=None, loss: str
     estimate_scale : bool, optional
         Multiply the stated noise by a factor estimated from the residuals. Default:
         only when no noise is stated (the pixels then share an unknown sigma).
+    covariance : {"model", "sandwich"}
+        "model": the stated noise's (times the estimated scale). "sandwich": never less
+        than that, and more in the directions where the residuals scatter more than the
+        stated noise says (see Notes); for corners whose errors the stated covariances
+        do not fully describe (a detector's). Noise on the pixels or on the floor
+        points, not both.
     rng : numpy.random.Generator or int, optional
         Seed of the robust initialization's sampling (default 0: reproducible).
 
@@ -1664,6 +1676,16 @@ def fit_points(floor_xy, image_pq, *, sigma_px=None, sigma_floor=None, loss: str
     efficiency (0.95): the M-estimator's asymptotic covariance when the outliers carry no
     information.
 
+    The sandwich (Huber-White) covariance ``M^-1 B M^-1`` (M the information of the
+    (inlier) points at noise scale 1, ``B = sum_i s_i s_i^T`` their scores
+    ``s_i = J_i^T r_i`` with r_i the residual whitened by the stated noise, times
+    2N/(2N - 8)) is consistent whatever the points' true covariances, but noisy with a
+    few dozen points: ``covariance="sandwich"`` takes, in the model covariance's own
+    metric, the larger of the two along each principal direction of their ratio. When
+    the stated covariances are honest it is the model's to within the sandwich's noise;
+    when some points' errors exceed what is stated where they carry weight (far corners,
+    a textured floor), it grows there and the residuals say so.
+
     Raises
     ------
     InputError
@@ -1686,17 +1708,22 @@ def fit_points(floor_xy, image_pq, *, sigma_px=None, sigma_floor=None, loss: str
     (2, 2)
     """
     corr = Correspondences.from_sigmas(floor_xy, image_pq, sigma_px, sigma_floor)
-    return fit_map(corr, loss=loss, estimate_scale=estimate_scale, rng=rng)
+    return fit_map(corr, loss=loss, estimate_scale=estimate_scale, covariance=covariance, rng=rng)
 
 
 def fit_map(correspondences: Correspondences, *, loss: str = "linear",
-            estimate_scale: bool | None = None, rng=0) -> FitResult:
+            estimate_scale: bool | None = None, covariance: str = "model", rng=0) -> FitResult:
     """:func:`fit_points` for ready-made :class:`~floorcal.correspondences.Correspondences`."""
     if not isinstance(correspondences, Correspondences):
         raise InputError(f"correspondences must be a Correspondences, got {type(correspondences).__name__}")
     if loss not in LOSSES:
         raise InputError(f"loss must be one of {', '.join(LOSSES)}, got {loss!r}")
+    if covariance not in COVARIANCES:
+        raise InputError(f"covariance must be one of {', '.join(COVARIANCES)}, got {covariance!r}")
     corr = correspondences
+    if covariance == "sandwich" and corr.cov_px is not None and corr.cov_floor is not None:
+        raise InputError("covariance='sandwich' takes noise on the pixels or on the floor points, "
+                         "not both: use covariance='model'")
     stated = corr.cov_px is not None or corr.cov_floor is not None
     estimate = (not stated) if estimate_scale is None else bool(estimate_scale)
     n = corr.n
@@ -1737,10 +1764,10 @@ def fit_map(correspondences: Correspondences, *, loss: str = "linear",
             break
     if estimate and not robust:
         scale2 = state.cost / (2 * n - 8) if n > 4 else math.nan  # the cost is sum(z)
-    return _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
+    return _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust, covariance)
 
 
-def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust) -> FitResult:
+def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust, method) -> FitResult:
     """Assemble the FitResult. The solver's z are in units of `solver_scale2`; the
     result's are in units of the final noise scale^2 `scale2`."""
     n = corr.n
@@ -1758,6 +1785,9 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
         _refuse_points_behind(in_front)
     inliers = z <= OUTLIER_CHI2 if every else (z <= OUTLIER_CHI2) & in_front
     information, factor = _information(problem, state, inliers, loss, solver_scale2, scale2, robust)
+    if method == "sandwich":
+        used = inliers if robust else np.ones(n, bool)
+        information, factor = _sandwich_bounded(state, used, loss, information, factor)
     *propagated, theta_f = _propagate(problem, information, factor, state.theta, not problem.forward)
     if not propagated[-1] < _MAX_CONDITION:
         raise DegenerateGeometryError(_UNDETERMINED)
@@ -1765,11 +1795,11 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust)
                               math.sqrt(state.gradient @ state.gradient) * 2.0 * rescale,
                               max(float(state.decrease), 0.0) * rescale, robust)
     return _assemble(corr, problem, theta_f, propagated, z, inliers, front_n, X_n, loss, scale2, estimate,
-                     convergence)
+                     convergence, method)
 
 
 def _assemble(corr, problem, theta_n, propagated, chi2, inliers, front_n, X_n, loss, scale2, estimate,
-              convergence) -> FitResult:
+              convergence, method="model") -> FitResult:
     """The FitResult of normalized floor -> image parameters and their propagation."""
     cov_n, theta, covariance, h22, _ = propagated
     # Normalized depths are h22 times the paper's depths a*x + b*y + 1.
@@ -1781,6 +1811,7 @@ def _assemble(corr, problem, theta_n, propagated, chi2, inliers, front_n, X_n, l
         scale_estimated=estimate, convergence=convergence,
         _theta_n=theta_n, _cov_n=cov_n, _T_floor=problem.T_floor,
         _T_image=problem.T_image, _front_n=front_n, _X_n=X_n if problem.model == "both" else None,
+        covariance_method=method,
     )
 
 
@@ -1823,6 +1854,29 @@ def _information(problem, state, inliers, loss, solver_scale2, scale2, robust):
         return information, scale2 / _EFFICIENCY[loss]
     information = state.information if solver_scale2 == 1.0 else state.information * solver_scale2
     return information, scale2
+
+
+def _sandwich_bounded(state, used, loss, information, factor):
+    """The information (and factor 1) of the larger, direction by direction, of the model
+    covariance ``factor * information^-1`` and the points' sandwich (fit_points, Notes).
+
+    `used` (N,) bool: the points the information sums. In the model's whitening K
+    (``information / factor = K K^T``) the sandwich is S = K^T C_s K, whose eigenvalues
+    are its variances over the model's along its principal directions; those under 1
+    are raised to 1."""
+    Jr = state.pieces[0][: len(used)][used]  # (the pieces are padded)
+    J, r = Jr[..., :8], Jr[..., 8]
+    m = 2 * len(J)
+    if m <= 8:  # no redundant pair: no scatter to measure
+        return information, factor
+    score = np.einsum("nka,nk->na", J, r)
+    B = (score.T @ score) * (m / (m - 8))
+    M_inv = np.linalg.inv(information)
+    C_s = M_inv @ B @ M_inv / _EFFICIENCY[loss]
+    K = np.linalg.cholesky(information / factor)
+    ratio, V = np.linalg.eigh(K.T @ C_s @ K)
+    KV = K @ V
+    return (KV / np.maximum(ratio, 1.0)) @ KV.T, 1.0
 
 
 # -- four points: the exact map -------------------------------------------------------

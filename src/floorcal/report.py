@@ -78,7 +78,7 @@ def _finite_or_none(value):
 def fit_summary(fit, unit: str) -> dict:
     """JSON-ready summary of a least-squares fit (floorcal.fit.FitResult): the map's
     summary, the 8x8 covariance and standard deviations (None where undetermined), the
-    residuals, inliers, noise model and convergence."""
+    residuals, inliers, noise model, how the covariance was made, and convergence."""
     convergence = fit.convergence
     return {
         **map_summary(fit.map, unit),
@@ -92,6 +92,7 @@ def fit_summary(fit, unit: str) -> dict:
         "loss": fit.loss,
         "noise_scale": _finite_or_none(fit.noise_scale),
         "scale_estimated": fit.scale_estimated,
+        "covariance_method": fit.covariance_method,
         "convergence": {
             "iterations": convergence.iterations,
             "cost": convergence.cost,

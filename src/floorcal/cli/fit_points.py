@@ -46,6 +46,10 @@ def add_parser(subparsers) -> None:
                         "a robust start (default: linear)")
     parser.add_argument("--estimate-scale", action="store_true",
                         help="scale the stated noise by a factor estimated from the residuals")
+    parser.add_argument("--covariance", default="model", choices=("model", "sandwich"),
+                        help="model: the covariance of the stated noise; sandwich: never less, "
+                        "and more where the residuals scatter more than stated (for detected "
+                        "corners; pixel or floor noise, not both) (default: model)")
     parser.add_argument("--unit", default="cm", help="floor unit of x, y (default: cm)")
     parser.add_argument("--frame", metavar="PxQ",
                         help="frame width x height in px, for the uncertainty field (default: "
@@ -78,7 +82,7 @@ def run(args) -> int:
     unit = check_unit(args.unit)
     corr = load_correspondences(args)
     fit = fit_map(corr, loss=args.loss, estimate_scale=True if args.estimate_scale else None,
-                  rng=args.seed)
+                  covariance=args.covariance, rng=args.seed)
     frame = frame_of(args, corr.image_pq)
     out = prepare_out_dir(args.out, [FIGURE], args.force)
 
@@ -103,6 +107,8 @@ def run(args) -> int:
         what = "pixel noise" if corr.cov_px is None and corr.cov_floor is None else "noise scale factor"
         scale = "n/a (no redundant points)" if math.isnan(fit.noise_scale) else f"{fit.noise_scale:.4g}"
         print(f"  {what} estimated from the residuals: {scale}" + (" px" if what == "pixel noise" and not math.isnan(fit.noise_scale) else ""))
+    if fit.covariance_method == "sandwich":
+        print("  covariance: the model's, raised where the residuals scatter more (sandwich)")
     print(f"  inliers: {fit.n_inliers} of {corr.n}; rms reprojection residual of the inliers "
           f"{fit.rms_residual_px:.4g} px")
     if fit.n_inliers < corr.n:
