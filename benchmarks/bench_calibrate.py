@@ -27,7 +27,9 @@ robust fit, cross-validation) is run on the image alone and compared with the tr
   true errors (the yardstick of earlier versions: it ignores that far corners are less
   certain than near ones, and that the fit knows it);
 - the coverage of the reported 95% radius: how often the true floor point lies within
-  the calibration's stated 95% error radius at those pixels, over all photos;
+  the calibration's stated 95% error radius at those pixels, over all photos; and what
+  its sandwich-bounded covariance costs: that radius over the one of the model
+  covariance (fit_points(..., covariance="model")), median over pixels and photos;
 - the time of detection + fit, and of the whole job (with cross-validation), on the
   first photo.
 
@@ -50,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from floorcal import CornerDetectionError, calibrate_image, cramer_rao_bound, detect_grid, fit_points
+from floorcal.fit import error_ellipse
 from floorcal.synthetic import render, scene_suite
 
 RESULTS = Path(__file__).with_name("results") / "bench_calibrate.json"
@@ -135,8 +138,13 @@ def photograph(truth, corners, calibration, pq, xy_true):
     true_ij = np.rint((corners.floor_xy(truth.spacing) @ A[:2, :2].T + A[:2, 2]) / truth.spacing).astype(int)
     e = corners.image_pq - true_pq
     mahalanobis2 = np.einsum("na,nab,nb->n", e, np.linalg.inv(corners.covariance), e)
+    # What the sandwich-bounded covariance costs: its 95% radius over the model's.
+    model = fit_points(corners.floor_xy(truth.spacing), corners.image_pq, sigma_px=corners.covariance,
+                       loss="cauchy", estimate_scale=True)
+    radius_ratio = (error_ellipse(calibration.fit.floor_covariance(pq), 0.95)[0]
+                    / error_ellipse(model.floor_covariance(pq), 0.95)[0])
     return {"error": error, "covered": error <= stated, "ij": true_ij, "pixel_error": e,
-            "covariance": corners.covariance, "mahalanobis2": mahalanobis2}
+            "covariance": corners.covariance, "mahalanobis2": mahalanobis2, "radius_ratio": radius_ratio}
 
 
 def run_scene(name, kwargs, realizations, simulations):
@@ -204,6 +212,7 @@ def run_scene(name, kwargs, realizations, simulations):
         "chance95": chance95(truth, keep_xy, covariance, np.array([np.mean(stated[ij], axis=0) for ij in keep]),
                              pq, xy_true, bound, simulations, seed=int(kwargs["seed"])),
         "covered": float(np.mean(np.concatenate([one["covered"] for one in photos]))),
+        "radius_over_model": float(np.median(np.concatenate([one["radius_ratio"] for one in photos]))),
         "pixels": int(len(pq)),
         "unit": truth.unit,
     })
@@ -265,6 +274,9 @@ def main(argv=None) -> int:
         "wrong_index_photos": sum(r.get("wrong_index_photos", 0) for r in done),
         "refused_photos": sum(r.get("refused_photos", 0) for r in done),
         "coverage_95": float(np.mean([r["covered"] for r in done])),
+        # The stated 95% radius (sandwich-bounded) over the model covariance's, median over
+        # the scenes of their medians over pixels and photos.
+        "radius_over_model_median": float(np.median([r["radius_over_model"] for r in done])),
         "median_time_detect_fit_s": float(np.median([r["time_detect_fit_s"] for r in done])),
         "median_time_job_s": float(np.median([r["time_job_s"] for r in done])),
     }
