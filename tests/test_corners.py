@@ -279,6 +279,23 @@ def test_faint_far_lines_are_fitted_on_longer_arms():
     assert np.max(s["errors_px"]) <= 1.0
 
 
+def test_an_arm_under_a_rug_is_left_out_on_all_its_samples():
+    # Seed 2's 16-tiles-moderate: a rug's border passes 0.6 px from corner (-2, 1) and
+    # covers two of its arms. The Tukey weights left the arm under it only the samples
+    # that happened to fit (40 times worse than the clean arm on all of them), it was
+    # kept, and the corner was 0.76 px off (RMS 0.193 px over 16 corners); judged on
+    # all its samples it is left out: 0.47 px (RMS 0.122 px).
+    from floorcal.synthetic import scene_suite
+
+    r = render(**dict(scene_suite(60, seed=2))["16-tiles-moderate"])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0
+    assert s["found"] >= 0.8
+    assert s["rms_px"] <= 0.15
+    assert np.max(s["errors_px"]) <= 0.6
+
+
 @pytest.mark.parametrize("seed, min_found", [(1, 0.65), (2, 0.6)])
 def test_a_seed_of_eight_grows_where_no_seed_has_nine(seed, min_found):
     # 20-tiles-hard of the held-out suites: a table over the near cells, far lines

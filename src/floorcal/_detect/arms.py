@@ -236,6 +236,13 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
                 # (The samples are laid out arm by arm: (m, K) is (m, 4 arms, T*P).)
                 vals, ea, wa = (v.reshape(m, 4, -1) for v in (value, e, w))
                 var_a = vals.var(axis=2) + (2.0 * noise_l) ** 2
+                if foreign_edges:
+                    # The final refinement judges each arm on all its samples in the
+                    # frame: the Tukey weights leave an arm under a rug or a table only
+                    # the few samples that happen to fit, and it then fits as well as
+                    # the clean arm (seed 2's 16-tiles-moderate: an arm 40 times worse
+                    # on all its samples, kept, the corner 0.76 px off).
+                    wa = inside.reshape(m, 4, -1).astype(float)
                 fit_a = (wa * ea**2).sum(axis=2) / np.maximum(wa.sum(axis=2), 1e-12) / var_a
                 # (Both lines at once: arms a = 0, 2 against b = 1, 3.)
                 fa, fb = fit_a[:, 0::2], fit_a[:, 1::2]
