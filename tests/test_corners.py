@@ -312,6 +312,26 @@ def test_a_seed_of_eight_grows_where_no_seed_has_nine(seed, min_found):
     assert corners.diagnostics["seeds"][-1].endswith("eight of nine")
 
 
+@pytest.mark.parametrize("photo", [1, 2])
+def test_a_parquet_seed_of_eight_on_the_grain_grows_where_no_seed_has_nine(photo):
+    # Seed 0's 17-parquet-moderate, re-noised (bench_calibrate's second and third
+    # photos): the right hypothesis of the orientation lines (nodes within 0.06 cell of
+    # the truth) has, at every seed centre, one to five far nodes under the contrast
+    # (3 noise sigmas of it, not 4) or the crossing test; refused while a point-model
+    # seed needed nine (0.88 and 0.92 of the visible corners found from eight).
+    from floorcal.synthetic import scene_suite
+
+    kwargs = dict(scene_suite(60, seed=0))["17-parquet-moderate"]
+    truth = render(**kwargs)
+    image = render(**kwargs, noise_seed=1000 * kwargs["seed"] + photo).image
+    corners = detect_grid(image)
+    s = bench.score(corners.grid_ij, corners.image_pq, truth)
+    assert corners.kind == "parquet"
+    assert s["wrong"] == 0
+    assert s["found"] >= 0.8
+    assert corners.diagnostics["seeds"][-1].endswith("orientation point, eight of nine")
+
+
 @pytest.mark.parametrize("scene, photo, min_found", [
     # The lattice grown on the grain stopped at a change of light (146 corners, 0.261 of
     # the visible found); grown again from its seed on the gray image's block corners,

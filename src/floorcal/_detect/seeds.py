@@ -298,10 +298,12 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     last three for the point model; the arms models test each line at each corner).
     With `one_may_fail` (a lattice that line families already support), the ninth may
     also be a faint corner: every test passed but the contrast over the noise, which
-    reaches _FAINT_SNR of settings.min_snr. Given `eight` (a list), a seed of grout
-    crossings (an arms model) with `one_may_fail` whose ninth node fails some other test,
-    and which passes every test after that, is appended to it (without the ninth), and
-    None is returned: a last resort (_find_lattice) where no seed has nine. Given
+    reaches _FAINT_SNR of settings.min_snr. Given `eight` (a list), a seed with
+    `one_may_fail` whose ninth node fails some other test, and which passes every test
+    after that, is appended to it (without the ninth), and None is returned: a last
+    resort (_find_lattice) where no seed has nine (grout crossings; and parquet's block
+    corners on the grain, the point model, whose far nodes in a noisy photo fall under
+    the contrast: seed 0's 17-parquet-moderate). Given
     `stopped` (a list), True is appended to it when the refinement stops at its coarsest
     level for want of _SEED_COARSE_MIN nodes.
     """
@@ -358,7 +360,7 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     if ok2.sum() < 8:
         return None
     nine = ok2.all() or (ref2.valid[~ok2] < settings.min_valid).all() or faint[~ok2].all()
-    if not nine and (eight is None or not one_may_fail or feat.model == "point"):
+    if not nine and (eight is None or not one_may_fail):
         return None
     ij9, pq9 = _SEED_IJ[ok2], ref2.pq[ok2]
     H = _fit_homography(ij9, pq9)
