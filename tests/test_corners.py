@@ -319,16 +319,7 @@ def test_a_parquet_seed_of_eight_on_the_grain_grows_where_no_seed_has_nine(photo
     # the truth) has, at every seed centre, one to five far nodes under the contrast
     # (3 noise sigmas of it, not 4) or the crossing test; refused while a point-model
     # seed needed nine (0.88 and 0.92 of the visible corners found from eight).
-    from floorcal.synthetic import scene_suite
-
-    kwargs = dict(scene_suite(60, seed=0))["17-parquet-moderate"]
-    truth = render(**kwargs)
-    image = render(**kwargs, noise_seed=1000 * kwargs["seed"] + photo).image
-    corners = detect_grid(image)
-    s = bench.score(corners.grid_ij, corners.image_pq, truth)
-    assert corners.kind == "parquet"
-    assert s["wrong"] == 0
-    assert s["found"] >= 0.8
+    corners = _parquet_photo_found(0, "17-parquet-moderate", photo, 0.8)
     assert corners.diagnostics["seeds"][-1].endswith("orientation point, eight of nine")
 
 
@@ -346,9 +337,16 @@ def test_a_parquet_seed_of_eight_on_the_grain_grows_where_no_seed_has_nine(photo
 def test_parquet_photos_that_once_failed(scene, photo, min_found):
     # Other photos of held-out scenes (seed 2), with the noise bench_calibrate gives its
     # second and fourth photos.
+    _parquet_photo_found(2, scene, photo, min_found)
+
+
+def _parquet_photo_found(suite, scene, photo, min_found):
+    """The corners of a re-noised photo of a parquet scene of the suite of seed `suite`
+    (photo r has bench_calibrate's noise seed 1000 seed + r), asserted parquet, with no
+    wrong index and at least `min_found` of the visible corners found."""
     from floorcal.synthetic import scene_suite
 
-    kwargs = dict(scene_suite(60, seed=2))[scene]
+    kwargs = dict(scene_suite(60, seed=suite))[scene]
     truth = render(**kwargs)
     image = render(**kwargs, noise_seed=1000 * kwargs["seed"] + photo).image
     corners = detect_grid(image)
@@ -356,6 +354,7 @@ def test_parquet_photos_that_once_failed(scene, photo, min_found):
     assert corners.kind == "parquet"
     assert s["wrong"] == 0
     assert s["found"] >= min_found
+    return corners
 
 
 # Tile corners within this of the exact image of their lattice point (px): the row at
