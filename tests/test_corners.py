@@ -378,26 +378,6 @@ def test_parquet_corners_on_their_block_edges(suite):
 MAHALANOBIS2_MEDIAN_RANGE = (1.39 / 4.0, 1.39 * 3.0)
 
 
-def test_long_block_edges_are_fitted_on_more_rows(suite):
-    # The block-edge fit alone, on the true lattice of a moderate render (cells of
-    # 40-60 px): with 12 rows per arm 0.382 px RMS, with a row every 2 px 0.177; the
-    # covariance stays honest (median squared Mahalanobis distance 0.85 -> 0.96).
-    from floorcal._detect.image import _load_gray, _noise_sigma, _Pyramid
-    from floorcal._detect.parquet import _EDGE_MAX_ROWS, _EDGE_ROWS, _edge_corners, _edge_rows
-
-    assert list(_edge_rows(np.array([10.0, 30.0, 41.0, 200.0, np.nan]))) == [
-        _EDGE_ROWS, 15, 20, _EDGE_MAX_ROWS, _EDGE_ROWS]
-    r = render(**suite["17-parquet-moderate"])
-    gray = _load_gray(r.image)[0]
-    H = r.floor_map.as_matrix() @ np.diag([r.spacing, r.spacing, 1.0])
-    pq, cov, ok = _edge_corners(_Pyramid(gray, _noise_sigma(gray)), H, r.corners_ij[r.visible].astype(float), 0)
-    error = pq - r.corners_pq[r.visible]
-    assert ok.mean() >= 0.9
-    assert np.sqrt(np.mean((error[ok] ** 2).sum(axis=1))) <= 0.25
-    m2 = np.einsum("na,nab,nb->n", error[ok], np.linalg.inv(cov[ok]), error[ok])
-    assert MAHALANOBIS2_MEDIAN_RANGE[0] <= np.median(m2) <= MAHALANOBIS2_MEDIAN_RANGE[1]
-
-
 def _lattice_image(size):
     """The nodes ij (size^2, 2) of a size x size lattice and their exact pixels (px) under a
     fixed homography."""

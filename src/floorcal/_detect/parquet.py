@@ -24,14 +24,6 @@ _EDGE_ACROSS_PX = 2.0
 _EDGE_SAMPLE_PX = 0.5
 _EDGE_ROWS = 12
 _EDGE_GAP_PX = 3.0
-# On long arms, more rows: one per _EDGE_ROW_STEP_PX of the arm (level px), up to
-# _EDGE_MAX_ROWS. 12 rows on cells of 30-60 px lie 2-5 px apart, and the samples
-# (bilinear, each row touching a band 2 px wide) left a third to a half of the strip's
-# pixels out. Not closer than 2 px: the rows' noise would correlate (neighbouring
-# pixels' too, by 0.3-0.45 in the moderate renders' JPEG), and the covariance, which
-# takes the samples as independent, would claim more than the pixels hold.
-_EDGE_ROW_STEP_PX = 2.0
-_EDGE_MAX_ROWS = 24
 _EDGE_ITERATIONS = 5
 # Starting blur of a step (Gaussian sigma, level px) and the range it may take.
 _EDGE_BLUR_PX = 0.7
@@ -82,11 +74,9 @@ def _edge_lines(image: np.ndarray, H: np.ndarray, x: np.ndarray, family: int, no
     tan = J[:, :, other] / np.maximum(step, 1e-12)[:, None]
     nrm = np.stack([-tan[:, 1], tan[:, 0]], axis=1)
     gap = np.minimum(_EDGE_GAP_PX / np.maximum(step, 1e-12), 0.3)
-    rows = _edge_rows(step * (1.0 - 2.0 * gap))
-    frac = np.minimum((np.arange(rows.max(initial=_EDGE_ROWS)) + 0.5) / rows[:, None], 1.0)
-    t = gap[:, None] + (1.0 - 2.0 * gap[:, None]) * frac
+    frac = (np.arange(_EDGE_ROWS) + 0.5) / _EDGE_ROWS
+    t = gap[:, None] + (1.0 - 2.0 * gap[:, None]) * frac[None, :]
     t = np.concatenate([t, -t], axis=1)  # (n, T) cells, both arms
-    used = np.concatenate([frac < 1.0] * 2, axis=1)  # each corner's own rows
     T = t.shape[1]
     pts = np.repeat(x[:, None, :], T, axis=1)
     pts[..., other] += t
@@ -98,7 +88,7 @@ def _edge_lines(image: np.ndarray, H: np.ndarray, x: np.ndarray, family: int, no
     S = base[:, :, None, :] + u[None, None, :, None] * nrm[:, None, None, :]  # (n, T, U, 2)
     hgt, wid = image.shape[:2]
     inside = ((S[..., 0] >= 0) & (S[..., 0] <= wid - 1)
-              & (S[..., 1] >= 0) & (S[..., 1] <= hgt - 1)).all(axis=2) & used  # whole rows
+              & (S[..., 1] >= 0) & (S[..., 1] <= hgt - 1)).all(axis=2)  # whole rows
     values = _sample(image, S)[..., 0].astype(float)  # (n, T, U)
     w0 = np.broadcast_to(inside[..., None], values.shape).astype(float)
     w = w0
@@ -166,18 +156,11 @@ def _edge_lines(image: np.ndarray, H: np.ndarray, x: np.ndarray, family: int, no
     finite = np.isfinite(theta).all(axis=1) & np.isfinite(Sm).all(axis=(1, 2))
     smallest = np.zeros(n)
     smallest[finite] = np.linalg.eigvalsh(Sm[finite, :3, :3])[:, 0]
-    ok = (finite & (inside.sum(axis=1) >= _EDGE_MIN_ROWS * used.sum(axis=1)) & (np.abs(theta[:, 0]) <= _EDGE_MAX_SHIFT_PX)
+    ok = (finite & (inside.mean(axis=1) >= _EDGE_MIN_ROWS) & (np.abs(theta[:, 0]) <= _EDGE_MAX_SHIFT_PX)
           & (smallest > 0))
     return {"d": theta[:, 0], "k": theta[:, 1], "delta": theta[:, 2], "blur": theta[:, 3],
             "cov": Sinv[:, :2, :2] * var[:, None, None], "var_delta": Sinv[:, 2, 2] * var,
             "normal": nrm, "tangent": tan, "corner": c0, "ok": ok}
-
-
-def _edge_rows(arm_px: np.ndarray) -> np.ndarray:
-    """Rows per arm for arms `arm_px` (N,) long (level px, gaps excluded): one per
-    _EDGE_ROW_STEP_PX, at least _EDGE_ROWS and at most _EDGE_MAX_ROWS."""
-    rows = np.floor(np.nan_to_num(arm_px, nan=0.0) / _EDGE_ROW_STEP_PX)
-    return np.clip(rows, _EDGE_ROWS, _EDGE_MAX_ROWS).astype(int)
 
 
 def _edge_corners(pyr: _Pyramid, H: np.ndarray, x: np.ndarray,
