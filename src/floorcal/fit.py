@@ -1871,10 +1871,13 @@ def _sandwich_bounded(state, used, loss, information, factor):
         return information, factor
     score = np.einsum("nka,nk->na", J, r)
     B = (score.T @ score) * (m / (m - 8))
-    M_inv = np.linalg.inv(information)
-    C_s = M_inv @ B @ M_inv / _EFFICIENCY[loss]
-    K = np.linalg.cholesky(information / factor)
-    ratio, V = np.linalg.eigh(K.T @ C_s @ K)
+    try:
+        M_inv = np.linalg.inv(information)
+        C_s = M_inv @ B @ M_inv / _EFFICIENCY[loss]
+        K = np.linalg.cholesky(information / factor)
+        ratio, V = np.linalg.eigh(K.T @ C_s @ K)
+    except np.linalg.LinAlgError:  # undetermined: the caller's condition test says so
+        return information, factor
     KV = K @ V
     return (KV / np.maximum(ratio, 1.0)) @ KV.T, 1.0
 
