@@ -262,17 +262,22 @@ def test_held_out_scenes_that_once_failed(seed, scene, min_found):
     assert s["found"] >= min_found
 
 
+def _suite_scene_score(seed: int, name: str) -> dict:
+    """bench_detect's score of detect_grid on one scene of the suite of `seed`."""
+    from floorcal.synthetic import scene_suite
+
+    r = render(**dict(scene_suite(60, seed=seed))[name])
+    corners = detect_grid(r.image)
+    return bench.score(corners.grid_ij, corners.image_pq, r)
+
+
 def test_faint_far_lines_are_fitted_on_longer_arms():
     # Seed 2's 24-tiles-easy: the far rows' grout lines, thin at a grazing angle, show
     # 1.1-2.5 times the tiles' texture on a corner's own arms (half a cell each), and
     # growth turned 22 of their corners down (0.763 found, RMS 0.130 px); on arms
     # through the neighbouring corners they show, and fit there within 0.01-0.3 px
     # where their own arms put them up to 1.6 px off (0.931 found, RMS 0.142 px).
-    from floorcal.synthetic import scene_suite
-
-    r = render(**dict(scene_suite(60, seed=2))["24-tiles-easy"])
-    corners = detect_grid(r.image)
-    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    s = _suite_scene_score(2, "24-tiles-easy")
     assert s["wrong"] == 0
     assert s["found"] >= 0.9
     assert s["rms_px"] <= 0.16
@@ -285,11 +290,7 @@ def test_an_arm_under_a_rug_is_left_out_on_all_its_samples():
     # that happened to fit (40 times worse than the clean arm on all of them), it was
     # kept, and the corner was 0.76 px off (RMS 0.193 px over 16 corners); judged on
     # all its samples it is left out: 0.47 px (RMS 0.122 px).
-    from floorcal.synthetic import scene_suite
-
-    r = render(**dict(scene_suite(60, seed=2))["16-tiles-moderate"])
-    corners = detect_grid(r.image)
-    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    s = _suite_scene_score(2, "16-tiles-moderate")
     assert s["wrong"] == 0
     assert s["found"] >= 0.8
     assert s["rms_px"] <= 0.15
