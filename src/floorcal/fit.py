@@ -1799,7 +1799,7 @@ def _result(corr, problem, state, loss, solver_scale2, scale2, estimate, robust,
 
 
 def _assemble(corr, problem, theta_n, propagated, chi2, inliers, front_n, X_n, loss, scale2, estimate,
-              convergence, method="model") -> FitResult:
+              convergence, method) -> FitResult:
     """The FitResult of normalized floor -> image parameters and their propagation."""
     cov_n, theta, covariance, h22, _ = propagated
     # Normalized depths are h22 times the paper's depths a*x + b*y + 1.
