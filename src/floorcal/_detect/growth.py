@@ -158,8 +158,11 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         acc_ij, acc_pq = grid.accepted()
         H = _fit_lattice(acc_ij, acc_pq)
         front = grid.frontier()
-        if len(front) == 0:
-            break
+        leap = len(front) == 0
+        if leap:
+            front = _leap_frontier(grid)
+            if len(front) == 0:
+                break
         sign = np.sign(np.median(acc_ij @ H[2, :2] + H[2, 2]))
         infront = sign * (front @ H[2, :2] + H[2, 2]) > 0
         pred = _apply(H, front) + grid.correction(H, front)
@@ -177,6 +180,8 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         x0 = _to_lattice(H, pred)
         # Prediction uncertainty: twice the recent moves, and at least 3 % of a cell.
         uncertainty = np.maximum(2.0 * float(np.sqrt(np.mean(np.square(moves)))), 0.03 * _cell_px(J[inside]))
+        if leap:
+            uncertainty = _LEAP_UNCERTAINTY_CELLS * _cell_px(J[inside])
         faint_found = np.zeros((0, 2), int)
         ref = _refine_fine(feat, H, x0, uncertainty_px=uncertainty, polarity=polarity,
                            final_level=max(settings.growth_level, _final_level(feat)), presence=False)
@@ -184,7 +189,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         # contrasted (within a factor), as alike the template (within a margin).
         local = replace(settings, max_asymmetry=float(np.clip(
             settings.asymmetry_factor * np.median(asymmetries), settings.min_asymmetry_bound,
-            settings.max_asymmetry)), max_shift_cells=settings.max_growth_shift_cells)
+            settings.max_asymmetry)), max_shift_cells=_LEAP_MAX_SHIFT_CELLS if leap else settings.max_growth_shift_cells)
         if feat.model != "point":
             # The arms models' test of the lines' presence last, on the nodes that pass
             # the others only (a fifth of the refinement's cost; a frontier has many
@@ -235,6 +240,25 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             moves = list(np.linalg.norm(ref.pq[ok] - pred[ok], axis=1)[:200]) + moves[:200]
     grid.x_corners = x_corners
     return grid, rounds
+
+
+# Growth's frontier exhausted, it goes on from the unseen nodes one step beyond the
+# nodes it turned down (_leap_frontier), with the same tests and this move bound (cells).
+_LEAP_MAX_SHIFT_CELLS = 0.05
+_LEAP_UNCERTAINTY_CELLS = 0.03
+
+
+def _leap_frontier(grid: _Grid) -> np.ndarray:
+    """The unseen nodes (K, 2) one step beyond the turned-down nodes beside the accepted
+    ones: a turned-down node's unseen 8-neighbours within Chebyshev distance 2 of an
+    accepted node. A row of nodes that slid onto a highlight, or whose line does not
+    show, otherwise walls off every corner beyond it."""
+    import cv2
+
+    box = np.ones((3, 3), np.uint8)
+    near = cv2.dilate((grid.state == _ACCEPTED).astype(np.uint8), box)
+    between = cv2.dilate(((grid.state == _REJECTED) & near.astype(bool)).astype(np.uint8), box)
+    return np.argwhere(between.astype(bool) & (grid.state == _UNSEEN)) - grid.offset
 
 
 def _faint_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, idx: np.ndarray, uncertainty,
