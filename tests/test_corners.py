@@ -297,6 +297,34 @@ def test_an_arm_under_a_rug_is_left_out_on_all_its_samples():
     assert np.max(s["errors_px"]) <= 0.6
 
 
+def test_the_leap_frontier_is_one_step_beyond_turned_down_nodes():
+    from floorcal._detect.growth import _ACCEPTED, _OUT, _REJECTED, _Grid, _leap_frontier
+
+    grid = _Grid(radius=8)
+    ij = np.array([(i, j) for i in range(-2, 3) for j in range(-2, 3)])
+    grid.set(ij, _ACCEPTED, np.zeros((len(ij), 2)))
+    assert len(_leap_frontier(grid)) == 0  # nothing turned down: no leap
+    # Row j = 3 turned down beside the accepted block, the rest of the frontier out of
+    # the frame.
+    grid.set(np.array([(i, 3) for i in range(-3, 4)]), _REJECTED)
+    grid.set(grid.frontier(), _OUT)
+    leap = {tuple(v) for v in _leap_frontier(grid).tolist()}
+    # The unseen nodes beside the turned-down row, all within Chebyshev distance 2 of
+    # an accepted node: the row beyond it, and beside its two ends.
+    assert leap == {(i, 4) for i in range(-4, 5)} | {(-4, 2), (-4, 3), (4, 2), (4, 3)}
+
+
+def test_corners_walled_off_by_turned_down_nodes_are_reached():
+    # Seed 2's 16-tiles-moderate: a rug covers a row of five corners beside the
+    # lattice (turned down: asymmetric, no lines), and the three visible corners beyond
+    # it were never reached (0.833 found); growth goes on one step beyond the turned-
+    # down row once its frontier is exhausted, and finds them 0.01-0.05 px off.
+    s = _suite_scene_score(2, "16-tiles-moderate")
+    assert s["wrong"] == 0
+    assert s["found"] == 1.0
+    assert s["rms_px"] <= 0.13
+
+
 @pytest.mark.parametrize("seed, min_found", [(1, 0.65), (2, 0.6)])
 def test_a_seed_of_eight_grows_where_no_seed_has_nine(seed, min_found):
     # 20-tiles-hard of the held-out suites: a table over the near cells, far lines

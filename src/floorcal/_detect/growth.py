@@ -158,7 +158,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         acc_ij, acc_pq = grid.accepted()
         H = _fit_lattice(acc_ij, acc_pq)
         front = grid.frontier()
-        leap = len(front) == 0
+        leap = len(front) == 0  # (_LEAP_SNR)
         if leap:
             front = _leap_frontier(grid)
             if len(front) == 0:
@@ -189,7 +189,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         # contrasted (within a factor), as alike the template (within a margin).
         local = replace(settings, max_asymmetry=float(np.clip(
             settings.asymmetry_factor * np.median(asymmetries), settings.min_asymmetry_bound,
-            settings.max_asymmetry)), max_shift_cells=_LEAP_MAX_SHIFT_CELLS if leap else settings.max_growth_shift_cells)
+            settings.max_asymmetry)), max_shift_cells=settings.max_growth_shift_cells)
         if feat.model != "point":
             # The arms models' test of the lines' presence last, on the nodes that pass
             # the others only (a fifth of the refinement's cost; a frontier has many
@@ -228,6 +228,8 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
                 ok |= faint & (corr >= max(settings.min_correlation, med - settings.correlation_margin))
         if x_corners and ok.any():
             ok[ok] = _x_corners(feat.pyr, H, ref.x[ok])
+        if leap:
+            ok &= _leap_tests(ref, x0, settings)
         grid.set(front[ok], _ACCEPTED, ref.pq[ok])
         grid.set(front[~ok], _REJECTED)
         grid.set_faint(faint_found)
@@ -243,9 +245,22 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
 
 
 # Growth's frontier exhausted, it goes on from the unseen nodes one step beyond the
-# nodes it turned down (_leap_frontier), with the same tests and this move bound (cells).
-_LEAP_MAX_SHIFT_CELLS = 0.05
+# nodes it turned down (_leap_frontier): refined from the lattice's prediction with an
+# uncertainty of _LEAP_UNCERTAINTY_CELLS (growth's floor; the predictions there were
+# 0.03-1.8 px off on the three suites' hard tile renders, where growth's own uncertainty
+# had grown to 0.8-2.4 px and the nodes slid 2-19 px, onto the highlights beside them:
+# pinned, most still slide 1.4-9 px, the arms' fit pulled, not the search), and kept if
+# they pass growth's tests, move at most _LEAP_MAX_SHIFT_CELLS and stand out of the
+# noise _LEAP_SNR times as clearly as growth asks (settings.min_snr): no accepted
+# neighbour vouches for them. Seed 2's 16-tiles-moderate: a rug covers the row of five
+# corners beside the lattice, and the three visible corners beyond it (snr 23, 0.01-0.05
+# px off) were never reached. Without the snr condition the hard tiles' far rows were
+# reached across rows that slid (seed 2's 56-tiles-hard 56.0 -> 61.9 % found, its RMS
+# 0.252 -> 0.344 px; seed 1's 0.368 -> 0.398 px and its floor error 7.6 -> 12.4 cm
+# end to end): the nodes opening them stood 5-9 noise sigmas out, 0.2-1.5 px off.
 _LEAP_UNCERTAINTY_CELLS = 0.03
+_LEAP_MAX_SHIFT_CELLS = 0.05
+_LEAP_SNR = 2.5
 
 
 def _leap_frontier(grid: _Grid) -> np.ndarray:
@@ -259,6 +274,13 @@ def _leap_frontier(grid: _Grid) -> np.ndarray:
     near = cv2.dilate((grid.state == _ACCEPTED).astype(np.uint8), box)
     between = cv2.dilate(((grid.state == _REJECTED) & near.astype(bool)).astype(np.uint8), box)
     return np.argwhere(between.astype(bool) & (grid.state == _UNSEEN)) - grid.offset
+
+
+def _leap_tests(ref, x0: np.ndarray, settings: _Settings) -> np.ndarray:
+    """Whether each node of a leap (_leap_frontier; refined `ref`, predictions x0 (N, 2),
+    lattice units) moved at most _LEAP_MAX_SHIFT_CELLS and stands _LEAP_SNR times
+    settings.min_snr out of the noise, as an (N,) bool array (on top of growth's tests)."""
+    return (np.linalg.norm(ref.x - x0, axis=1) <= _LEAP_MAX_SHIFT_CELLS) & (ref.snr >= _LEAP_SNR * settings.min_snr)
 
 
 def _faint_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, idx: np.ndarray, uncertainty,
