@@ -249,7 +249,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
 # uncertainty of _LEAP_UNCERTAINTY_CELLS (growth's floor; the predictions there were
 # 0.03-1.8 px off on the three suites' hard tile renders, where growth's own uncertainty
 # had grown to 0.8-2.4 px and the nodes slid 2-19 px, onto the highlights beside them:
-# pinned, most still slide 1.4-9 px, the arms' fit pulled, not the search), and kept if
+# pinned, most still land 0.8-9 px off, the arms' fit pulled, not the search), and kept if
 # they pass growth's tests, move at most _LEAP_MAX_SHIFT_CELLS and stand out of the
 # noise _LEAP_SNR times as clearly as growth asks (settings.min_snr): no accepted
 # neighbour vouches for them. Seed 2's 16-tiles-moderate: a rug covers the row of five
