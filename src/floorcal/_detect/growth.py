@@ -158,11 +158,13 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         acc_ij, acc_pq = grid.accepted()
         H = _fit_lattice(acc_ij, acc_pq)
         front = grid.frontier()
-        leap = len(front) == 0  # (_LEAP_SNR)
+        # (A printed board ends at its border: nothing lies beyond the nodes turned down
+        # around it.)
+        leap = len(front) == 0 and not x_corners  # (_LEAP_SNR)
         if leap:
             front = _leap_frontier(grid)
-            if len(front) == 0:
-                break
+        if len(front) == 0:
+            break
         sign = np.sign(np.median(acc_ij @ H[2, :2] + H[2, 2]))
         infront = sign * (front @ H[2, :2] + H[2, 2]) > 0
         pred = _apply(H, front) + grid.correction(H, front)
