@@ -281,7 +281,7 @@ def _faint_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, idx: np.ndarray,
 # stay as they are. The offset bound was 1.6 at first: of the visible corners the
 # moderate parquet renders then missed, 19 were turned down by it alone (offsets 1.60-2.13
 # on seed 0's and seed 1's 05-parquet-moderate, in mid-floor, located 0.04-0.63 px from
-# the truth, predicted to 0.02-0.6 px), and growth stalled behind them; at 2.2, seed 1's
+# the truth, predicted to 0.02-2 px), and growth stalled behind them; at 2.2, seed 1's
 # 05-parquet-moderate 81.1 -> 87.3 % found, seed 0's 95.7 -> 96.8 %, 0 wrong.
 _BLOCK_MIN_SNR = 3.0
 _BLOCK_MAX_OFFSET = 2.2
