@@ -1213,3 +1213,45 @@ def test_line_normal_is_the_inverse_jacobians_row():
         assert np.allclose(np.abs((n * row).sum(axis=-1)), 1.0, atol=1e-12)
         assert np.allclose((n * J[..., :, 1 - family]).sum(axis=-1), 0.0, atol=1e-9)
         assert np.allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-12)
+
+
+def test_a_foreign_edge_through_a_corner_drops_it_and_one_beside_it_does_not():
+    from floorcal._detect.refine import _foreign_edge, _residual_energy, _symmetric_window
+
+    # Pairs of the symmetric window (+-0.42 cell), residuals of noise 1 (over twice its variance: 1
+    # on average), and a foreign edge along v = c: where one end of a pair lies beyond
+    # it (|v| > c) the pair's residual is the edge's step, 8 noise sigmas.
+    delta, weight, _ = _symmetric_window(24)
+    rng = np.random.default_rng(1)
+    n = 40
+    e = rng.normal(0.0, np.sqrt(2.0), (n, len(delta)))
+    w0 = np.broadcast_to(weight, e.shape)
+    through, beside = 0, 1  # the edge 0.05 and 0.3 cell from the corner
+    for k, c in ((through, 0.05), (beside, 0.3)):
+        e[k] += np.where(np.abs(delta[:, 1]) > c, 8.0, 0.0)
+    energy = _residual_energy(e, w0, delta, 1.0)
+    assert np.allclose(np.median(energy, axis=0), 1.0, atol=0.2)
+    # Beside the corner the edge raises the whole window's energy, not its inner half's:
+    # Tukey's weights keep the clean pairs there, and the corner stays.
+    assert energy[beside, 0] > 4.0 and energy[beside, 1] < 1.5
+    drop = _foreign_edge(energy)
+    assert drop[through] and not drop[beside] and drop.sum() == 1
+    # Too few corners to have a median: none goes; nor one whose energy is not finite.
+    assert not _foreign_edge(energy[:1]).any()
+    energy[through] = np.nan
+    assert not _foreign_edge(energy)[through]
+
+
+def test_corners_along_a_table_legs_edge_are_dropped(suite):
+    # Seed 0's 10-checkerboard-hard: a small far board (7 px cells) whose column of
+    # corners at the rim of the visible part lies 0.1-1.3 px from a table leg's edge; they
+    # were 0.4-0.9 px off at 4-8 of their stated sigmas (RMS 0.246 px over 47 corners,
+    # floor error 4.0 times its Cramer-Rao bound). Their symmetry residual is 3.4-6.6
+    # times the lattice's median: they go (RMS 0.110 px over 40).
+    r = render(**suite["10-checkerboard-hard"])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0
+    assert s["found"] >= 0.95
+    assert np.max(s["errors_px"]) <= 0.35
+    assert s["rms_px"] <= 0.15

@@ -55,7 +55,7 @@ from ._detect.parquet import (
     _grain_alternation,
     _rescue_edges,
 )
-from ._detect.refine import _refine_fine
+from ._detect.refine import _foreign_edge, _refine_fine
 from .errors import CornerDetectionError
 from .projective import ProjectiveMap
 
@@ -318,6 +318,9 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
+    if feat.model == "point" and not parquet and ref.foreign is not None:
+        # A corner whose window a foreign edge reaches (a table leg's) is biased by it.
+        keep &= ~_foreign_edge(ref.foreign)
     # A corner at the frame's edge has its window cut in half, and may be one whose true
     # place is just outside.
     height, width = shape[:2]

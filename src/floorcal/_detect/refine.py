@@ -75,7 +75,8 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         For the arms models: leave out the samples beyond an edge that is not one of
         the corner's lines (_cut_foreign_edges). The final refinement only: during
         growth the predictions are a cell's tenth off, and a stretch that fits badly
-        is as often the line not yet found as an occluder.
+        is as often the line not yet found as an occluder. For the point model: report
+        the residual's energy (`foreign`, _residual_energy) for _foreign_edge.
 
     Notes
     -----
@@ -192,6 +193,10 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
              _pixel_correlation(int(l))) if pixel_noise else None)
         if pixel_noise:
             out.cov_pixels[idx] = cov_pixels[0] / scale**2
+        if foreign_edges:
+            if out.foreign is None:
+                out.foreign = np.full((n, 2), np.nan)
+            out.foreign[idx] = _residual_energy(e, weight[None, :] * inside, delta, noise_l)
         out.x[idx] = xl
         out.offsets[idx] = np.abs(theta[:, 2:4]).max(axis=1) / np.maximum(np.sqrt(var), 1e-12)
         out.pq[idx] = pq / scale
@@ -203,6 +208,47 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         out.valid[idx] = inside.mean(axis=1)
         out.ok[idx] = np.isfinite(xl).all(axis=1) & (det > 0) & np.isfinite(cov).all(axis=(1, 2))
     return out
+
+
+# A point-model corner is beside a foreign edge (_foreign_edge) where its symmetry
+# residual, over all pairs of the window, is _FOREIGN_RATIO times the lattice's median
+# and, over the window's inner half, _FOREIGN_INNER_RATIO times. (Seed 0's
+# 10-checkerboard-hard: a table leg's edge 0.1-1.3 px from a column of corners, 7 px
+# cells, put them 0.4-0.9 px off at 4-8 of their stated sigmas; their ratios 3.4-6.6 and
+# 1.6-4.2, those of the three suites' checkerboard corners 1.0 and 1.0 by definition, and
+# above 3 on the whole window in 0.6 % of them. An edge in the window's outer half only
+# (seed 1's 42-checkerboard-moderate, 4-8 px off, 0.02-0.05 px errors: whole-window
+# ratios 3.6-15, inner 0.6-1.6) is Tukey's weights' to cut.)
+_FOREIGN_RATIO = 3.0
+_FOREIGN_INNER_RATIO = 1.5
+
+
+def _residual_energy(e: np.ndarray, w0: np.ndarray, delta: np.ndarray, noise: float) -> np.ndarray:
+    """The mean squared symmetry residual (m, 2) of _refine's pairs, e (m, K) with their
+    window's weights w0 (m, K) (before Tukey's), over twice the noise variance `noise`**2:
+    over the whole window, and over its inner half (delta (K, 2) cells, within half of
+    _WINDOW_CELLS along both directions). A foreign edge (an occluder's, a rug's) that
+    reaches the corner's own neighbourhood leaves no pairs clean for Tukey's weights to
+    keep: it raises both."""
+    inner = w0 * (np.abs(delta).max(axis=1) < 0.5 * _WINDOW_CELLS)[None, :]
+    out = np.empty((len(e), 2))
+    for c, wc in enumerate((w0, inner)):
+        out[:, c] = (wc * e**2).sum(axis=1) / np.maximum(wc.sum(axis=1), 1e-30) / max(2.0 * noise**2, 1e-30)
+    return out
+
+
+def _foreign_edge(foreign: np.ndarray) -> np.ndarray:
+    """Which point-model corners (N,) bool have a foreign edge in their window that
+    reaches their own neighbourhood: `foreign` (N, 2) (_Refined.foreign, one level) is
+    _FOREIGN_RATIO times the corners' median on the whole window and _FOREIGN_INNER_RATIO
+    times on its inner half. Their residuals do not tell how far such a corner is off
+    (Tukey's weights keep the pairs that fit), so they go."""
+    foreign = np.asarray(foreign, float)
+    finite = np.isfinite(foreign).all(axis=1)
+    if finite.sum() < 2:
+        return np.zeros(len(foreign), bool)
+    median = np.median(foreign[finite], axis=0)
+    return finite & (foreign[:, 0] > _FOREIGN_RATIO * median[0]) & (foreign[:, 1] > _FOREIGN_INNER_RATIO * median[1])
 
 
 @functools.lru_cache(maxsize=None)

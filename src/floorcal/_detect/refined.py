@@ -37,6 +37,10 @@ class _Refined:
     line_sigma: np.ndarray = None  # (N, 2) arms models: standard deviation of each
     #                                line's position across it, level-0 px
     cov_pixels: np.ndarray = None  # (N, 2, 2) level-0 px^2, with pixel_noise: the
+    foreign: np.ndarray = None  # (N, 2) point model, final refinement: the mean squared
+    #                             symmetry residual of all pairs (before Tukey's weights)
+    #                             over twice the noise variance, over the window and over
+    #                             its inner half (_residual_energy)
 
 
 # Tukey's biweight constant (95 % efficiency for Gaussian residuals).
@@ -206,4 +210,4 @@ def _pixel_sandwich(w, e, rows, Ainv, plus, minus, sign, taps, npar):
 
 
 _REFINED_FIELDS = ("pq", "cov", "asymmetry", "contrast", "snr", "crossing", "valid", "ok", "x", "offsets",
-                   "line_sigma", "cov_pixels")
+                   "line_sigma", "cov_pixels", "foreign")
