@@ -521,11 +521,18 @@ def test_block_edges_locate_a_corner_whatever_the_slat_tones():
 
 
 def test_board_border_corner_is_a_right_correspondence(suite):
-    # A table leg beside the board's border makes its outer corner an X-corner: it is
-    # the image of its lattice point (the truth lists inner corners only).
+    # A table leg beside the board's border makes its outer corner (28, 30) an X-corner:
+    # it is the image of its lattice point (the truth lists inner corners only), and the
+    # score counts it right. (The detector found it 0.14 px off; it now drops it, as the
+    # leg's edge reaches its window: test_corners_along_a_table_legs_edge_are_dropped.)
     r = render(**suite["10-checkerboard-hard"])
     corners = detect_grid(r.image)
-    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    S, t, _, _ = bench.align(corners.grid_ij, corners.image_pq, r.corners_ij, r.corners_pq, bench.match_px(r))
+    border = np.array([28, 30])
+    assert not (np.asarray(r.corners_ij) == border).all(axis=1).any()
+    ij = np.vstack([corners.grid_ij, np.rint(np.linalg.solve(S, border - t)).astype(int)])
+    pq = np.vstack([corners.image_pq, r.floor_map.to_image(border[None, :] * r.spacing)])
+    s = bench.score(ij, pq, r)
     assert s["wrong"] == 0 and s["wrong_index"] == 0
     assert s["unlisted_right"] >= 1
 
