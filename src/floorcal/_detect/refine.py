@@ -214,11 +214,14 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
 # residual, over all pairs of the window, is _FOREIGN_RATIO times the lattice's median
 # and, over the window's inner half, _FOREIGN_INNER_RATIO times. (Seed 0's
 # 10-checkerboard-hard: a table leg's edge 0.1-1.3 px from a column of corners, 7 px
-# cells, put them 0.4-0.9 px off at 4-8 of their stated sigmas; their ratios 3.4-6.6 and
-# 1.6-4.2, those of the three suites' checkerboard corners 1.0 and 1.0 by definition, and
-# above 3 on the whole window in 0.6 % of them. An edge in the window's outer half only
-# (seed 1's 42-checkerboard-moderate, 4-8 px off, 0.02-0.05 px errors: whole-window
-# ratios 3.6-15, inner 0.6-1.6) is Tukey's weights' to cut.)
+# cells, put them 0.4-0.9 px off at 4-8 of their stated sigmas; their ratios were
+# 3.4-6.6 and 1.55-4.2. Of the three suites' other checkerboard corners (two photos
+# each, 3840), 0.3 % are above 3 on the whole window, and 7 on both: the board's border
+# corner beside that leg (0.14-0.17 px off), seed 1's 42-checkerboard-moderate's corner
+# 4 px from an occluder (0.25 px, at 29 squared sigmas) twice each, and 3 within 0.15 px
+# of the truth. An edge in the
+# window's outer half only (seed 1's 42-checkerboard-moderate, 4-8 px off, 0.02-0.05 px
+# errors: whole-window ratios 3.6-15, inner 0.6-1.6) is Tukey's weights' to cut.)
 _FOREIGN_RATIO = 3.0
 _FOREIGN_INNER_RATIO = 1.5
 
