@@ -1222,31 +1222,37 @@ def test_line_normal_is_the_inverse_jacobians_row():
         assert np.allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-12)
 
 
-def test_a_foreign_edge_through_a_corner_drops_it_and_one_beside_it_does_not():
+def test_a_foreign_edge_along_corners_drops_them_and_one_beside_them_does_not():
     from floorcal._detect.refine import _foreign_edge, _residual_energy, _symmetric_window
 
     # Pairs of the symmetric window (+-0.42 cell), residuals of noise 1 (over twice its variance: 1
     # on average), and a foreign edge along v = c: where one end of a pair lies beyond
-    # it (|v| > c) the pair's residual is the edge's step, 8 noise sigmas.
+    # it (|v| > c) the pair's residual is the edge's step, 8 noise sigmas. 40 corners
+    # on a 5 x 8 lattice.
     delta, weight, _ = _symmetric_window(24)
     rng = np.random.default_rng(1)
-    n = 40
+    ij = np.stack(np.meshgrid(np.arange(5), np.arange(8), indexing="ij"), axis=-1).reshape(-1, 2)
+    n = len(ij)
     e = rng.normal(0.0, np.sqrt(2.0), (n, len(delta)))
     w0 = np.broadcast_to(weight, e.shape)
-    through, beside = 0, 1  # the edge 0.05 and 0.3 cell from the corner
-    for k, c in ((through, 0.05), (beside, 0.3)):
+    # An edge 0.05 cell from two neighbouring corners (an occluder's, along a column),
+    # 0.3 cell from a third, and 0.05 cell from a lone fourth far from them.
+    along, beside, lone = [0, 1], 20, 38
+    for k, c in [(k, 0.05) for k in along] + [(beside, 0.3), (lone, 0.05)]:
         e[k] += np.where(np.abs(delta[:, 1]) > c, 8.0, 0.0)
     energy = _residual_energy(e, w0, delta, 1.0)
     assert np.allclose(np.median(energy, axis=0), 1.0, atol=0.2)
     # Beside the corner the edge raises the whole window's energy, not its inner half's:
     # Tukey's weights keep the clean pairs there, and the corner stays.
     assert energy[beside, 0] > 4.0 and energy[beside, 1] < 1.5
-    drop = _foreign_edge(energy)
-    assert drop[through] and not drop[beside] and drop.sum() == 1
+    drop = _foreign_edge(energy, ij)
+    assert drop[along].all() and drop.sum() == 2
+    # A lone corner over both ratios stays: an occluder's edge passes several.
+    assert energy[lone, 1] > 4.0 and not drop[lone]
     # Too few corners to have a median: none goes; nor one whose energy is not finite.
-    assert not _foreign_edge(energy[:1]).any()
-    energy[through] = np.nan
-    assert not _foreign_edge(energy)[through]
+    assert not _foreign_edge(energy[:1], ij[:1]).any()
+    energy[along[0]] = np.nan
+    assert not _foreign_edge(energy, ij)[along].any()
 
 
 def test_corners_along_a_table_legs_edge_are_dropped(suite):

@@ -320,7 +320,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
         keep &= _x_corners(pyr, best.H, x0)
     if feat.model == "point" and not parquet and ref.foreign is not None:
         # A corner whose window a foreign edge reaches (a table leg's) is biased by it.
-        keep &= ~_foreign_edge(ref.foreign)
+        keep &= ~_foreign_edge(ref.foreign, best.ij)
     # A corner at the frame's edge has its window cut in half, and may be one whose true
     # place is just outside.
     height, width = shape[:2]

@@ -240,18 +240,26 @@ def _residual_energy(e: np.ndarray, w0: np.ndarray, delta: np.ndarray, noise: fl
     return out
 
 
-def _foreign_edge(foreign: np.ndarray) -> np.ndarray:
+def _foreign_edge(foreign: np.ndarray, ij: np.ndarray) -> np.ndarray:
     """Which point-model corners (N,) bool have a foreign edge in their window that
     reaches their own neighbourhood: `foreign` (N, 2) (_Refined.foreign, one level) is
     _FOREIGN_RATIO times the corners' median on the whole window and _FOREIGN_INNER_RATIO
-    times on its inner half. Their residuals do not tell how far such a corner is off
-    (Tukey's weights keep the pairs that fit), so they go."""
+    times on its inner half, and so is it at one of the corner's eight lattice
+    neighbours (ij (N, 2)): an occluder's straight edge passes several corners, while
+    a lone corner over the ratios is as often a good one (seed 1's 50-checkerboard-easy:
+    0.02 px off at 3.3 and 2.5). Their residuals do not tell how far such a corner is
+    off (Tukey's weights keep the pairs that fit), so they go."""
     foreign = np.asarray(foreign, float)
     finite = np.isfinite(foreign).all(axis=1)
     if finite.sum() < 2:
         return np.zeros(len(foreign), bool)
     median = np.median(foreign[finite], axis=0)
-    return finite & (foreign[:, 0] > _FOREIGN_RATIO * median[0]) & (foreign[:, 1] > _FOREIGN_INNER_RATIO * median[1])
+    over = finite & (foreign[:, 0] > _FOREIGN_RATIO * median[0]) & (foreign[:, 1] > _FOREIGN_INNER_RATIO * median[1])
+    flagged = {tuple(node) for node in np.asarray(ij)[over].tolist()}
+    steps = [(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]
+    beside = np.array([any((i + di, j + dj) in flagged for di, dj in steps) for i, j in np.asarray(ij).tolist()],
+                      bool)
+    return over & beside
 
 
 @functools.lru_cache(maxsize=None)
