@@ -521,11 +521,18 @@ def test_block_edges_locate_a_corner_whatever_the_slat_tones():
 
 
 def test_board_border_corner_is_a_right_correspondence(suite):
-    # A table leg beside the board's border makes its outer corner an X-corner: it is
-    # the image of its lattice point (the truth lists inner corners only).
+    # A table leg beside the board's border makes its outer corner (28, 30) an X-corner:
+    # it is the image of its lattice point (the truth lists inner corners only), and the
+    # score counts it right. (The detector found it 0.14 px off; it now drops it, as the
+    # leg's edge reaches its window: test_corners_along_a_table_legs_edge_are_dropped.)
     r = render(**suite["10-checkerboard-hard"])
     corners = detect_grid(r.image)
-    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    S, t, _, _ = bench.align(corners.grid_ij, corners.image_pq, r.corners_ij, r.corners_pq, bench.match_px(r))
+    border = np.array([28, 30])
+    assert not (np.asarray(r.corners_ij) == border).all(axis=1).any()
+    ij = np.vstack([corners.grid_ij, np.rint(np.linalg.solve(S, border - t)).astype(int)])
+    pq = np.vstack([corners.image_pq, r.floor_map.to_image(border[None, :] * r.spacing)])
+    s = bench.score(ij, pq, r)
     assert s["wrong"] == 0 and s["wrong_index"] == 0
     assert s["unlisted_right"] >= 1
 
@@ -1213,3 +1220,51 @@ def test_line_normal_is_the_inverse_jacobians_row():
         assert np.allclose(np.abs((n * row).sum(axis=-1)), 1.0, atol=1e-12)
         assert np.allclose((n * J[..., :, 1 - family]).sum(axis=-1), 0.0, atol=1e-9)
         assert np.allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-12)
+
+
+def test_a_foreign_edge_along_corners_drops_them_and_one_beside_them_does_not():
+    from floorcal._detect.refine import _foreign_edge, _residual_energy, _symmetric_window
+
+    # Pairs of the symmetric window (+-0.42 cell), residuals of noise 1 (over twice its variance: 1
+    # on average), and a foreign edge along v = c: where one end of a pair lies beyond
+    # it (|v| > c) the pair's residual is the edge's step, 8 noise sigmas. 40 corners
+    # on a 5 x 8 lattice.
+    delta, weight, _ = _symmetric_window(24)
+    rng = np.random.default_rng(1)
+    ij = np.stack(np.meshgrid(np.arange(5), np.arange(8), indexing="ij"), axis=-1).reshape(-1, 2)
+    n = len(ij)
+    e = rng.normal(0.0, np.sqrt(2.0), (n, len(delta)))
+    w0 = np.broadcast_to(weight, e.shape)
+    # An edge 0.05 cell from two neighbouring corners (an occluder's, along a column),
+    # 0.3 cell from a third, and 0.05 cell from a lone fourth far from them.
+    along, beside, lone = [0, 1], 20, 38
+    for k, c in [(k, 0.05) for k in along] + [(beside, 0.3), (lone, 0.05)]:
+        e[k] += np.where(np.abs(delta[:, 1]) > c, 8.0, 0.0)
+    energy = _residual_energy(e, w0, delta, 1.0)
+    assert np.allclose(np.median(energy, axis=0), 1.0, atol=0.2)
+    # Beside the corner the edge raises the whole window's energy, not its inner half's:
+    # Tukey's weights keep the clean pairs there, and the corner stays.
+    assert energy[beside, 0] > 4.0 and energy[beside, 1] < 1.5
+    drop = _foreign_edge(energy, ij)
+    assert drop[along].all() and drop.sum() == 2
+    # A lone corner over both ratios stays: an occluder's edge passes several.
+    assert energy[lone, 1] > 4.0 and not drop[lone]
+    # Too few corners to have a median: none goes; nor one whose energy is not finite.
+    assert not _foreign_edge(energy[:1], ij[:1]).any()
+    energy[along[0]] = np.nan
+    assert not _foreign_edge(energy, ij)[along].any()
+
+
+def test_corners_along_a_table_legs_edge_are_dropped(suite):
+    # Seed 0's 10-checkerboard-hard: a small far board (7 px cells) whose column of
+    # corners at the rim of the visible part lies 0.1-1.3 px from a table leg's edge; they
+    # were 0.4-0.9 px off at 4-8 of their stated sigmas (RMS 0.246 px over 47 corners,
+    # floor error 4.0 times its Cramer-Rao bound). Their symmetry residual is 3.4-6.6
+    # times the lattice's median: they go (RMS 0.110 px over 40).
+    r = render(**suite["10-checkerboard-hard"])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0
+    assert s["found"] >= 0.95
+    assert np.max(s["errors_px"]) <= 0.35
+    assert s["rms_px"] <= 0.15
