@@ -37,6 +37,7 @@ class _Refined:
     line_sigma: np.ndarray = None  # (N, 2) arms models: standard deviation of each
     #                                line's position across it, level-0 px
     cov_pixels: np.ndarray = None  # (N, 2, 2) level-0 px^2, with pixel_noise: the
+    #                               covariance from the pixels' noise (_pixel_sandwich)
     foreign: np.ndarray = None  # (N, 2) point model, final refinement: the mean squared
     #                             symmetry residual of all pairs (before Tukey's weights)
     #                             over twice the noise variance, over the window and over
