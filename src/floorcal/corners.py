@@ -45,7 +45,7 @@ from ._detect.consistency import _consistent, _start_inflation
 from ._detect.corner_tests import _blocks_meet, _every_third_line, _Settings, _x_corners
 from ._detect.growth import _find_lattice, _Lattice
 from ._detect.image import _final_level, _load_gray
-from ._detect.lattice_map import _apply, _fit_lattice, _jacobian, _to_lattice
+from ._detect.lattice_map import _apply, _cell_px, _fit_lattice, _jacobian, _to_lattice
 from ._detect.parquet import (
     _EDGE_AGREE_PX,
     _EDGE_MAX_SIGMA_PX,
@@ -56,6 +56,7 @@ from ._detect.parquet import (
     _rescue_edges,
 )
 from ._detect.refine import _refine_fine
+from ._detect.wall_foot import _wall_foot
 from .errors import CornerDetectionError
 from .projective import ProjectiveMap
 
@@ -312,9 +313,22 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     # pixels' covariance of the gray image's corners is made for the others only.
     parquet = _kind(pyr, best, best.H, best.ij) == "parquet"
     # (The lines' presence, a test of growth, is not asked for here.)
+    polarity = _ridge_polarity(feat, best.H, x0)
     ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX,
-                       foreign_edges=True, polarity=_ridge_polarity(feat, best.H, x0), presence=False,
+                       foreign_edges=True, polarity=polarity, presence=False,
                        pixel_noise=feat.kind == "gray" and not parquet, faint_lines=best.faint)
+    # Corners growth found beside a wall's foot (_wall_foot: the last grout line located
+    # on the plain gray image, the step a nuisance: the arms fit, from a good start,
+    # stays within reach but 0.3-1 px off), and those the arms fit moves too far.
+    moved = ~(ref.ok & np.isfinite(ref.pq).all(axis=1)
+              & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells))
+    if best.wall is not None:
+        moved |= best.wall
+    if moved.any() and not parquet:
+        _wall_foot(feat, best.H, x0, ref, np.flatnonzero(moved), final, polarity,
+                   prior_cells=1.0 / np.maximum(_cell_px(_jacobian(best.H, best.ij)), 1e-9),
+                   pixel_noise=feat.kind == "gray", foreign_edges=True,
+                   taken=lambda ij: np.isin(ij @ [1 << 20, 1], best.ij @ [1 << 20, 1]))
     keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)

@@ -35,6 +35,7 @@ from .lattice_map import _apply, _cell_px, _fit_lattice, _jacobian, _line_spacin
 from .line_families import _SEED_CENTRES, _SEED_CENTRES_ALTERNATIVE, _line_hypotheses, _segments
 from .refine import _refine, _refine_fine
 from .refined import _REFINED_FIELDS
+from .wall_foot import _wall_foot
 from .seeds import (
     _DIRECTIONS_AHEAD,
     _SEED_IJ,
@@ -153,6 +154,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         patches, mask = _patches(feat, seed.H, seed.ij.astype(float))
         correlations = list(_correlate(patches, mask, templates.get(seed.ij.sum(axis=1) % 2)))
     rounds = 0
+    wall_nodes = set()  # accepted beside a wall's foot (_wall_foot)
     while rounds < max_rounds:
         rounds += 1
         acc_ij, acc_pq = grid.accepted()
@@ -202,6 +204,18 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
                                      settings.min_contrast_ratio * float(np.median(contrasts)))
                 ok[found] = True
                 faint_found = front[found]
+            # A row at a wall's foot: its last grout line, cancelled in the high-passed
+            # image by the step beside it, located on the plain one (_wall_foot); the
+            # node must pass every test but that line's presence (the other line's
+            # stands in for it).
+            wall, family = _wall_foot(feat, H, x0, ref, np.flatnonzero(~ok), max(settings.growth_level, _final_level(feat)),
+                                      polarity, prior_cells=uncertainty / np.maximum(_cell_px(J[inside]), 1e-9),
+                                      taken=lambda ij: grid.get(ij) == _ACCEPTED)
+            if len(wall):
+                ref.lines[wall] = _line_presence(feat, H, ref.x[wall])[np.arange(len(wall)), 1 - family]
+                ok[wall] = (_local_tests(ref, x0, local)[wall]
+                            & (ref.contrast[wall] >= settings.min_contrast_ratio * float(np.median(contrasts))))
+                wall_nodes.update(map(tuple, front[wall[ok[wall]]]))
         else:
             ok = _local_tests(ref, x0, local)
             ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
@@ -234,6 +248,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         if ok.any():
             moves = list(np.linalg.norm(ref.pq[ok] - pred[ok], axis=1)[:200]) + moves[:200]
     grid.x_corners = x_corners
+    grid.wall_nodes = wall_nodes
     return grid, rounds
 
 
@@ -300,6 +315,8 @@ class _Lattice:
     x_corners: bool = False
     # (N,) bool: corners whose lines showed on long arms only (_faint_lines).
     faint: np.ndarray | None = None
+    # (N,) bool: corners accepted beside a wall's foot (_wall_foot).
+    wall: np.ndarray | None = None
 
 
 def _orientation_image(feat: _Feature, level: int) -> np.ndarray:
@@ -374,7 +391,8 @@ class _Search:
         ij, pq = grid.accepted()
         if self.best is None or len(ij) > (_SECOND_GROWTH_GAIN if measure else 1.0) * len(self.best.ij):
             self.best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates,
-                                 grid.x_corners, grid.accepted_faint())
+                                 grid.x_corners, grid.accepted_faint(),
+                                 np.array([tuple(k) in grid.wall_nodes for k in ij], bool))
 
     def done(self) -> bool:
         return (self.best is not None and len(self.best.ij) >= MIN_CORNERS) or self.grown >= 3
