@@ -382,6 +382,32 @@ def test_line_search_keeps_the_grout_polarity_at_a_wall_foot(suite, invert):
     assert np.sqrt(np.mean(error**2)) <= WALL_FOOT_RMS_PX
 
 
+# The row at a wall's foot: its last grout line runs 1.5-2 px from a 30-level step (the
+# skirting), which the high-passed image turns into a ridge of each sign; the line is
+# fitted on the plain gray image, the step a nuisance (_detect/wall_foot). On this render
+# its 11 corners came out 0.03-0.5 px off, squared Mahalanobis distances 0.0-1.8.
+WALL_ROW_MIN = 10
+WALL_ROW_MAX_M2 = 9.0  # (3 standard deviations)
+
+
+def test_the_row_at_a_wall_foot_is_found_within_its_stated_sigmas(suite):
+    r = render(**suite["40-tiles-moderate"])
+    corners = detect_grid(r.image)
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0
+    S, t, _, _ = bench.align(corners.grid_ij, corners.image_pq, r.corners_ij, r.corners_pq)
+    named = corners.grid_ij @ S.T + t
+    # The visible row nearest the wall (the wall's normal is a lattice axis here).
+    normal = np.asarray(r.options["wall"]["normal"])
+    visible = r.corners_ij[r.visible]
+    row = {tuple(ij) for ij in visible[visible @ normal == (visible @ normal).max()]}
+    on_row = np.array([tuple(ij) in row for ij in named.astype(int)])
+    assert len(row) == 11 and on_row.sum() >= WALL_ROW_MIN
+    e = corners.image_pq[on_row] - r.floor_map.to_image(named[on_row] * r.spacing)
+    m2 = np.einsum("na,nab,nb->n", e, np.linalg.inv(corners.covariance[on_row]), e)
+    assert (m2 <= WALL_ROW_MAX_M2).all(), m2
+
+
 def test_parquet_corners_on_their_block_edges(suite):
     # 0.324 px from the grain's field alone; the block edges take it to 0.145.
     r = render(**suite["25-parquet-easy"])
@@ -1213,3 +1239,26 @@ def test_line_normal_is_the_inverse_jacobians_row():
         assert np.allclose(np.abs((n * row).sum(axis=-1)), 1.0, atol=1e-12)
         assert np.allclose((n * J[..., :, 1 - family]).sum(axis=-1), 0.0, atol=1e-9)
         assert np.allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("step", [-0.12, 0.3, 0.0])
+def test_a_grout_line_beside_a_step_is_fitted_with_the_step_as_nuisance(step):
+    # A dark line 0.04 deep (blur 0.8 px) at p = 100.3, a step `step` high 2 px beyond
+    # it (blur 0.9 px), pixel noise 0.005: the line is found where it is, within its
+    # stated standard deviation; without a step, no step is recognized.
+    from scipy.special import ndtr
+
+    from floorcal._detect.image import _Pyramid
+    from floorcal._detect.wall_foot import _wall_line_fit
+
+    p = np.arange(200.0)[None, :] * np.ones((200, 1))
+    image = 0.5 - 0.04 * np.exp(-0.5 * ((p - 100.3) / 0.8) ** 2) + step * ndtr((p - 102.3) / 0.9)
+    image = image + np.random.default_rng(4).normal(0.0, 0.005, image.shape)
+    H = np.array([[[40.0, 0.0, 20.0], [0.0, 40.0, 20.0], [0.0, 0.0, 1.0]]])  # lattice (2, 2) at (100, 100)
+    offset, sigma, found, side, height, depth = _wall_line_fit(
+        _Pyramid(image.astype(np.float32), 0.005), H, np.array([[2.0, 2.0]]), 0, 0, 1.0)
+    assert found[0] == (step != 0.0)
+    if step:
+        assert side[0] == 1.0 and abs(height[0] - abs(step)) < 0.02 and abs(depth[0] - 0.04) < 0.01
+        assert abs(offset[0] * 40.0 - 0.3) <= 3.0 * sigma[0] * 40.0
+        assert sigma[0] * 40.0 < 0.25

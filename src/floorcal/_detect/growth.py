@@ -205,10 +205,11 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
                 ok[found] = True
                 faint_found = front[found]
             # A row at a wall's foot: its last grout line, cancelled in the high-passed
-            # image by the step beside it, located on the plain one (_wall_foot); the
-            # node must pass every test but that line's presence (the other line's
-            # stands in for it).
-            wall, family = _wall_foot(feat, H, x0, ref, np.flatnonzero(~ok), max(settings.growth_level, _final_level(feat)),
+            # image by the step beside it, located on the plain one (_wall_foot), where
+            # the arms fit moved the node too far; the node must pass every test but
+            # that line's presence (the other line's stands in for it).
+            moved = ~ok & (np.linalg.norm(ref.x - x0, axis=1) > local.max_shift_cells)
+            wall, family = _wall_foot(feat, H, x0, ref, np.flatnonzero(moved), max(settings.growth_level, _final_level(feat)),
                                       polarity, prior_cells=uncertainty / np.maximum(_cell_px(J[inside]), 1e-9),
                                       taken=lambda ij: grid.get(ij) == _ACCEPTED)
             if len(wall):

@@ -24,7 +24,7 @@ _WALL_REACH_PX = 6.0
 _WALL_STEP_PX = 0.25
 _WALL_ALONG = 8
 _WALL_ARM_CELLS = (0.1, 0.45)
-_WALL_ITERATIONS = 12
+_WALL_ITERATIONS = 4
 # A step is recognized (and the line taken from the model) when the fit puts it this
 # far from the line (level px), higher than the line is deep by this factor, with the
 # line as deep as this many of its standard deviations, of the lattice's polarity, and
@@ -78,10 +78,10 @@ def _model(u, theta, polarity):
     return f, J
 
 
-def _wall_line_fit(pyr: _Pyramid, H: np.ndarray, x: np.ndarray, family: int, level: int, polarity: float,
+def _wall_line_fit(pyr: _Pyramid, H: np.ndarray, x: np.ndarray, family, level: int, polarity: float,
                    with_step: bool = True, arm=None):
-    """Fit a grout line beside a step to the plain gray profile across line `family` of
-    each corner x (m, 2) (lattice units; H (m, 3, 3) lattice -> level-0 px) at pyramid
+    """Fit a grout line beside a step to the plain gray profile across line `family`
+    (0 or 1, or one for each corner (m,)) of each corner x (m, 2) (lattice units; H (m, 3, 3) lattice -> level-0 px) at pyramid
     `level`, from the line at x. Returns the line's offset from x (m,) and its standard
     deviation (m,), both in cells across the line, whether a step beside the line was
     recognized (m,) bool (_WALL_GAP_PX ...), the side of the line the step is on
@@ -108,21 +108,24 @@ def _wall_line_fit(pyr: _Pyramid, H: np.ndarray, x: np.ndarray, family: int, lev
     Hl[:, :2, :] *= scale
     image = pyr.level(level)
     hgt, wid = image.shape[:2]
+    family = np.broadcast_to(np.asarray(family, int), (m,))
     other = 1 - family
+    rows = np.arange(m)
     _, J = _map(Hl, x[:, None, :])
     J = J[:, 0]
     area = np.abs(J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0])
-    along = np.linalg.norm(J[:, :, other], axis=1)
+    along = np.linalg.norm(J[rows, :, other], axis=1)
     across = area / np.maximum(along, 1e-12)  # level px per cell across the line
     u = np.arange(-_WALL_REACH_PX, _WALL_REACH_PX + 1e-9, _WALL_STEP_PX)  # level px
     G = len(u)
     t = np.linspace(*_WALL_ARM_CELLS, _WALL_ALONG)
     t = np.concatenate([t, -t])[None, :] if arm is None else np.asarray(arm, float)[:, None] * t[None, :]
     T = t.shape[1]
-    pts = [None, None]
-    pts[family] = np.broadcast_to(x[:, family, None, None] + (u[None, :] / across[:, None])[:, None, :], (m, T, G))
-    pts[other] = np.broadcast_to(x[:, other, None, None] + t[:, :, None], (m, T, G))
-    p, q = _project_columns(Hl, pts[0].reshape(m, -1), pts[1].reshape(m, -1))
+    # The lattice points: across the line, and along it.
+    u_pts = np.broadcast_to(x[rows, family, None, None] + (u[None, :] / across[:, None])[:, None, :], (m, T, G))
+    t_pts = np.broadcast_to(x[rows, other, None, None] + t[:, :, None], (m, T, G))
+    first = (family == 0)[:, None, None]
+    p, q = _project_columns(Hl, np.where(first, u_pts, t_pts).reshape(m, -1), np.where(first, t_pts, u_pts).reshape(m, -1))
     inside = ((p >= 0) & (p <= wid - 1) & (q >= 0) & (q <= hgt - 1)).reshape(m, T, G).all(axis=2)  # (m, T)
     count = inside.sum(axis=1)
     values = _sample_columns(image, p, q)[..., 0].reshape(m, T, G)
@@ -142,7 +145,8 @@ def _wall_line_fit(pyr: _Pyramid, H: np.ndarray, x: np.ndarray, family: int, lev
         wu = ((u[None] - theta[:, 3:4]) * np.sign(theta[:, 3:4]) <= _WALL_BEYOND_PX).astype(float)
     _, Jm = _model(u, theta, polarity)
     lin = Jm[:, :, :3] * free[:3] * wu[..., None]
-    theta[:, :3] = np.stack([np.linalg.lstsq(lin[k], v[k] * wu[k], rcond=None)[0] for k in range(m)])
+    theta[:, :3] = np.linalg.solve(np.matmul(lin.transpose(0, 2, 1), lin) + np.diag(1.0 - free[:3]) + 1e-12 * np.eye(3),
+                                   np.matmul(lin.transpose(0, 2, 1), (v * wu)[..., None]))[..., 0]
     damping = np.full(m, 1e-3)
     f, Jm = _model(u, theta, polarity)
     Jm = Jm * free * wu[..., None]
@@ -216,11 +220,11 @@ def _wall_line_fit(pyr: _Pyramid, H: np.ndarray, x: np.ndarray, family: int, lev
         pk, qk = p[k].reshape(T, G)[inside[k]], q[k].reshape(T, G)[inside[k]]
         p0, q0 = np.floor(pk).astype(int), np.floor(qk).astype(int)
         fp, fq = pk - p0, qk - q0
-        rows = []
+        taps = []
         for dp, dq, wgt in ((0, 0, (1 - fp) * (1 - fq)), (1, 0, fp * (1 - fq)), (0, 1, (1 - fp) * fq), (1, 1, fp * fq)):
-            rows.append((np.minimum(q0 + dq, hgt - 1) * wid + np.minimum(p0 + dp, wid - 1), wgt / count[k]))
-        flat = np.concatenate([r[0] for r in rows]).ravel()
-        weights = np.concatenate([r[1] for r in rows]).ravel()  # (4 T' G,) pixel weights of the profile
+            taps.append((np.minimum(q0 + dq, hgt - 1) * wid + np.minimum(p0 + dp, wid - 1), wgt / count[k]))
+        flat = np.concatenate([r[0] for r in taps]).ravel()
+        weights = np.concatenate([r[1] for r in taps]).ravel()  # (4 T' G,) pixel weights of the profile
         column = np.tile(np.arange(G), 4 * int(inside[k].sum()))
         # Each profile point's own sum of squared pixel weights (its noise), and the
         # offset's gradient over the pixels.
@@ -246,8 +250,8 @@ def _wall_foot(feat, H: np.ndarray, x0: np.ndarray, ref, idx: np.ndarray, level:
     the arm beyond), and the corner is where they cross (along the lattice's
     directions). Its covariance is the two lines' variances across them. Replaces
     those nodes' entries of `ref` (the tests' measures from the arms fit, _refine_arms
-    at `level`, started at the wall line; not ok where the other line does not show)
-    and returns them (indices into N) and the family (0 or 1) of each one's wall line.
+    at `level`, started at the wall line) and returns them (indices into N) and the
+    family (0 or 1) of each one's wall line.
     `taken`, a function of lattice nodes (M, 2) int, says which the lattice has: a
     wall's foot row is its last on the step's side (the node beyond is on the wall).
     """
@@ -270,7 +274,10 @@ def _wall_foot(feat, H: np.ndarray, x0: np.ndarray, ref, idx: np.ndarray, level:
             return idx, idx
     start = np.asarray(x0, float)[idx]
     fine = _final_level(feat)
-    fits = [_wall_line_fit(feat.pyr, H[idx], start, f, fine, polarity) for f in (0, 1)]
+    n = len(idx)
+    both = _wall_line_fit(feat.pyr, np.concatenate([H[idx], H[idx]]), np.concatenate([start, start]),
+                          np.repeat([0, 1], n), fine, polarity)
+    fits = [[c[:n] for c in both], [c[n:] for c in both]]
     found = np.stack([fits[0][2], fits[1][2]], axis=1)
     one = found.any(axis=1)
     if not one.any():
@@ -288,33 +295,30 @@ def _wall_foot(feat, H: np.ndarray, x0: np.ndarray, ref, idx: np.ndarray, level:
         nodes = np.rint(start[one]).astype(int)
         nodes[rows, family] += side.astype(int)
         wall_side = ~np.asarray(taken(nodes), bool)
-    prior = {} if prior_cells is None else {"prior_cells": np.broadcast_to(np.asarray(prior_cells, float), (len(x0),))[sel],
-                                            "prior_x": x1}
-    # The tests' measures from the arms fit started there; the other line on the plain
-    # image too, on its arm away from the step (beside a 140-level step, the arms fit
-    # of a 7-level line is pulled 1-2 px along the wall), and it must show there.
-    arms = _refine_arms(feat, H[sel], x1, level=level, iterations=3, pixel_noise=pixel_noise,
-                        foreign_edges=foreign_edges, **prior)
     other = 1 - family
     x = x1.copy()
-    cross = np.zeros(len(sel), bool)
-    cross_sigma = np.zeros(len(sel))
-    beyond = np.zeros(len(sel), bool)
-    for f in (0, 1):
-        g = np.flatnonzero(family == f)
-        if len(g):
-            # Both arms of the other line: the one on the floor, and the one beyond the
-            # step, where a wall's foot ends it (a highlight's edge, also a step beside
-            # a grout line and along it, does not): no line there _WALL_BEYOND_DEPTH
-            # as deep as on the floor.
-            both = np.concatenate([g, g])
-            off_o, sig_o, ok_o, _, _, depth = _wall_line_fit(feat.pyr, H[sel[both]], x1[both], 1 - f, fine, polarity,
-                                                             with_step=False, arm=np.concatenate([-side[g], side[g]]))
-            n_g = len(g)
-            beyond[g] = ok_o[n_g:] & (depth[n_g:] >= _WALL_BEYOND_DEPTH * np.maximum(depth[:n_g], 0.0))
-            off_o, sig_o, ok_o = off_o[:n_g], sig_o[:n_g], ok_o[:n_g]
-            x[g[ok_o], 1 - f] = x1[g[ok_o], 1 - f] + off_o[ok_o]
-            cross[g], cross_sigma[g] = ok_o, sig_o
+    # The other line on the plain image too, on its arm away from the step (beside a
+    # 140-level step, the arms fit of a 7-level line is pulled 1-2 px along the wall),
+    # where it must show; and on the arm beyond the step, where a wall's foot ends it
+    # (a highlight's edge, also a step beside a grout line and along it, does not): no
+    # line there _WALL_BEYOND_DEPTH as deep as on the floor.
+    g = np.concatenate([rows, rows])
+    off_o, sig_o, ok_o, _, _, depth = _wall_line_fit(feat.pyr, H[sel[g]], x1[g], other[g], fine, polarity,
+                                                     with_step=False, arm=np.concatenate([-side, side]))
+    n_s = len(sel)
+    beyond = ok_o[n_s:] & (depth[n_s:] >= _WALL_BEYOND_DEPTH * np.maximum(depth[:n_s], 0.0))
+    cross_sigma = sig_o[:n_s]
+    x[rows, other] += np.where(ok_o[:n_s], off_o[:n_s], 0.0)
+    keep = ok_o[:n_s] & ~beyond & wall_side
+    if not keep.any():
+        return idx[:0], idx[:0]
+    sel, family, other, sigma, cross_sigma, x, x1 = (v[keep] for v in (sel, family, other, sigma, cross_sigma, x, x1))
+    rows = np.arange(len(sel))
+    # The tests' measures from the arms fit started there.
+    prior = {} if prior_cells is None else {"prior_cells": np.broadcast_to(np.asarray(prior_cells, float), (len(x0),))[sel],
+                                            "prior_x": x1}
+    arms = _refine_arms(feat, H[sel], x1, level=level, iterations=3, pixel_noise=pixel_noise,
+                        foreign_edges=foreign_edges, **prior)
     pq, J = _map(H[sel], x[:, None, :])
     pq, J = pq[:, 0], J[:, 0]
 
@@ -330,7 +334,7 @@ def _wall_foot(feat, H: np.ndarray, x0: np.ndarray, ref, idx: np.ndarray, level:
     # (Across each line, px: cells times the spacing of its neighbours.)
     spacing = np.abs(np.linalg.det(J))[:, None] / np.maximum(np.linalg.norm(J[:, :, ::-1], axis=1), 1e-12)
     arms.line_sigma = np.sqrt(var) * spacing
-    arms.ok &= np.isfinite(arms.cov).all(axis=(1, 2)) & cross & ~beyond & wall_side
+    arms.ok &= np.isfinite(arms.cov).all(axis=(1, 2))
     for name in _REFINED_FIELDS:
         if getattr(arms, name) is not None and getattr(ref, name) is not None:
             getattr(ref, name)[sel] = getattr(arms, name)
