@@ -35,7 +35,6 @@ from .lattice_map import _apply, _cell_px, _fit_lattice, _jacobian, _line_spacin
 from .line_families import _SEED_CENTRES, _SEED_CENTRES_ALTERNATIVE, _line_hypotheses, _segments
 from .refine import _refine, _refine_fine
 from .refined import _REFINED_FIELDS
-from .wall_foot import _wall_foot
 from .seeds import (
     _DIRECTIONS_AHEAD,
     _SEED_IJ,
@@ -46,6 +45,7 @@ from .seeds import (
     _seed_rays,
     _verify_seed,
 )
+from .wall_foot import _wall_foot
 
 _UNSEEN, _ACCEPTED, _REJECTED, _OUT = 0, 1, 2, 3
 

@@ -168,7 +168,7 @@ def _wall_line_fit(pyr: _Pyramid, H: np.ndarray, x: np.ndarray, family, level: i
         Jm = np.where(better[:, None, None], Jt, Jm)
         rss = np.where(better, rss_t, rss)
         damping = np.where(better, damping * 0.3, damping * 10.0)
-    a, h, d, us, ss, ul, sl = theta.T
+    _, h, d, us, ss, ul, sl = theta.T
     # The offset's gradient with respect to the profile, then to the pixels.
     A = np.matmul(Jm.transpose(0, 2, 1), Jm) + 1e-12 * np.eye(7) + fixed
     try:
@@ -182,7 +182,7 @@ def _wall_line_fit(pyr: _Pyramid, H: np.ndarray, x: np.ndarray, family, level: i
     noise = pyr.level_noise(level)
     resid = wu * (v - f)
     gl = gain[:, 5, :]
-    lags = int(round(_WALL_MISFIT_LAG_PX / _WALL_STEP_PX))
+    lags = round(_WALL_MISFIT_LAG_PX / _WALL_STEP_PX)
     misfit = np.zeros(m)
     for lag in range(lags + 1):
         gamma = (resid[:, :G - lag] * resid[:, lag:]).sum(axis=1) / np.maximum(wu.sum(axis=1), 1.0)
