@@ -325,19 +325,6 @@ def test_corners_walled_off_by_turned_down_nodes_are_reached():
     assert s["rms_px"] <= 0.13
 
 
-def test_block_corners_whose_opposite_blocks_differ_are_grown():
-    # Seed 1's 05-parquet-moderate: cells of 11 px whose sheen is the block corners'
-    # only contrast, the slats' random tones making opposite blocks differ by 1.6-2.1
-    # window deviations at corners in mid-floor located 0.04-0.6 px from the truth.
-    # Growth turned 17 of its visible corners down for it while the offset bound of
-    # parquet's block corners was 1.6, and stalled behind them (0.811 found, RMS 0.492
-    # px); at 2.2 (with the lattice's template to match closely) 0.873, RMS 0.498 px.
-    s = _suite_scene_score(1, "05-parquet-moderate")
-    assert s["wrong"] == 0
-    assert s["found"] >= 0.85
-    assert s["rms_px"] <= 0.55
-
-
 @pytest.mark.parametrize("seed, min_found", [(1, 0.65), (2, 0.6)])
 def test_a_seed_of_eight_grows_where_no_seed_has_nine(seed, min_found):
     # 20-tiles-hard of the held-out suites: a table over the near cells, far lines

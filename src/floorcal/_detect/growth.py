@@ -342,13 +342,10 @@ def _faint_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, idx: np.ndarray,
 # not correlation_margin_loose): on a photo of seed 2's 29-parquet-moderate, a faint
 # one 17 px off (correlation 0.53, median 0.85) steered the predictions, and growth
 # stopped at 37 corners instead of 111. The seed's tests, and every test after growth,
-# stay as they are. The offset bound was 1.6 at first: of the visible corners the
-# moderate parquet renders then missed, 19 were turned down by it alone (offsets 1.60-2.13
-# on seed 0's and seed 1's 05-parquet-moderate, in mid-floor, located 0.04-0.63 px from
-# the truth, predicted to 0.02-2 px), and growth stalled behind them; at 2.2, seed 1's
-# 05-parquet-moderate 81.1 -> 87.3 % found, seed 0's 95.7 -> 96.8 %, 0 wrong.
+# stay as they are. (An offset bound of 2.2 found more, and made the map worse:
+# docs/detection.md, "What was tried".)
 _BLOCK_MIN_SNR = 3.0
-_BLOCK_MAX_OFFSET = 2.2
+_BLOCK_MAX_OFFSET = 1.6
 
 
 def _block_corner_tests(local: _Settings) -> _Settings:
