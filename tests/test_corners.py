@@ -58,7 +58,7 @@ def found(checkerboard, tiles, parquet):
 
 @pytest.mark.parametrize("name, min_found, rms_px", [
     ("checkerboard", 0.98, RMS_CHECKERBOARD_PX),
-    ("tiles", 0.8, RMS_TILES_PX),  # misses the corners at the foot of the wall (docs/detection.md)
+    ("tiles", 0.95, RMS_TILES_PX),  # 98.6 % found (73 of 74 visible)
     ("parquet", 0.7, RMS_PARQUET_PX),
 ])
 def test_corners_found_with_right_indices(request, found, name, min_found, rms_px):
