@@ -162,7 +162,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         front = grid.frontier()
         # (A printed board ends at its border: nothing lies beyond the nodes turned down
         # around it.)
-        leap = len(front) == 0 and not x_corners  # (_LEAP_SNR)
+        leap = len(front) == 0 and not x_corners  # (_leap_frontier)
         if leap:
             front = _leap_frontier(grid)
         if len(front) == 0:

@@ -321,7 +321,6 @@ def _wall_foot(feat, H: np.ndarray, x0: np.ndarray, ref, idx: np.ndarray, level:
                         foreign_edges=foreign_edges, **prior)
     pq, J = _map(H[sel], x[:, None, :])
     pq, J = pq[:, 0], J[:, 0]
-
     # The lines' offset variances (cells^2), each from its own fit; they cross along
     # the lattice's directions.
     var = np.zeros((len(sel), 2))
