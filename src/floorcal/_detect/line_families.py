@@ -497,16 +497,22 @@ def _periodic_fit(U, W, S) -> list:
     Tc = T[:, None, None]
     z = (U[None, None, :] - phases[None, :, None]) / Tc
     k = np.round(z)
-    r = np.abs(z - k) * Tc
-    on = (r < _PERIOD_TOL_PX * S + _PERIOD_SLACK * Tc) & (Tc / S >= _MIN_SUPPORT_CELL_PX)
+    # r = |z - k| T, in place (the same arithmetic; the (T, P, L) temporaries cost).
+    r = np.subtract(z, k, out=z)
+    np.abs(r, out=r)
+    r *= Tc
+    on = r < _PERIOD_TOL_PX * S + _PERIOD_SLACK * Tc
+    on &= Tc / S >= _MIN_SUPPORT_CELL_PX
     total = (on * W).sum(axis=2)
     big = 1e12
     # The lines' k rise with U (sorted, _family_fit; T > 0): the distinct k of those on
-    # are the ones that differ from the last on before them (no sort needed).
+    # are the ones that differ from the last on before them (no sort needed), and the
+    # smallest k on is the first's.
     last = np.maximum.accumulate(np.where(on, k, -big), axis=2)
-    before = np.concatenate([np.full(last.shape[:2] + (1,), -big), last[..., :-1]], axis=2)
-    distinct = (on & (k != before)).sum(axis=2)
-    span = last[..., -1] - np.min(np.where(on, k, big), axis=2) + 1
+    distinct = on[..., 0] + (on[..., 1:] & (k[..., 1:] != last[..., :-1])).sum(axis=2)
+    first_on = np.take_along_axis(k, np.argmax(on, axis=2)[..., None], axis=2)[..., 0]
+    # (Where no line is on, distinct is 0 and the score below 0 whatever the span.)
+    span = last[..., -1] - first_on + 1
     score = np.where(distinct >= MIN_LINES, total * (distinct / np.maximum(span, 1)) ** 2, 0.0)
     best = score.max(axis=1)
     phase = phases[np.argmax(score, axis=1)]
@@ -553,11 +559,16 @@ def _line_map_fit(U, W, S, T, phase):
         if not np.isfinite(sol).all() or np.any(sol[2] * ks + 1.0 <= 0.2):
             break
         a1, c1, a = sol
+        used_k, used_on = k, on
         with np.errstate(divide="ignore", invalid="ignore"):
             k = np.round((U - c1) / (a1 - a * U))
             pred = (a1 * k + c1) / (a * k + 1.0)
             on = (np.isfinite(pred) & (a * k + 1.0 > 0.2) & support
                   & (np.abs(pred - U) < _PERIOD_TOL_PX * S + _LINE_MAP_SLACK * abs(a1)))
+        if np.array_equal(on, used_on) and k[on].tobytes() == used_k[on].tobytes():
+            # The same lines on the same k (to the bit, signed zeros too): the next
+            # rounds would fit the same map again.
+            break
     if rows is None or len(rows) < MIN_LINES or np.ptp(rows[:, 0]) > 400:
         return None
     return (a1, c1, a), rows
