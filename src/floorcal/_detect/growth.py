@@ -450,7 +450,8 @@ class _Search:
 
 # A line hypothesis of grout crossings (the arms models) whose first seed centre tried
 # (most lines seen, the largest cells) stops at its coarsest level for want of
-# _SEED_COARSE_MIN nodes is abandoned: its other centres are not tried (its lattice is
+# _SEED_COARSE_MIN nodes (or of nodes whose lines show, seeds._SEED_COARSE_SHOWN_MAX)
+# is abandoned: its other centres are not tried (its lattice is
 # not the floor's, or not there: the gray image's lines of a parquet, whose block seams
 # are steps, not ridges, a period that is off, planks). On the three suites (seeds 0, 1,
 # 2) no seed of nine or of eight follows such a first centre in its hypothesis; 146 of
@@ -540,11 +541,18 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     # their features and labels: grown last, where no seed of nine has grown a lattice.
     eights: list = []
 
-    def seed_from_lines(hypotheses, label, feature_for, centres, done=search.done):
+    def seed_from_lines(hypotheses, label, feature_for, centres, done=search.done, found_eights=eights,
+                        pause=False, start=0):
         """The first hypotheses' seed centres (centres(hyp) of each) verified in turn on
-        feature_for(hyp, H); each seed found grows, and ends its hypothesis; until done()."""
+        feature_for(hyp, H), from hypothesis `start` on; each seed found grows, and ends
+        its hypothesis; seeds of eight go to `found_eights`; until done(). With `pause`,
+        a first seed verified that stops (grout crossings: `stopped`) ends the search
+        too, and the rank of the hypothesis to go on from is returned (else None)."""
         # (Lazily: a hypothesis's lattice is made when reached.)
+        tried_before = search.tried
         for rank, hyp in enumerate(itertools.islice(hypotheses, _MAX_HYPOTHESES)):
+            if rank < start:
+                continue
             verified = 0
             for node_rank, node in enumerate(hyp.nodes[:centres(hyp)]):
                 if search.covered(_apply(hyp.H, node[None].astype(float))[0]):
@@ -557,8 +565,8 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                 seed = _verify_seed(feat, H, settings, one_may_fail=True, eight=eight, stopped=stopped,
                                     first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
                 verified += 1
-                eights.extend((feat, s, f"{label}: hypothesis {rank}, node {node_rank}, {feat.kind} {feat.model}, "
-                               "eight of nine") for s in eight)
+                found_eights.extend((feat, s, f"{label}: hypothesis {rank}, node {node_rank}, {feat.kind} {feat.model}, "
+                                     "eight of nine") for s in eight)
                 if seed is not None:
                     search.grow(feat, seed)
                     diagnostics.setdefault("seeds", []).append(
@@ -568,9 +576,12 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                 if stopped and verified == 1 and feat.model != "point":
                     # Grout crossings (see _MAX_HYPOTHESES): the first seed centre
                     # stopped at its coarse level ends the hypothesis.
+                    if pause and search.tried == tried_before + 1:
+                        return rank + 1
                     break
             if done():
                 break
+        return None
 
     def own_feature(hyp, H):
         feat = features[hyp.kind]
@@ -580,15 +591,33 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
             feat = feat.with_model("point" if _is_board(pyr, H, _SEED_IJ) else "ridge")
         return feat
 
+    def line_centres(hyp):
+        return _SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES
+
     line_hypotheses: dict = {}
+    line_eights: dict = {"gray": [], "orientation": []}
+    resume = None
     for kind in ("gray", "orientation"):
         if search.done():
             break
         t = time.perf_counter()
         hypotheses = line_hypotheses[kind] = _hypotheses(pyr, first, kind, rng, features["orientation"])
-        seed_from_lines(hypotheses, f"{kind} lines", own_feature,
-                        lambda hyp: _SEED_CENTRES_ALTERNATIVE if hyp.alternative else _SEED_CENTRES)
+        # Where the gray image's first seed stops (no lattice of lines there: a parquet's
+        # block seams are steps, planks), the orientation image's hypotheses are tried
+        # before the gray image's others. On the three suites no tile floor's first seed
+        # stops (the gray image's other seeds of a parquet render, 4-8 ms each, all fail;
+        # a parquet whose grain's hypotheses give the seed skips them).
+        paused = seed_from_lines(hypotheses, f"{kind} lines", own_feature, line_centres,
+                                 found_eights=line_eights[kind], pause=kind == "gray")
+        resume = paused if kind == "gray" else resume
         diagnostics[f"time_{kind}_lines_s"] = time.perf_counter() - t
+    if resume is not None and not search.done():
+        t = time.perf_counter()
+        seed_from_lines(line_hypotheses["gray"], "gray lines", own_feature, line_centres,
+                        found_eights=line_eights["gray"], start=resume)
+        diagnostics["time_gray_lines_s"] += time.perf_counter() - t
+    # (In the order of the stages, as if the gray image's had all come first.)
+    eights.extend(line_eights["gray"] + line_eights["orientation"])
 
     if not search.done():
         # Seeds around the other corner candidates: a floor whose lines LSD does not

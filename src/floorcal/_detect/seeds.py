@@ -305,7 +305,8 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     corners on the grain, the point model, whose far nodes in a noisy photo fall under
     the contrast: seed 0's 17-parquet-moderate). Given
     `stopped` (a list), True is appended to it when the refinement stops at its coarsest
-    level for want of _SEED_COARSE_MIN nodes.
+    level for want of _SEED_COARSE_MIN nodes, or (the arms models) with the lines of at
+    most _SEED_COARSE_SHOWN_MAX nodes showing there.
     """
     x1 = _SEED_IJ.copy()
     cell = _cell_px(_jacobian(H, x1))
@@ -329,8 +330,10 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
         # lines of a parquet's block seams are steps, not ridges, and most of their seeds
         # pass every other test); at the coarse positions already, they show at least
         # _SEED_COARSE_PRESENCE of that.
-        shown = _line_presence(feat, H, ref.x).min(axis=1)
-        return int((shown >= _SEED_COARSE_PRESENCE * _MIN_PRESENCE).sum()) >= 8
+        shown = int((_line_presence(feat, H, ref.x).min(axis=1) >= _SEED_COARSE_PRESENCE * _MIN_PRESENCE).sum())
+        if shown <= _SEED_COARSE_SHOWN_MAX and stopped is not None:
+            stopped.append(True)  # (no lattice of lines here: see _SEED_COARSE_SHOWN_MAX)
+        return shown >= 8
 
     ref2 = _refine_fine(feat, H, x1, uncertainty_px=first_uncertainty_cells * cell, final_level=final,
                         presence=False, coarse_test=hopeful)
@@ -414,6 +417,13 @@ _SEED_COARSE_MIN = 6
 # fine ones); 80 % of the seeds that pass the other coarse tests but fail later show
 # under 1.0 (the gray image's block seams of parquet, periods that are off on tiles).
 _SEED_COARSE_PRESENCE = 0.4
+# ... and a seed whose lines show so at no more than this many of its nine nodes counts
+# as stopped (`stopped`: its line hypothesis is abandoned, growth._find_lattice). On the
+# three suites every line hypothesis with a seed of nine or eight of grout crossings
+# whose first seed centre fails this presence test shows 6 or more there (seed 0's 40-
+# and 56-tiles, seed 1's 16-, seed 2's 40-tiles); the gray image's block seams of
+# parquet 0-7 (a third of the parquet renders' first centres 4 or fewer), planks 0-7.
+_SEED_COARSE_SHOWN_MAX = 4
 # A point-model seed is refined again only if, on the homography of its first
 # refinement, its lines' contrast (_line_energy) reaches this fraction of
 # settings.min_line_contrast at the nodes that passed. On the three suites every seed
