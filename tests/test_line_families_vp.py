@@ -157,3 +157,91 @@ def test_vanishing_point_on_its_lattice_lines():
     # Measured: 2.9 and 0.014 degrees.
     assert err_plain > 1.0
     assert err_refined < 0.2
+
+
+def _periodic_fit_reference(U, W, S):
+    """_periodic_fit as it was before its faster form: np.maximum.accumulate for the
+    last line on, a concatenation for the one before, the minimum over those on."""
+    top = U[np.argsort(-W)[:LF._PERIOD_LINES]]
+    iu = np.triu_indices(len(top), 1)
+    diff = np.abs(top[:, None] - top[None, :])[iu]
+    T = np.concatenate([diff / k for k in range(1, LF._PERIOD_MAX_CELLS + 1)])
+    T = T[T > 0]
+    if len(T) == 0:
+        return []
+    phases = top[:LF._PERIOD_PHASES]
+    Tc = T[:, None, None]
+    z = (U[None, None, :] - phases[None, :, None]) / Tc
+    k = np.round(z)
+    r = np.abs(z - k) * Tc
+    on = (r < LF._PERIOD_TOL_PX * S + LF._PERIOD_SLACK * Tc) & (Tc / S >= LF._MIN_SUPPORT_CELL_PX)
+    total = (on * W).sum(axis=2)
+    big = 1e12
+    last = np.maximum.accumulate(np.where(on, k, -big), axis=2)
+    before = np.concatenate([np.full(last.shape[:2] + (1,), -big), last[..., :-1]], axis=2)
+    distinct = (on & (k != before)).sum(axis=2)
+    span = last[..., -1] - np.min(np.where(on, k, big), axis=2) + 1
+    score = np.where(distinct >= LF.MIN_LINES, total * (distinct / np.maximum(span, 1)) ** 2, 0.0)
+    best = score.max(axis=1)
+    phase = phases[np.argmax(score, axis=1)]
+    out = []
+    for a in np.argsort(-best):
+        if best[a] <= 0 or len(out) == LF._PERIODS:
+            break
+        if all(abs(T[a] - t) > LF._PERIOD_DISTINCT * t for t, _, _ in out):
+            out.append((float(T[a]), float(phase[a]), float(best[a])))
+    return out
+
+
+def test_periodic_fit_is_the_reference_to_the_bit():
+    # Lines of a family in the affine view (sorted positions, weights, u per px): some
+    # on a period with gaps and jitter, some off it, cells from 5 to 40 px; the faster
+    # form must give the same periods, phases and scores, not merely close ones.
+    rng = np.random.default_rng(7)
+    for trial in range(60):
+        period = rng.uniform(0.05, 0.3)
+        k = np.sort(rng.choice(np.arange(-8, 12), rng.integers(4, 16), replace=False))
+        U = np.concatenate([0.1 + period * k + rng.normal(0.0, 0.004, len(k)), rng.uniform(-2, 2, rng.integers(0, 8))])
+        U = np.sort(U)
+        W = rng.uniform(5.0, 300.0, len(U))
+        S = period / rng.uniform(5.0, 40.0, len(U))
+        assert LF._periodic_fit(U, W, S) == _periodic_fit_reference(U, W, S), trial
+
+
+def test_float_sum_is_numpys():
+    # A line's position is the weighted mean of its segments' (np.average before):
+    # the same to the bit for any number of segments.
+    rng = np.random.default_rng(3)
+    for n in range(1, 13):
+        for _ in range(200):
+            v = list(rng.random(n) * 10.0 ** rng.uniform(-3, 3, n))
+            assert LF._float_sum(v) == float(np.sum(v))
+
+
+def test_line_map_fit_stops_where_it_would_fit_the_same_map_again():
+    # _line_map_fit stops at its fixed point; fitted again with that stop disabled
+    # (every one of its rounds), the map and the lines on it are the same to the bit
+    # (signed zeros too), on families of lines seen in perspective.
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        period = rng.uniform(0.05, 0.3)
+        k = np.sort(rng.choice(np.arange(-8, 12), rng.integers(4, 16), replace=False)).astype(float)
+        U = np.sort(0.1 + period * k / (1.0 + 0.02 * k) + rng.normal(0.0, 0.002, len(k)))
+        W = rng.uniform(5.0, 300.0, len(U))
+        S = period / rng.uniform(9.0, 40.0, len(U))
+        a = LF._line_map_fit(U, W, S, period, 0.1)
+        b = _line_map_fit_every_round(U, W, S, period, 0.1)
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert a[0] == b[0] and a[1].tobytes() == b[1].tobytes()
+
+
+def _line_map_fit_every_round(U, W, S, T, phase):
+    """_line_map_fit without its stop at the fixed point (np.array_equal patched to say
+    the lines changed)."""
+    real = np.array_equal
+    try:
+        LF.np.array_equal = lambda *a, **k: False
+        return LF._line_map_fit(U, W, S, T, phase)
+    finally:
+        LF.np.array_equal = real

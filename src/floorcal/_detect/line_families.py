@@ -458,8 +458,9 @@ def _family_fit(v, h, mid, length_px, f) -> list:
             S.append(sk)
     if len(U) < MIN_LINES:
         return []
-    U = np.array([np.average(x, weights=y) for x, y in zip(U, W)])
-    W = np.array([np.sum(y) for y in W])
+    W_lines = [_float_sum(y) for y in W]
+    U = np.array([_float_sum([a * b for a, b in zip(x, y)]) / w for x, y, w in zip(U, W, W_lines)])
+    W = np.array(W_lines)
     S = np.array(S)
     out = []
     for T, phase, score in _periodic_fit(U, W, S):
@@ -467,6 +468,19 @@ def _family_fit(v, h, mid, length_px, f) -> list:
         if fit is not None:
             out.append((fit[0], n, fit[1], score))
     return out
+
+
+def _float_sum(values: list) -> float:
+    """The sum of Python floats as numpy sums them (np.sum, np.average): in order, from
+    0, for up to 7 values (numpy's pairwise summation adds 8 or more in another order;
+    those go to numpy). A line's segments are a few: numpy's per-call cost was a tenth
+    of _line_hypotheses'."""
+    if len(values) >= 8:
+        return float(np.sum(values))
+    total = 0.0
+    for v in values:
+        total += v
+    return total
 
 
 # The periodic fits kept per family: the best, and the best whose period differs from it
@@ -508,7 +522,11 @@ def _periodic_fit(U, W, S) -> list:
     # The lines' k rise with U (sorted, _family_fit; T > 0): the distinct k of those on
     # are the ones that differ from the last on before them (no sort needed), and the
     # smallest k on is the first's.
-    last = np.maximum.accumulate(np.where(on, k, -big), axis=2)
+    last = np.where(on, k, -big)
+    for i in range(1, last.shape[2]):
+        # (np.maximum.accumulate along the lines, column by column: three times faster
+        # on these short rows.)
+        np.maximum(last[..., i], last[..., i - 1], out=last[..., i])
     distinct = on[..., 0] + (on[..., 1:] & (k[..., 1:] != last[..., :-1])).sum(axis=2)
     first_on = np.take_along_axis(k, np.argmax(on, axis=2)[..., None], axis=2)[..., 0]
     # (Where no line is on, distinct is 0 and the score below 0 whatever the span.)
