@@ -1345,3 +1345,21 @@ def test_corners_along_a_table_legs_edge_are_dropped(suite):
     assert s["found"] >= 0.95
     assert np.max(s["errors_px"]) <= 0.35
     assert s["rms_px"] <= 0.15
+
+
+def test_parquet_tries_the_grain_before_the_gray_images_other_seeds():
+    # Seed 0's 17-parquet-moderate: the gray image's first seed (its block seams, steps
+    # and not ridges: the lines of one node of nine show at the coarse level) stops, and
+    # the orientation image's hypotheses come before the gray image's other 15 seeds,
+    # which all fail (20 seeds were verified before, 0.6 s; now 5). The lattice is the
+    # one found before (0.92 of the visible corners, 0 wrong, RMS 0.414 px).
+    from floorcal.synthetic import scene_suite
+
+    r = render(**dict(scene_suite(60, seed=0))["17-parquet-moderate"])
+    corners = detect_grid(r.image)
+    assert corners.diagnostics["seeds"] == ["orientation lines: hypothesis 0, node 3, orientation point"]
+    assert corners.diagnostics["seeds_tried"] <= 6
+    s = bench.score(corners.grid_ij, corners.image_pq, r)
+    assert s["wrong"] == 0
+    assert s["found"] >= 0.9
+    assert s["rms_px"] <= 0.45
