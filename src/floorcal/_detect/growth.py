@@ -317,10 +317,12 @@ def _faint_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, idx: np.ndarray,
     u = np.broadcast_to(np.asarray(uncertainty, float), (len(x0),))[idx]
     long = _refine_arms(feat, H, x0[idx], level=level, iterations=3, prior_cells=u / np.maximum(cell_px[idx], 1e-9),
                         prior_x=x0[idx], arm_end_cells=_FAINT_ARM_CELLS)
-    long.lines = _line_presence(feat, H, long.x, arm_end_cells=_FAINT_ARM_CELLS).min(axis=1)
-    keep = (_local_tests(long, x0[idx], local) & (long.contrast >= min_contrast) & (long.lines >= _MIN_PRESENCE)
-            & (long.valid >= _FAINT_MIN_VALID)
+    # The lines' presence last, on the nodes that pass the rest (as in _grow).
+    keep = (_local_tests(replace(long, lines=np.full(len(idx), np.inf)), x0[idx], local)
+            & (long.contrast >= min_contrast) & (long.valid >= _FAINT_MIN_VALID)
             & (np.linalg.norm(long.pq - _apply(H, x0[idx]), axis=1) <= _FAINT_MAX_MOVE_PX))
+    long.lines = _line_presence(feat, H, long.x, only=keep, arm_end_cells=_FAINT_ARM_CELLS).min(axis=1)
+    keep &= long.lines >= _MIN_PRESENCE
     for name in _REFINED_FIELDS:
         if getattr(long, name) is not None and getattr(ref, name) is not None:
             getattr(ref, name)[idx[keep]] = getattr(long, name)[keep]
