@@ -430,7 +430,9 @@ def _faint_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, ref: _Refined, wh
                         pixel_noise=pixel_noise, arm_end_cells=_FAINT_ARM_CELLS, **prior)
     start = _map(H[idx], x0[idx, None, :])[0][:, 0]
     shows = long.ok & (long.valid >= _FAINT_MIN_VALID) & (np.linalg.norm(long.pq - start, axis=1) <= _FAINT_MAX_MOVE_PX)
-    shows &= (_line_presence(feat, H[idx], long.x, arm_end_cells=_FAINT_ARM_CELLS).min(axis=1) >= _MIN_PRESENCE)
+    # (The presence last, on those that pass the rest.)
+    shows &= (_line_presence(feat, H[idx], long.x, only=shows, arm_end_cells=_FAINT_ARM_CELLS).min(axis=1)
+              >= _MIN_PRESENCE)
     for name in _REFINED_FIELDS:
         if getattr(long, name) is not None and getattr(ref, name) is not None:
             getattr(ref, name)[idx[shows]] = getattr(long, name)[shows]
