@@ -191,6 +191,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
                            final_level=max(settings.growth_level, _final_level(feat)), presence=False)
         # Look like the corners found so far: as symmetric (within a factor), as
         # contrasted (within a factor), as alike the template (within a margin).
+        min_contrast = settings.min_contrast_ratio * float(np.median(contrasts))  # (once a round)
         local = replace(settings, max_asymmetry=float(np.clip(
             settings.asymmetry_factor * np.median(asymmetries), settings.min_asymmetry_bound,
             settings.max_asymmetry)), max_shift_cells=settings.max_growth_shift_cells)
@@ -199,7 +200,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             # the others only (a fifth of the refinement's cost; a frontier has many
             # nodes on no corner).
             ok = _local_tests(replace(ref, lines=np.full(len(x0), np.inf)), x0, local)
-            ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
+            ok &= ref.contrast >= min_contrast
             ref.lines = _line_presence(feat, H, ref.x, only=ok).min(axis=1)
             weak = ok & (ref.lines < _MIN_PRESENCE)
             ok &= ref.lines >= _MIN_PRESENCE
@@ -208,7 +209,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
                 # beyond (_faint_lines).
                 found = _faint_lines(feat, H, x0, np.flatnonzero(weak), uncertainty, _cell_px(J[inside]),
                                      max(settings.growth_level, _final_level(feat)), local, ref,
-                                     settings.min_contrast_ratio * float(np.median(contrasts)))
+                                     min_contrast)
                 ok[found] = True
                 faint_found = front[found]
             # A row at a wall's foot: its last grout line, cancelled in the high-passed
@@ -222,16 +223,16 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             if len(wall):
                 ref.lines[wall] = _line_presence(feat, H, ref.x[wall])[np.arange(len(wall)), 1 - family]
                 ok[wall] = (_local_tests(ref, x0, local)[wall]
-                            & (ref.contrast[wall] >= settings.min_contrast_ratio * float(np.median(contrasts))))
+                            & (ref.contrast[wall] >= min_contrast))
                 wall_nodes.update(map(tuple, front[wall[ok[wall]]]))
         else:
             ok = _local_tests(ref, x0, local)
-            ok &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
+            ok &= ref.contrast >= min_contrast
         faint = None
         if feat.kind == "gray" and feat.model == "point" and not x_corners:
             # Parquet's block corners in the gray image: faint ones too (_block_corner_tests).
             faint = ~ok & _local_tests(ref, x0, _block_corner_tests(local))
-            faint &= ref.contrast >= settings.min_contrast_ratio * float(np.median(contrasts))
+            faint &= ref.contrast >= min_contrast
         parity = front.sum(axis=1) % 2
         corr, med = np.ones(len(front)), 1.0
         if feat.model == "point":
@@ -606,9 +607,10 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
         hypotheses = line_hypotheses[kind] = _hypotheses(pyr, first, kind, rng, features["orientation"])
         # Where the gray image's first seed stops (no lattice of lines there: a parquet's
         # block seams are steps, planks), the orientation image's hypotheses are tried
-        # before the gray image's others. On the three suites no tile floor's first seed
-        # stops (the gray image's other seeds of a parquet render, 4-8 ms each, all fail;
-        # a parquet whose grain's hypotheses give the seed skips them).
+        # before the gray image's others. On the three suites the first seed stops on 29
+        # of the 43 parquet renders with gray lines, 26 of 33 planks and one tile floor
+        # (seed 2's 08-tiles-hard, refused either way); the gray image's other seeds of a
+        # parquet render (4-8 ms each) all fail, and one found on the grain skips them.
         paused = seed_from_lines(hypotheses, f"{kind} lines", own_feature, line_centres,
                                  found_eights=line_eights[kind], pause=kind == "gray")
         resume = paused if kind == "gray" else resume

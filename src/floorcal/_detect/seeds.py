@@ -422,7 +422,8 @@ _SEED_COARSE_PRESENCE = 0.4
 # three suites every line hypothesis with a seed of nine or eight of grout crossings
 # whose first seed centre fails this presence test shows 6 or more there (seed 0's 40-
 # and 56-tiles, seed 1's 16-, seed 2's 40-tiles); the gray image's block seams of
-# parquet 0-7 (a third of the parquet renders' first centres 4 or fewer), planks 0-7.
+# parquet 0-7 (53 of the 84 parquet hypotheses whose first centre fails there show 4
+# or fewer), planks 0-7.
 _SEED_COARSE_SHOWN_MAX = 4
 # A point-model seed is refined again only if, on the homography of its first
 # refinement, its lines' contrast (_line_energy) reaches this fraction of
