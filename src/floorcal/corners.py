@@ -317,11 +317,14 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
     ref = _refine_fine(feat, best.H, x0, uncertainty_px=1.0, final_level=final, radius=_WINDOW_RADIUS_PX,
                        foreign_edges=True, polarity=polarity, presence=False,
                        pixel_noise=feat.kind == "gray" and not parquet, faint_lines=best.faint)
+    def located():  # (N,) located, within growth's move bound
+        return (ref.ok & np.isfinite(ref.pq).all(axis=1)
+                & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells))
+
     # Corners growth found beside a wall's foot (_wall_foot: the last grout line located
     # on the plain gray image, the step a nuisance: the arms fit, from a good start,
     # stays within reach but 0.3-1 px off), and those the arms fit moves too far.
-    moved = ~(ref.ok & np.isfinite(ref.pq).all(axis=1)
-              & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells))
+    moved = ~located()
     if best.wall is not None:
         moved |= best.wall
     if moved.any() and not parquet:
@@ -329,7 +332,7 @@ def detect_grid(image, *, settings: _Settings | None = None) -> GridCorners:
                    prior_cells=1.0 / np.maximum(_cell_px(_jacobian(best.H, best.ij)), 1e-9),
                    pixel_noise=feat.kind == "gray", foreign_edges=True,
                    taken=lambda ij: np.isin(ij @ [1 << 20, 1], best.ij @ [1 << 20, 1]))
-    keep = ref.ok & np.isfinite(ref.pq).all(axis=1) & (np.linalg.norm(ref.x - x0, axis=1) <= settings.max_growth_shift_cells)
+    keep = located()  # (again: _wall_foot replaced some of ref's entries)
     if best.x_corners:
         keep &= _x_corners(pyr, best.H, x0)
     if feat.model == "point" and not parquet and ref.foreign is not None:

@@ -34,7 +34,6 @@ from .image import _Feature, _final_level, _first_level, _noise_sigma, _Pyramid
 from .lattice_map import _apply, _cell_px, _fit_lattice, _jacobian, _line_spacing_px, _to_lattice, _translated
 from .line_families import _SEED_CENTRES, _SEED_CENTRES_ALTERNATIVE, _line_hypotheses, _segments
 from .refine import _refine, _refine_fine
-from .refined import _REFINED_FIELDS
 from .seeds import (
     _DIRECTIONS_AHEAD,
     _SEED_IJ,
@@ -324,9 +323,7 @@ def _faint_lines(feat: _Feature, H: np.ndarray, x0: np.ndarray, idx: np.ndarray,
             & (np.linalg.norm(long.pq - _apply(H, x0[idx]), axis=1) <= _FAINT_MAX_MOVE_PX))
     long.lines = _line_presence(feat, H, long.x, only=keep, arm_end_cells=_FAINT_ARM_CELLS).min(axis=1)
     keep &= long.lines >= _MIN_PRESENCE
-    for name in _REFINED_FIELDS:
-        if getattr(long, name) is not None and getattr(ref, name) is not None:
-            getattr(ref, name)[idx[keep]] = getattr(long, name)[keep]
+    ref.put(idx[keep], long, keep)
     return idx[keep]
 
 

@@ -389,9 +389,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
                           foreign_edges=foreign_edges, pixel_noise=pixel_noise,
                           samples=samples, max_radius_px=radius * 2.0**l,
                           **{k: v[idx] for k, v in prior.items()})
-            for name in _REFINED_FIELDS:
-                if getattr(sub, name) is not None:
-                    getattr(ref, name)[idx] = getattr(sub, name)
+            ref.put(idx, sub)
     for l in range(int(start.max()) - 1, final_level - 1, -1):
         idx = np.flatnonzero(start > l)
         if len(idx) == 0:
@@ -399,9 +397,7 @@ def _refine_fine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         sub = _refine(feat, H[idx], ref.x[idx], iterations=iterations, level=l, foreign_edges=foreign_edges,
                       pixel_noise=pixel_noise, samples=samples, max_radius_px=radius * 2.0**l,
                       **{k: v[idx] for k, v in prior.items()})
-        for name in _REFINED_FIELDS:
-            if getattr(sub, name) is not None:
-                getattr(ref, name)[idx] = getattr(sub, name)
+        ref.put(idx, sub)
     if faint_lines is not None and feat.model != "point" and np.any(faint_lines):
         _faint_arms(feat, H, x_prior, ref, np.asarray(faint_lines, bool), final_level, iterations, foreign_edges,
                     pixel_noise, prior.get("prior_cells"))
@@ -433,6 +429,4 @@ def _faint_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, ref: _Refined, wh
     # (The presence last, on those that pass the rest.)
     shows &= (_line_presence(feat, H[idx], long.x, only=shows, arm_end_cells=_FAINT_ARM_CELLS).min(axis=1)
               >= _MIN_PRESENCE)
-    for name in _REFINED_FIELDS:
-        if getattr(long, name) is not None and getattr(ref, name) is not None:
-            getattr(ref, name)[idx[shows]] = getattr(long, name)[shows]
+    ref.put(idx[shows], long, shows)

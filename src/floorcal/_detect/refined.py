@@ -43,6 +43,14 @@ class _Refined:
     #                             over twice the noise variance, over the window and over
     #                             its inner half (_residual_energy)
 
+    def put(self, rows, other: _Refined, which=slice(None)) -> None:
+        """Replace the entries `rows` of every field both have with other's entries
+        `which` (a second refinement of some of the same corners)."""
+        for name in _REFINED_FIELDS:
+            mine, theirs = getattr(self, name), getattr(other, name)
+            if mine is not None and theirs is not None:
+                mine[rows] = theirs[which]
+
 
 # Tukey's biweight constant (95 % efficiency for Gaussian residuals).
 _TUKEY_C = 4.685

@@ -15,7 +15,7 @@ import numpy as np
 
 from .image import _Pyramid, _sample_columns
 from .lattice_map import _map, _project_columns
-from .refined import _REFINED_FIELDS, _pixel_correlation
+from .refined import _pixel_correlation
 
 # The profile across the line: +-_WALL_REACH_PX level px at steps of _WALL_STEP_PX,
 # averaged over _WALL_ALONG places on each of its two arms from _WALL_ARM_CELLS[0] to
@@ -334,7 +334,5 @@ def _wall_foot(feat, H: np.ndarray, x0: np.ndarray, ref, idx: np.ndarray, level:
     spacing = np.abs(np.linalg.det(J))[:, None] / np.maximum(np.linalg.norm(J[:, :, ::-1], axis=1), 1e-12)
     arms.line_sigma = np.sqrt(var) * spacing
     arms.ok &= np.isfinite(arms.cov).all(axis=(1, 2))
-    for name in _REFINED_FIELDS:
-        if getattr(arms, name) is not None and getattr(ref, name) is not None:
-            getattr(ref, name)[sel] = getattr(arms, name)
+    ref.put(sel, arms)
     return sel, family
