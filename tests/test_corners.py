@@ -1363,3 +1363,47 @@ def test_parquet_tries_the_grain_before_the_gray_images_other_seeds():
     assert s["wrong"] == 0
     assert s["found"] >= 0.9
     assert s["rms_px"] <= 0.45
+
+
+def test_frame_nodes_count_the_lattices_nodes_in_the_frame():
+    from floorcal._detect.corner_tests import _Settings
+    from floorcal._detect.growth import _ACCEPTED, _REJECTED, _Grid, _more_frame_nodes
+
+    # 20 px cells, node (0, 0) at (10, 10): 32 x 24 = 768 nodes in a 640 x 480 frame.
+    grid = _Grid(radius=8)
+    ij = np.array([(i, j) for i in range(3, 8) for j in range(3, 8)])
+    grid.set(ij, _ACCEPTED, ij * 20.0 + 10.0)
+    assert _more_frame_nodes(grid, (480, 640), _Settings(), 767)
+    assert not _more_frame_nodes(grid, (480, 640), _Settings(), 768)
+    # The accepted and turned-down nodes alone may already be more than the limit.
+    grid.set(np.array([(i, 2) for i in range(3, 8)]), _REJECTED)
+    assert _more_frame_nodes(grid, (480, 640), _Settings(), 29)
+    # A lattice whose lines are under settings.min_spacing_px apart has no nodes there.
+    fine = _Grid(radius=8)
+    fine.set(ij, _ACCEPTED, ij * 2.0 + 10.0)
+    assert not _more_frame_nodes(fine, (480, 640), _Settings(), 0)
+
+
+@pytest.mark.parametrize("scene, second, feature", [("25-parquet-easy", False, "orientation"),
+                                                    ("29-parquet-moderate", True, "gray")])
+def test_a_grain_lattice_covering_the_frame_is_not_grown_again_on_the_gray_image(scene, second, feature,
+                                                                                 monkeypatch):
+    # Seed 0's 25-parquet-easy: the grain's lattice has 49 of the 53 nodes it puts in
+    # the frame; the gray image's growth (17 corners, 37 ms) cannot reach 1.1 times as
+    # many and is not made. 29-parquet-moderate's (41 of 232) is, and kept (49 corners).
+    import floorcal._detect.growth as growth
+    from floorcal.synthetic import scene_suite
+
+    kinds = []
+    grow = growth._grow
+
+    def counted(feat, *args, **kwargs):
+        kinds.append(feat.kind)
+        return grow(feat, *args, **kwargs)
+
+    monkeypatch.setattr(growth, "_grow", counted)
+    r = render(**dict(scene_suite(60, seed=0))[scene])
+    corners = detect_grid(r.image)
+    assert kinds == (["orientation", "gray"] if second else ["orientation"])
+    assert corners.diagnostics["feature"] == feature
+    assert bench.score(corners.grid_ij, corners.image_pq, r)["wrong"] == 0

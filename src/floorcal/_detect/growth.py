@@ -401,6 +401,50 @@ def _hypotheses(pyr: _Pyramid, first: int, kind: str, rng, orientation: _Feature
 # 16 corners on the gray image against 15 on the grain, one 3.1 px off at the frame's
 # edge, RMS 1.09 px against 0.57 px).
 _SECOND_GROWTH_GAIN = 1.1
+# ... and is not made where the grain's lattice puts no more than that many nodes in the
+# frame (grown by _FRAME_MARGIN_PX; growth's tests of a node's place, _more_frame_nodes):
+# the gray image's growth takes only nodes it predicts in the frame, of a lattice fitted
+# to the same block corners, and could not gain enough (the grain's covers the floor in
+# view). On the three suites (seeds 0, 1, 2) the second growth was made 29 times on
+# parquet and kept 3 times (the grain's lattices in the frame 5.6, 10 and 38 times the
+# corners found); it is left out 6 times (1.03-1.10 times; those gray growths found 9-46
+# corners, 0.35-1.03 times the grain's, in 19-47 ms). With 2 px of margin 3 of the 6
+# would be made again.
+_FRAME_MARGIN_PX = 1.0
+
+
+def _more_frame_nodes(grid: _Grid, shape, settings: _Settings, limit: float, step_px: float = 8.0) -> bool:
+    """Whether more than `limit` nodes of the lattice fitted to `grid`'s accepted nodes
+    are ones growth would take for in the frame (image `shape`, grown by
+    _FRAME_MARGIN_PX): in front of the camera, predicted there, their lines
+    settings.min_spacing_px apart or more (_grow's tests, without the local correction).
+    The grid's accepted and turned-down nodes first (most often enough); then the nodes
+    over the lattice box of the frame's points every `step_px` px (those in front with
+    lines half that spacing apart or more: nearer the horizon the box is unbounded), and
+    3 nodes around it."""
+    ij, pq = grid.accepted()
+    H = _fit_lattice(ij, pq)
+    height, width = shape[:2]
+    lo_px, hi_px = -0.5 - _FRAME_MARGIN_PX, np.array([width, height]) - 0.5 + _FRAME_MARGIN_PX
+    sign = np.sign(np.median(ij @ H[2, :2] + H[2, 2]))
+
+    def count(nodes):
+        nodes = nodes[sign * (nodes @ H[2, :2] + H[2, 2]) > 0]
+        x = _apply(H, nodes)
+        return int((np.isfinite(x).all(axis=1) & (x >= lo_px).all(axis=1) & (x <= hi_px).all(axis=1)
+                    & (_line_spacing_px(_jacobian(H, nodes)) >= settings.min_spacing_px)).sum())
+
+    if count(np.argwhere((grid.state == _ACCEPTED) | (grid.state == _REJECTED)) - grid.offset) > limit:
+        return True
+    p, q = np.meshgrid(np.arange(lo_px, hi_px[0] + step_px, step_px), np.arange(lo_px, hi_px[1] + step_px, step_px))
+    u = _to_lattice(H, np.column_stack([np.minimum(p.ravel(), hi_px[0]), np.minimum(q.ravel(), hi_px[1])]))
+    u = u[np.isfinite(u).all(axis=1) & (sign * (u @ H[2, :2] + H[2, 2]) > 0)]
+    u = u[_line_spacing_px(_jacobian(H, u)) >= 0.5 * settings.min_spacing_px]
+    if len(u) == 0:
+        return False
+    lo, hi = np.floor(u.min(axis=0)).astype(int) - 3, np.ceil(u.max(axis=0)).astype(int) + 3
+    i, j = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij")
+    return count(np.column_stack([i.ravel(), j.ravel()])) > limit
 
 
 class _Search:
@@ -425,12 +469,13 @@ class _Search:
         return bool((np.abs(u - self.best.ij).sum(axis=1) <= 1).any())
 
     def grow(self, feat: _Feature, seed: _Seed) -> None:
-        self._grow(feat, seed)
-        if feat.kind == "orientation":
+        grid = self._grow(feat, seed)
+        if feat.kind == "orientation" and _more_frame_nodes(grid, self.shape, self.settings,
+                                                            _SECOND_GROWTH_GAIN * len(self.best.ij)):
             self._grow(self.gray, _Seed(seed.ij, seed.pq, seed.H, _Templates()), measure=True)
         self.grown += 1
 
-    def _grow(self, feat: _Feature, seed: _Seed, measure: bool = False) -> None:
+    def _grow(self, feat: _Feature, seed: _Seed, measure: bool = False) -> _Grid:
         growing = feat.with_lattice(seed.H)
         if measure or growing is not feat:
             # Re-measure the seed on the feature (in the lattice frame it defines).
@@ -443,6 +488,7 @@ class _Search:
             self.best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates,
                                  grid.x_corners, grid.accepted_faint(),
                                  np.array([tuple(k) in grid.wall_nodes for k in ij], bool))
+        return grid
 
     def done(self) -> bool:
         return (self.best is not None and len(self.best.ij) >= MIN_CORNERS) or self.grown >= 3
