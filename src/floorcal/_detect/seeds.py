@@ -120,18 +120,26 @@ def _directions_batch(feat: _Feature, pq: np.ndarray, level: int, radius: float)
     S = feat.sampler(level)
     C = feat.channels
     scale = 2.0**-level
-    r = np.linspace(0.3, 1.0, 4)[:, None] * radius * scale
-    angle = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)[None, :]
-    ring = np.stack([r * np.cos(angle), r * np.sin(angle)], axis=-1).reshape(-1, 2)
+    key = (radius, scale)
+    if key not in _RINGS:
+        r = np.linspace(0.3, 1.0, 4)[:, None] * radius * scale
+        angle = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)[None, :]
+        _RINGS[key] = np.stack([r * np.cos(angle), r * np.sin(angle)], axis=-1).reshape(-1, 2)
+    ring = _RINGS[key]
     g = _sample(S, pq[:, None, :] * scale + ring[None])
     gp, gq = g[..., C:2 * C].reshape(n, -1), g[..., 2 * C:].reshape(n, -1)
     weight = gp**2 + gq**2
     double = np.arctan2(2 * gp * gq, gp**2 - gq**2)  # twice the gradient angle
     bins = 72
-    k = ((double % (2 * np.pi)) / (2 * np.pi) * bins).astype(int) % bins
+    # (double % 2 pi as numpy's remainder makes it for double in [-pi, pi], at a fifth of
+    # its cost; only -0.0 stays -0.0, in bin 0 either way.)
+    wrapped = np.where(double < 0, double + np.float32(2 * np.pi), double)
+    k = (wrapped / (2 * np.pi) * bins).astype(int) % bins
     flat = (np.arange(n)[:, None] * bins + k).ravel()
     hist = np.bincount(flat, weight.ravel(), n * bins).reshape(n, bins)
-    hist = hist + 0.5 * np.roll(hist, 1, axis=1) + 0.5 * np.roll(hist, -1, axis=1)
+    half = 0.5 * hist  # (hist + half rolled by 1 + half rolled by -1, in that order)
+    hist = hist + np.concatenate([half[:, -1:], half[:, :-1]], axis=1)
+    hist += np.concatenate([half[:, 1:], half[:, :1]], axis=1)
     first = np.argmax(hist, axis=1)
     masked = hist.copy()
     offsets = np.arange(-9, 10)  # the second peak at least 25 degrees (of line angle) away
@@ -144,7 +152,11 @@ def _directions_batch(feat: _Feature, pq: np.ndarray, level: int, radius: float)
     sin_double, cos_double = np.sin(double), np.cos(double)  # (the same for both peaks)
     for col, peak in enumerate((first, second)):
         centre = (peak + 0.5) * 2 * np.pi / bins
-        near = np.cos(double - centre[:, None]) > np.cos(np.radians(24))
+        # The cosine only where the sample's bin leaves it in doubt (_NEAR_BY_BINS).
+        near_by_bins = _NEAR_BY_BINS[k - peak[:, None] + bins]
+        near = near_by_bins == 1
+        doubt = np.nonzero(near_by_bins == 2)
+        near[doubt] = np.cos(double[doubt] - centre[doubt[0]]) > np.cos(np.radians(24))
         wn = weight * near
         normals[:, col] = 0.5 * np.arctan2((wn * sin_double).sum(axis=1), (wn * cos_double).sum(axis=1))
         share += wn.sum(axis=1) / total
@@ -152,6 +164,17 @@ def _directions_batch(feat: _Feature, pq: np.ndarray, level: int, radius: float)
     dirs = np.stack([-np.sin(normals), np.cos(normals)], axis=-1)  # (n, 2 lines, 2)
     dirs[weak] = np.nan
     return dirs, share
+
+
+# _directions_batch's sample rings, by radius and scale.
+_RINGS: dict = {}
+# Whether a sample lies within 24 degrees (of double angle) of a peak's centre, by the
+# difference of their bins (5 degrees) plus 72: 1, within 3 bins (17.5 degrees at most,
+# 22.5 if the sample's bin is one off by rounding); 0, 7 bins or more apart (32.5 degrees
+# at least, 27.5); 2, in doubt (the cosine decides).
+_BIN_APART = np.abs(np.arange(-72, 73)) % 72
+_BIN_APART = np.minimum(_BIN_APART, 72 - _BIN_APART)
+_NEAR_BY_BINS = np.where(_BIN_APART <= 3, 1, np.where(_BIN_APART >= 7, 0, 2)).astype(np.int8)
 
 
 def _directions(feat: _Feature, pq: np.ndarray, level: int, radius: float) -> np.ndarray | None:
