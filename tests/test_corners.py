@@ -1407,3 +1407,75 @@ def test_a_grain_lattice_covering_the_frame_is_not_grown_again_on_the_gray_image
     assert kinds == (["orientation", "gray"] if second else ["orientation"])
     assert corners.diagnostics["feature"] == feature
     assert bench.score(corners.grid_ij, corners.image_pq, r)["wrong"] == 0
+
+
+def test_a_grain_seed_counts_its_coarse_nodes(parquet):
+    """_verify_seed's `coarse_nodes`: the nodes that count at the coarsest level. A grain
+    hypothesis whose first seed centre counts _GRAIN_FIRST_COARSE_MAX or fewer is
+    abandoned (growth._find_lattice): a lattice of the parquet's period half a cell off
+    (its nodes at the blocks' centres) counts so; the true seed counts all nine."""
+    import floorcal._detect.seeds as seeds
+    from floorcal._detect.corner_tests import _Settings
+    from floorcal._detect.growth import _GRAIN_FIRST_COARSE_MAX
+    from floorcal._detect.image import _Feature, _Pyramid, _load_gray, _noise_sigma
+    from floorcal._detect.lattice_map import _translated
+
+    gray, _, _ = _load_gray(parquet.image)
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    H = parquet.floor_map.as_matrix() @ np.diag([parquet.spacing, parquet.spacing, 1.0])
+    node = parquet.corners_ij[np.argmin(np.linalg.norm(parquet.corners_pq - [320.0, 300.0], axis=1))]
+
+    def verify(offset):
+        coarse: list = []
+        seed = seeds._verify_seed(_Feature(pyr, "orientation"), _translated(H, node + offset), _Settings(),
+                                  first_uncertainty_cells=0.04, coarse_nodes=coarse)
+        return seed, coarse
+
+    seed, coarse = verify(np.zeros(2))
+    assert seed is not None and coarse == [9]
+    seed, coarse = verify(np.array([0.5, 0.5]))
+    assert seed is None and len(coarse) == 1 and coarse[0] <= _GRAIN_FIRST_COARSE_MAX
+
+
+def test_line_directions_are_the_plain_computation(parquet):
+    """_directions_batch's shortcuts (the bins without numpy's remainder, the cosine only
+    where a sample's bin leaves it in doubt) give the plain computation's directions, to
+    the bit, on both features."""
+    from floorcal._detect.image import _Feature, _Pyramid, _load_gray, _noise_sigma, _sample
+    from floorcal._detect.seeds import _candidates, _directions_batch
+
+    def plain(feat, pq, level, radius):
+        n, S, C, scale = len(pq), feat.sampler(level), feat.channels, 2.0**-level
+        r = np.linspace(0.3, 1.0, 4)[:, None] * radius * scale
+        angle = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)[None, :]
+        ring = np.stack([r * np.cos(angle), r * np.sin(angle)], axis=-1).reshape(-1, 2)
+        g = _sample(S, pq[:, None, :] * scale + ring[None])
+        gp, gq = g[..., C:2 * C].reshape(n, -1), g[..., 2 * C:].reshape(n, -1)
+        weight = gp**2 + gq**2
+        double = np.arctan2(2 * gp * gq, gp**2 - gq**2)
+        k = ((double % (2 * np.pi)) / (2 * np.pi) * 72).astype(int) % 72
+        hist = np.bincount((np.arange(n)[:, None] * 72 + k).ravel(), weight.ravel(), n * 72).reshape(n, 72)
+        hist = hist + 0.5 * np.roll(hist, 1, axis=1) + 0.5 * np.roll(hist, -1, axis=1)
+        first = np.argmax(hist, axis=1)
+        masked = hist.copy()
+        masked[np.arange(n)[:, None], (first[:, None] + np.arange(-9, 10)[None]) % 72] = 0.0
+        second = np.argmax(masked, axis=1)
+        weak = masked[np.arange(n), second] < 0.2 * hist[np.arange(n), first]
+        normals = np.zeros((n, 2))
+        for col, peak in enumerate((first, second)):
+            near = np.cos(double - ((peak + 0.5) * 2 * np.pi / 72)[:, None]) > np.cos(np.radians(24))
+            wn = weight * near
+            normals[:, col] = 0.5 * np.arctan2((wn * np.sin(double)).sum(axis=1), (wn * np.cos(double)).sum(axis=1))
+        dirs = np.stack([-np.sin(normals), np.cos(normals)], axis=-1)
+        dirs[weak] = np.nan
+        return dirs
+
+    gray, _, _ = _load_gray(parquet.image)
+    pyr = _Pyramid(gray, _noise_sigma(gray))
+    cand = _candidates(pyr, 0, 2, per_level=200)
+    for feat in (_Feature(pyr, "gray"), _Feature(pyr, "orientation")):
+        for l in np.unique(cand.level):
+            pq = cand.pq[cand.level == l]
+            dirs, _ = _directions_batch(feat, pq, int(l), 8.0 * 2.0**l)
+            assert np.array_equal(dirs, plain(feat, pq, int(l), 8.0 * 2.0**l), equal_nan=True)
+            assert np.isfinite(dirs).all(axis=(1, 2)).mean() > 0.3

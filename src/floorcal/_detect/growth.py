@@ -505,6 +505,15 @@ class _Search:
 # verified now (about 15 ms of a parquet render's 0.4 s). (The point model's seeds have
 # no such rule: seed 0's 17-parquet-moderate grows from its hypothesis's fourth centre,
 # after a first with 5 of 9 at its coarse level.)
+# A line hypothesis verified on the grain (the orientation feature, point model) whose
+# first seed centre tried has no more than this many of its nine nodes passing at its
+# coarsest level (or out of the frame: seeds._SEED_COARSE_MIN) is abandoned too. On the
+# three suites (seeds 0, 1, 2) and seed 0's photos 2 and 3, 1000 such hypotheses were
+# tried; in 5 a later centre gave a seed of nine or of eight, their first centres
+# counting 4 (seed 0's 17-parquet-moderate, photo 2: an eight), 5, 5, 7 and 9; of the
+# others, 609 have a first centre with 3 or fewer (their other centres, all failing,
+# cost a refused parquet render a median 29 ms, planks 23 ms; at 2, 18 and 21 ms).
+_GRAIN_FIRST_COARSE_MAX = 3
 # Line hypotheses tried, and the uncertainty of their nodes (cells) when refined as seeds.
 _MAX_HYPOTHESES = 4
 _HYPOTHESIS_UNCERTAINTY_CELLS = 0.04
@@ -608,8 +617,9 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                 feat = feature_for(hyp, H)
                 eight: list = []
                 stopped: list = []
+                coarse_nodes: list = []
                 seed = _verify_seed(feat, H, settings, one_may_fail=True, eight=eight, stopped=stopped,
-                                    first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
+                                    coarse_nodes=coarse_nodes, first_uncertainty_cells=_HYPOTHESIS_UNCERTAINTY_CELLS)
                 verified += 1
                 found_eights.extend((feat, s, f"{label}: hypothesis {rank}, node {node_rank}, {feat.kind} {feat.model}, "
                                      "eight of nine") for s in eight)
@@ -625,6 +635,9 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
                     if pause and search.tried == tried_before + 1:
                         return rank + 1
                     break
+                if (not eight and verified == 1 and feat.kind == "orientation" and feat.model == "point"
+                        and coarse_nodes and coarse_nodes[0] <= _GRAIN_FIRST_COARSE_MAX):
+                    break  # the grain's first seed centre far from any lattice (_GRAIN_FIRST_COARSE_MAX)
             if done():
                 break
         return None

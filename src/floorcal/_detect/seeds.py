@@ -309,7 +309,8 @@ def _seed_rays(feat: _Feature, cand: _Candidates, by_level: dict, c: int, settin
 
 def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
                  first_uncertainty_cells: float, one_may_fail: bool = False,
-                 eight: list | None = None, stopped: list | None = None) -> _Seed | None:
+                 eight: list | None = None, stopped: list | None = None,
+                 coarse_nodes: list | None = None) -> _Seed | None:
     """The 3 x 3 patch of lattice nodes around node (0, 0) of the lattice H (lattice ->
     level-0 px), refined and tested, or None.
 
@@ -329,7 +330,9 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
     the contrast: seed 0's 17-parquet-moderate). Given
     `stopped` (a list), True is appended to it when the refinement stops at its coarsest
     level for want of _SEED_COARSE_MIN nodes, or (the arms models) with the lines of at
-    most _SEED_COARSE_SHOWN_MAX nodes showing there.
+    most _SEED_COARSE_SHOWN_MAX nodes showing there. Given `coarse_nodes` (a list), the
+    number of nodes that count at the coarsest level (passing, or out of the frame) is
+    appended to it.
     """
     x1 = _SEED_IJ.copy()
     cell = _cell_px(_jacobian(H, x1))
@@ -343,7 +346,10 @@ def _verify_seed(feat: _Feature, H: np.ndarray, settings: _Settings, *,
         # seed that verifies has all nine, most that fail have under _SEED_COARSE_MIN.
         passing = _local_tests(ref if feat.model == "point" else replace(ref, lines=np.full(len(x1), np.inf)),
                                x1, settings)
-        if int((passing | (ref.valid < settings.min_valid)).sum()) < _SEED_COARSE_MIN:
+        counted = int((passing | (ref.valid < settings.min_valid)).sum())
+        if coarse_nodes is not None:
+            coarse_nodes.append(counted)
+        if counted < _SEED_COARSE_MIN:
             if stopped is not None:
                 stopped.append(True)
             return False
