@@ -503,16 +503,17 @@ class _Search:
 # 2) no seed of nine or of eight follows such a first centre in its hypothesis; 146 of
 # the parquet renders' 541 gray-line seeds and 110 of the planks' 374 did, and are not
 # verified now (about 15 ms of a parquet render's 0.4 s). (The point model's seeds have
-# no such rule: seed 0's 17-parquet-moderate grows from its hypothesis's fourth centre,
-# after a first with 5 of 9 at its coarse level.)
+# a looser rule, _GRAIN_FIRST_COARSE_MAX: seed 0's 17-parquet-moderate grows from its
+# hypothesis's fourth centre, after a first with 5 of 9 at its coarse level.)
 # A line hypothesis verified on the grain (the orientation feature, point model) whose
 # first seed centre tried has no more than this many of its nine nodes passing at its
 # coarsest level (or out of the frame: seeds._SEED_COARSE_MIN) is abandoned too. On the
 # three suites (seeds 0, 1, 2) and seed 0's photos 2 and 3, 1000 such hypotheses were
 # tried; in 5 a later centre gave a seed of nine or of eight, their first centres
 # counting 4 (seed 0's 17-parquet-moderate, photo 2: an eight), 5, 5, 7 and 9; of the
-# others, 609 have a first centre with 3 or fewer (their other centres, all failing,
-# cost a refused parquet render a median 29 ms, planks 23 ms; at 2, 18 and 21 ms).
+# others, 676 have a first centre with 3 or fewer, 609 of them other centres too (all
+# failing: a median 29 ms of a refused parquet render, 23 ms of planks; at 2, 18 and
+# 21 ms).
 _GRAIN_FIRST_COARSE_MAX = 3
 # Line hypotheses tried, and the uncertainty of their nodes (cells) when refined as seeds.
 _MAX_HYPOTHESES = 4
