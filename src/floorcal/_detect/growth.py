@@ -128,8 +128,11 @@ class _Grid:
         return s[q[:, 0], q[:, 1]] / np.maximum(c, 1.0)[:, None]
 
 
-def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: int = 100_000):
-    """Grow the lattice ring by ring from a seed; returns the grid and the round count."""
+def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: int = 100_000,
+          grain: _Feature | None = None):
+    """Grow the lattice ring by ring from a seed; returns the grid and the round count.
+    On parquet's gray image, `grain` (the orientation feature the seed was found on)
+    vouches for block corners that fail the symmetry tests (_grain_vouches)."""
     grid = _Grid()
     grid.set(seed.ij, _ACCEPTED, seed.pq)
     templates = seed.templates
@@ -154,11 +157,20 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         correlations = list(_correlate(patches, mask, templates.get(seed.ij.sum(axis=1) % 2)))
     rounds = 0
     wall_nodes = set()  # accepted beside a wall's foot (_wall_foot)
+    turned_down = {}  # with `grain`: node -> the prediction (px) it was turned down at
     while rounds < max_rounds:
         rounds += 1
         acc_ij, acc_pq = grid.accepted()
         H = _fit_lattice(acc_ij, acc_pq)
         front = grid.frontier()
+        if len(front) == 0 and turned_down:
+            # Once: the nodes turned down from predictions the grown lattice moved (_RETRY_CELLS).
+            front = np.array(list(turned_down), int)
+            moved = (np.linalg.norm(_apply(H, front) + grid.correction(H, front) - np.array(list(turned_down.values())),
+                                    axis=1) > _RETRY_CELLS * _cell_px(_jacobian(H, front)))
+            turned_down = {}
+            grid.set(front[moved], _UNSEEN)
+            front = grid.frontier()
         # (A printed board ends at its border: nothing lies beyond the nodes turned down
         # around it.)
         leap = len(front) == 0 and not x_corners  # (_leap_frontier)
@@ -243,12 +255,23 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             ok &= corr >= max(settings.min_correlation, med - margin)
             if faint is not None:
                 ok |= faint & (corr >= max(settings.min_correlation, med - settings.correlation_margin))
+        if faint is not None and grain is not None:
+            # Block corners where the grain is resolved, vouched for by it (_grain_vouches).
+            rest = ~ok & _local_tests(ref, x0, _grain_vouched_tests(local))
+            rest &= (ref.contrast >= min_contrast) & (corr >= max(settings.min_correlation, med - margin))
+            if rest.any():
+                idx = np.flatnonzero(rest)
+                u = np.broadcast_to(np.asarray(uncertainty, float), (len(x0),))[idx]
+                ok[idx] = _grain_vouches(grain, H, x0[idx], ref.pq[idx], u, _cell_px(J[inside][idx]),
+                                         replace(settings, max_shift_cells=settings.max_growth_shift_cells))
         if x_corners and ok.any():
             ok[ok] = _x_corners(feat.pyr, H, ref.x[ok])
         if leap:
             ok &= _leap_tests(ref, x0, settings)
         grid.set(front[ok], _ACCEPTED, ref.pq[ok])
         grid.set(front[~ok], _REJECTED)
+        if grain is not None and not leap:
+            turned_down.update(zip(map(tuple, front[~ok]), pred[~ok]))
         grid.set_faint(faint_found)
         if feat.model == "point":
             templates.add(patches[ok], parity[ok])
@@ -352,6 +375,40 @@ def _block_corner_tests(local: _Settings) -> _Settings:
     """The growth tests `local` for parquet's block corners in the gray image."""
     return replace(local, min_snr=min(local.min_snr, _BLOCK_MIN_SNR),
                    max_offset=max(local.max_offset, _BLOCK_MAX_OFFSET))
+
+
+# Parquet's block corners in the gray image where the grain is resolved (near cells of
+# 30-55 px): the slats' grain breaks the window's point symmetry, and growth turned them
+# down at asymmetries of 0.36-0.49 (bound 0.35) and offsets of 1.6-2.4 (1.6), located
+# 0.1-0.7 px from the truth (seed 1's 05-parquet-moderate). Where a seed found on the
+# grain grows again on the gray image, such a node is accepted if the grain's field,
+# refined from the same prediction, passes growth's tests there and lands within
+# _GRAIN_AGREE_CELLS of the gray image's estimate: two features agree on it.
+_GRAIN_MAX_ASYMMETRY = 0.5
+_GRAIN_MAX_OFFSET = 2.5
+_GRAIN_AGREE_CELLS = 0.1
+# ... and, its frontier exhausted, growth refines once more the nodes it turned down
+# whose prediction has since moved by more than this (cells): the seed's nine corners
+# predicted its first ring 2-5 px off (cells of 35-55 px), and nodes whose gray and
+# grain estimates were within reach of the truth moved too far from it.
+_RETRY_CELLS = 0.05
+
+
+def _grain_vouched_tests(local: _Settings) -> _Settings:
+    """The gray image's tests `local` for the block corners the grain may vouch for."""
+    return replace(_block_corner_tests(local), max_asymmetry=max(local.max_asymmetry, _GRAIN_MAX_ASYMMETRY),
+                   max_offset=max(local.max_offset, _GRAIN_MAX_OFFSET))
+
+
+def _grain_vouches(grain: _Feature, H: np.ndarray, x0: np.ndarray, pq: np.ndarray, uncertainty: np.ndarray,
+                   cell_px: np.ndarray, local: _Settings) -> np.ndarray:
+    """Whether the grain's field (`grain`, the orientation feature), refined from the
+    predictions x0 (N, 2; lattice units) with growth's uncertainty (N,) px, finds a
+    corner passing `local` within _GRAIN_AGREE_CELLS (cells of cell_px (N,) px) of the
+    gray image's estimates pq (N, 2) px, as an (N,) bool array."""
+    ref = _refine_fine(grain, H, x0, uncertainty_px=uncertainty, final_level=_final_level(grain), presence=False)
+    return (_local_tests(ref, x0, local)
+            & (np.linalg.norm(ref.pq - pq, axis=1) <= _GRAIN_AGREE_CELLS * cell_px))
 
 
 @dataclass
@@ -472,17 +529,19 @@ class _Search:
         grid = self._grow(feat, seed)
         if feat.kind == "orientation" and _more_frame_nodes(grid, self.shape, self.settings,
                                                             _SECOND_GROWTH_GAIN * len(self.best.ij)):
-            self._grow(self.gray, _Seed(seed.ij, seed.pq, seed.H, _Templates()), measure=True)
+            self._grow(self.gray, _Seed(seed.ij, seed.pq, seed.H, _Templates()), measure=True,
+                       grain=grid.feature)
         self.grown += 1
 
-    def _grow(self, feat: _Feature, seed: _Seed, measure: bool = False) -> _Grid:
+    def _grow(self, feat: _Feature, seed: _Seed, measure: bool = False, grain: _Feature | None = None) -> _Grid:
         growing = feat.with_lattice(seed.H)
         if measure or growing is not feat:
             # Re-measure the seed on the feature (in the lattice frame it defines).
             patches, _ = _patches(growing, seed.H, seed.ij.astype(float))
             seed.templates = _Templates()
             seed.templates.add(patches, seed.ij.sum(axis=1) % 2)
-        grid, rounds = _grow(growing, self.shape, seed, self.settings)
+        grid, rounds = _grow(growing, self.shape, seed, self.settings, grain=grain)
+        grid.feature = growing
         ij, pq = grid.accepted()
         if self.best is None or len(ij) > (_SECOND_GROWTH_GAIN if measure else 1.0) * len(self.best.ij):
             self.best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates,
