@@ -271,6 +271,23 @@ def _suite_scene_score(seed: int, name: str) -> dict:
     return bench.score(corners.grid_ij, corners.image_pq, r)
 
 
+def test_the_grain_vouches_for_block_corners_where_it_is_resolved(monkeypatch):
+    # Seed 1's 05-parquet-moderate grows from a grain seed, again on the gray image; in
+    # the near half (cells of 30-55 px) the slats' grain breaks the gray window's
+    # symmetry (asymmetries 0.36-0.49, offsets 1.6-2.4) and growth turned the block
+    # corners down there (172 of 212 visible found). Where the grain's field, refined
+    # from the same prediction, agrees within 0.1 cell, they are accepted: 193, 0 wrong.
+    import floorcal._detect.growth as growth
+
+    s = _suite_scene_score(1, "05-parquet-moderate")
+    assert s["wrong"] == 0
+    assert s["found"] >= 0.88
+    assert s["rms_px"] <= 0.55
+    # Without the agreement (the grain vouching for nothing), the near half stays out.
+    monkeypatch.setattr(growth, "_GRAIN_AGREE_CELLS", 0.0)
+    assert _suite_scene_score(1, "05-parquet-moderate")["found"] <= 0.85
+
+
 def test_faint_far_lines_are_fitted_on_longer_arms():
     # Seed 2's 24-tiles-easy: the far rows' grout lines, thin at a grazing angle, show
     # 1.1-2.5 times the tiles' texture on a corner's own arms (half a cell each), and

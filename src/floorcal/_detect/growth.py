@@ -22,6 +22,7 @@ from .arms import (
 )
 from .corner_tests import (
     _BOARD_STEP,
+    _blocks_meet,
     _correlate,
     _is_board,
     _local_tests,
@@ -263,7 +264,8 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
                 idx = np.flatnonzero(rest)
                 u = np.broadcast_to(np.asarray(uncertainty, float), (len(x0),))[idx]
                 ok[idx] = _grain_vouches(grain, H, x0[idx], ref.pq[idx], u, _cell_px(J[inside][idx]),
-                                         replace(settings, max_shift_cells=settings.max_growth_shift_cells))
+                                         replace(settings, max_shift_cells=settings.max_growth_shift_cells),
+                                         acc_ij[::max(1, len(acc_ij) // _GRAIN_REFERENCE_CORNERS)])
         if x_corners and ok.any():
             ok[ok] = _x_corners(feat.pyr, H, ref.x[ok])
         if leap:
@@ -381,9 +383,13 @@ def _block_corner_tests(local: _Settings) -> _Settings:
 # 30-55 px): the slats' grain breaks the window's point symmetry, and growth turned them
 # down at asymmetries of 0.36-0.49 (bound 0.35) and offsets of 1.6-2.4 (1.6), located
 # 0.1-0.7 px from the truth (seed 1's 05-parquet-moderate). Where a seed found on the
-# grain grows again on the gray image, such a node is accepted if the grain's field,
-# refined from the same prediction, passes growth's tests there and lands within
-# _GRAIN_AGREE_CELLS of the gray image's estimate: two features agree on it.
+# grain grows again on the gray image, such a node (within these bounds, the block
+# corners' contrast of _BLOCK_MIN_SNR, correlating as growth asks) is accepted if the
+# grain's field, refined from the same prediction, passes growth's tests there and lands
+# within _GRAIN_AGREE_CELLS of the gray image's estimate: two features agree on it. (The
+# grain alone is no locator there: 0.3-3.7 px from the truth.) Seed 1's
+# 05-parquet-moderate 172 -> 193 of 212 visible corners, 0 wrong, the new ones 0.67 px
+# RMS against 0.49 px (docs/detection.md, step 4).
 _GRAIN_MAX_ASYMMETRY = 0.5
 _GRAIN_MAX_OFFSET = 2.5
 _GRAIN_AGREE_CELLS = 0.1
@@ -392,6 +398,9 @@ _GRAIN_AGREE_CELLS = 0.1
 # predicted its first ring 2-5 px off (cells of 35-55 px), and nodes whose gray and
 # grain estimates were within reach of the truth moved too far from it.
 _RETRY_CELLS = 0.05
+# The accepted nodes (about this many) whose block changes set the units of a vouched
+# node's (_grain_vouches).
+_GRAIN_REFERENCE_CORNERS = 32
 
 
 def _grain_vouched_tests(local: _Settings) -> _Settings:
@@ -401,14 +410,20 @@ def _grain_vouched_tests(local: _Settings) -> _Settings:
 
 
 def _grain_vouches(grain: _Feature, H: np.ndarray, x0: np.ndarray, pq: np.ndarray, uncertainty: np.ndarray,
-                   cell_px: np.ndarray, local: _Settings) -> np.ndarray:
+                   cell_px: np.ndarray, local: _Settings, reference: np.ndarray) -> np.ndarray:
     """Whether the grain's field (`grain`, the orientation feature), refined from the
     predictions x0 (N, 2; lattice units) with growth's uncertainty (N,) px, finds a
     corner passing `local` within _GRAIN_AGREE_CELLS (cells of cell_px (N,) px) of the
-    gray image's estimates pq (N, 2) px, as an (N,) bool array."""
+    gray image's estimates pq (N, 2) px, and four blocks meet there (_blocks_meet, its
+    changes in units of theirs at the lattice's `reference` nodes (K, 2) too), as an
+    (N,) bool array."""
     ref = _refine_fine(grain, H, x0, uncertainty_px=uncertainty, final_level=_final_level(grain), presence=False)
-    return (_local_tests(ref, x0, local)
-            & (np.linalg.norm(ref.pq - pq, axis=1) <= _GRAIN_AGREE_CELLS * cell_px))
+    ok = (_local_tests(ref, x0, local)
+          & (np.linalg.norm(ref.pq - pq, axis=1) <= _GRAIN_AGREE_CELLS * cell_px))
+    if ok.any():
+        x = np.concatenate([_to_lattice(H, pq[ok]), np.asarray(reference, float)])
+        ok[ok] = _blocks_meet(grain.pyr, H, x)[:ok.sum()]
+    return ok
 
 
 @dataclass
