@@ -276,7 +276,7 @@ def test_the_grain_vouches_for_block_corners_where_it_is_resolved(monkeypatch):
     # the near half (cells of 30-55 px) the slats' grain breaks the gray window's
     # symmetry (asymmetries 0.36-0.49, offsets 1.6-2.4) and growth turned the block
     # corners down there (172 of 212 visible found). Where the grain's field, refined
-    # from the same prediction, agrees within 0.1 cell, they are accepted: 193, 0 wrong.
+    # from the same prediction, agrees within 0.1 cell, they are accepted: 192, 0 wrong.
     import floorcal._detect.growth as growth
 
     s = _suite_scene_score(1, "05-parquet-moderate")

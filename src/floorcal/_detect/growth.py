@@ -387,9 +387,11 @@ def _block_corner_tests(local: _Settings) -> _Settings:
 # corners' contrast of _BLOCK_MIN_SNR, correlating as growth asks) is accepted if the
 # grain's field, refined from the same prediction, passes growth's tests there and lands
 # within _GRAIN_AGREE_CELLS of the gray image's estimate: two features agree on it. (The
-# grain alone is no locator there: 0.3-3.7 px from the truth.) Seed 1's
-# 05-parquet-moderate 172 -> 193 of 212 visible corners, 0 wrong, the new ones 0.67 px
-# RMS against 0.49 px (docs/detection.md, step 4).
+# grain alone is no locator there: 0.3-3.7 px from the truth.) Four blocks must meet at
+# it too (_blocks_meet): on a photo of seed 2's 29-parquet-moderate a node 15 px off had
+# both estimates within 0.05 cell of each other. Seed 1's 05-parquet-moderate 172 -> 192
+# of 212 visible corners, 0 wrong, the new ones 0.61 px RMS against 0.49 px
+# (docs/detection.md, step 4).
 _GRAIN_MAX_ASYMMETRY = 0.5
 _GRAIN_MAX_OFFSET = 2.5
 _GRAIN_AGREE_CELLS = 0.1
