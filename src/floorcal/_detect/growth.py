@@ -59,6 +59,7 @@ class _Grid:
         self.state = np.zeros((size, size), np.int8)
         self.pq = np.full((size, size, 2), np.nan)
         self.faint = np.zeros((size, size), bool)  # accepted on long arms (_faint_lines)
+        self.feature = None  # the feature it was grown on (_Search._grow)
 
     def ensure(self, ij: np.ndarray) -> None:
         while True:
