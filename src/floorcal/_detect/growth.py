@@ -59,7 +59,6 @@ class _Grid:
         self.state = np.zeros((size, size), np.int8)
         self.pq = np.full((size, size, 2), np.nan)
         self.faint = np.zeros((size, size), bool)  # accepted on long arms (_faint_lines)
-        self.feature = None  # the feature it was grown on (_Search._grow)
 
     def ensure(self, ij: np.ndarray) -> None:
         while True:
@@ -544,14 +543,17 @@ class _Search:
         return bool((np.abs(u - self.best.ij).sum(axis=1) <= 1).any())
 
     def grow(self, feat: _Feature, seed: _Seed) -> None:
-        grid = self._grow(feat, seed)
+        grid, grown_on = self._grow(feat, seed)
         if feat.kind == "orientation" and _more_frame_nodes(grid, self.shape, self.settings,
                                                             _SECOND_GROWTH_GAIN * len(self.best.ij)):
             self._grow(self.gray, _Seed(seed.ij, seed.pq, seed.H, _Templates()), measure=True,
-                       grain=grid.feature)
+                       grain=grown_on)
         self.grown += 1
 
-    def _grow(self, feat: _Feature, seed: _Seed, measure: bool = False, grain: _Feature | None = None) -> _Grid:
+    def _grow(self, feat: _Feature, seed: _Seed, measure: bool = False,
+              grain: _Feature | None = None) -> tuple[_Grid, _Feature]:
+        """Grow `seed` on `feat` (in the lattice frame the seed defines), keeping the
+        result if it is the best so far; returns the grid and the feature it grew on."""
         growing = feat.with_lattice(seed.H)
         if measure or growing is not feat:
             # Re-measure the seed on the feature (in the lattice frame it defines).
@@ -559,13 +561,12 @@ class _Search:
             seed.templates = _Templates()
             seed.templates.add(patches, seed.ij.sum(axis=1) % 2)
         grid, rounds = _grow(growing, self.shape, seed, self.settings, grain=grain)
-        grid.feature = growing
         ij, pq = grid.accepted()
         if self.best is None or len(ij) > (_SECOND_GROWTH_GAIN if measure else 1.0) * len(self.best.ij):
             self.best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates,
                                  grid.x_corners, grid.accepted_faint(),
                                  np.array([tuple(k) in grid.wall_nodes for k in ij], bool))
-        return grid
+        return grid, growing
 
     def done(self) -> bool:
         return (self.best is not None and len(self.best.ij) >= MIN_CORNERS) or self.grown >= 3
