@@ -24,7 +24,9 @@ the main job is run on it (calibrate_image). Per k1:
   undistorted with that term before the map is applied). Per k1 the median over photos
   of the RMS floor error over the pinhole render's, and the share of pixels whose true
   floor point lies within the stated 95% radius; for lens="radial" also the k1 error and
-  the share within 2 stated sigmas, and the corners found over the pinhole render's.
+  the share within 2 stated sigmas, the corners found over the pinhole render's, and
+  "moved": the fits whose undistorted photo showed no grid, made from the bent photo's
+  corners moved by the lens (floorcal.lens.moved_corners).
 
 Run from the repository root: python benchmarks/bench_lens.py [--seed 0] [--only tiles]
 Writes benchmarks/results/bench_lens.json (--seed N: bench_lens_seedN.json).
@@ -134,7 +136,9 @@ def run_scene(name, kwargs):
         if fitted is not None:
             row.update({"radial_corners": len(fitted.corners), "radial_fitted": fitted.lens_fitted,
                         "radial_k1": float(fitted.intrinsics.distortion[0]) if fitted.lens_fitted else None,
-                        "radial_k1_std": None if fitted.distortion is None else fitted.distortion.k1_std})
+                        "radial_k1_std": None if fitted.distortion is None else fitted.distortion.k1_std,
+                        # No grid in the undistorted photo: the bent photo's corners, moved.
+                        "radial_moved": "moved_to_k1" in fitted.corners.diagnostics})
             row.update(floor_row("radial", fitted, truth, k1))
         rows.append(row)
     return rows
@@ -178,6 +182,7 @@ def summarize_floor(rows, k1):
     out["radial"].update({
         "refused": len(these) - len(radial),
         "fitted": float(len(fitted) / len(radial)) if radial else None,
+        "moved": sum(bool(r.get("radial_moved")) for r in fitted),
         "corners_vs_pinhole": float(sum(r["radial_corners"] for r in radial)
                                     / sum(pin_corners[r["scene"]] for r in radial)) if radial else None,
         "k1_error_median": float(np.median(np.abs(error))) if len(error) else None,
@@ -236,7 +241,7 @@ def table(summary) -> str:
     lines += ["", "floor error over the pinhole render's fit (median, p90), coverage of the stated 95% radius:",
               f"{'k1':>6} {'pinhole fit: median':>19} {'p90':>6} {'covered':>7} {'wrong':>5}   "
               f"{'lens=radial: median':>19} {'p90':>6} {'covered':>7} {'wrong':>5} {'refused':>7} "
-              f"{'corners':>7} {'fitted':>6} {'|dk1|':>8} {'in 2 std':>8}"]
+              f"{'corners':>7} {'fitted':>6} {'moved':>5} {'|dk1|':>8} {'in 2 std':>8}"]
     for k1, s in summary.items():
         a, b = s["floor"]["pinhole"], s["floor"]["radial"]
         lines.append(
@@ -244,7 +249,8 @@ def table(summary) -> str:
             f"{fmt(a['floor_rms_over_pinhole_p90'], '6.2f')} {fmt(a['covered'], '7.3f')} {a['wrong_index']:>5}   "
             f"{fmt(b['floor_rms_over_pinhole_median'], '19.3f')} {fmt(b['floor_rms_over_pinhole_p90'], '6.2f')} "
             f"{fmt(b['covered'], '7.3f')} {b['wrong_index']:>5} {b['refused']:>7} "
-            f"{fmt(b['corners_vs_pinhole'], '7.3f')} {fmt(b['fitted'], '6.3f')} {fmt(b['k1_error_median'], '8.5f')} "
+            f"{fmt(b['corners_vs_pinhole'], '7.3f')} {fmt(b['fitted'], '6.3f')} {b['moved']:>5} "
+            f"{fmt(b['k1_error_median'], '8.5f')} "
             f"{fmt(b['k1_within_2_std'], '8.3f')}")
     return "\n".join(lines)
 

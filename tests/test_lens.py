@@ -7,13 +7,13 @@ import cv2
 import numpy as np
 import pytest
 
-from floorcal import calibrate_image
+from floorcal import calibrate_image, detect_grid
 from floorcal.cli import main
 from floorcal.datasets import data_path
 from floorcal.fit import fit_points
 from floorcal.errors import InputError
-from floorcal.lens import (ALPHA, MIN_CORNERS, check_distortion, distort, radial_intrinsics,
-                           radial_sensitivity, read_intrinsics, undistort)
+from floorcal.lens import (ALPHA, MIN_CORNERS, check_distortion, distort, moved_corners,
+                           radial_intrinsics, radial_sensitivity, read_intrinsics, undistort)
 from floorcal.synthetic import Render, bend_image, render, scene_suite
 
 SIGMA_PX = 0.05  # corner noise of the point-level tests, px
@@ -311,16 +311,52 @@ def test_a_bend_the_f_test_finds_is_fitted_though_it_explains_under_half():
     assert rms_fitted < 0.05 * rms_plain and covered_plain < 0.1 and covered_fitted > 0.9
 
 
-def test_cli_says_why_radial_kept_a_bent_photo(tmp_path, capsys, monkeypatch):
-    # Where no grid is found in the undistorted photo (seed 0's 17-parquet-moderate
-    # through k1 = +0.02: the pincushion's undistortion leaves black corners), the
-    # photo is calibrated as it is: the text says why, not that no bend showed.
+def test_moved_corners_follow_the_lens_both_ways_with_their_covariances():
+    _, truth = tiles()
+    bent = detect_grid(bend_image(truth.image, -0.05))
+    frame = frame_of(truth.image.shape)
+    moved = moved_corners(bent, 0.0, -0.05)
+    # Back where the pinhole saw them: the bent photo's corners, moved, lie about as near
+    # the true ones as the pinhole photo's own (median and 90th percentile 0.026 and
+    # 0.074 px, the pinhole's 0.023 and 0.062; 3 of the 70, at the frame's edge where the
+    # bend is strongest, are 1.7-3.7 px off: the robust fit sets such corners aside).
+    shift = np.rint(np.median(truth.floor_map.to_floor(moved.image_pq) / truth.spacing - moved.grid_ij, axis=0))
+    exact = truth.floor_map.to_image((moved.grid_ij + shift) * truth.spacing)
+    error = np.linalg.norm(moved.image_pq - exact, axis=1)
+    assert np.median(error) < 0.04 and np.percentile(error, 90) < 0.1
+    assert np.median(np.linalg.norm(bent.image_pq - exact, axis=1)) > 1.0
+    assert moved.residual_rms_px < 0.5 * bent.residual_rms_px  # measured 0.56 against 1.52 px
+    # Moves compose, and the way back is the identity (to round-off).
+    halfway = moved_corners(moved_corners(bent, 0.0, -0.02), -0.02, -0.05)
+    assert np.abs(halfway.image_pq - moved.image_pq).max() < 1e-9
+    assert np.abs(halfway.covariance - moved.covariance).max() < 1e-12
+    back = moved_corners(moved, -0.05, 0.0)
+    assert np.abs(back.image_pq - bent.image_pq).max() < 1e-9
+    assert np.abs(back.covariance - bent.covariance).max() < 1e-12
+    # The covariance moves with the map's derivative (central differences).
+    J = np.empty((len(bent), 2, 2))
+    for axis in range(2):
+        step = np.zeros(2)
+        step[axis] = 1e-4
+        J[:, :, axis] = (undistort(distort(bent.image_pq + step, 0.0, frame), -0.05, frame)
+                         - undistort(distort(bent.image_pq - step, 0.0, frame), -0.05, frame)) / 2e-4
+    assert np.abs(J @ bent.covariance @ np.swapaxes(J, 1, 2) - moved.covariance).max() < 1e-8 * bent.covariance.max()
+    assert np.array_equal(moved.grid_ij, bent.grid_ij) and moved.diagnostics["moved_to_k1"] == -0.05
+
+
+def test_a_bent_photo_whose_undistorted_one_shows_no_grid_is_fitted_with_moved_corners(
+        tmp_path, capsys, monkeypatch):
+    # Where no grid is found in the undistorted photo (seed 0's 17- and 29-parquet-
+    # moderate through k1 = +0.02: a seed held by a thread), the bent photo's corners are
+    # moved by the lens: there the floor error fell 4 and 5 times (0.22 -> 0.056 and 0.57
+    # -> 0.11 m RMS). Here the detector is made to refuse every photo but the first.
     import floorcal.calibrate as calibrate
     from floorcal.errors import CornerDetectionError
 
     _, truth = tiles()
     bent = tmp_path / "wide.png"
     cv2.imwrite(str(bent), bend_image(truth.image, -0.05))
+    pinhole = calibrate_image(truth.image, "30cm")
     detect, calls = calibrate.detect_grid, []
 
     def detect_once(image):
@@ -330,10 +366,16 @@ def test_cli_says_why_radial_kept_a_bent_photo(tmp_path, capsys, monkeypatch):
         return detect(image)
 
     monkeypatch.setattr(calibrate, "detect_grid", detect_once)
+    fitted = calibrate_image(bent, "30cm", lens="radial")
+    assert fitted.lens_fitted and len(calls) >= 2
+    assert fitted.intrinsics.distortion[0] == pytest.approx(-0.05, abs=max(4 * fitted.distortion.k1_std, 1e-3))
+    assert not fitted.distortion.significant
+    xy = pinhole.floor_xy[pinhole.fit.inliers]
+    assert np.abs(fitted.map.to_image(xy) - pinhole.map.to_image(xy)).max() < 0.5
+    calls.clear()
     assert main(["fit", str(bent), "--grid", "30cm", "--lens", "radial"]) == 0
-    warning = [line for line in capsys.readouterr().out.splitlines() if line.startswith("warning:")]
-    assert len(warning) == 1 and "found no grid in the photo undistorted with this term" in warning[0]
-    assert "left the photo as it is" not in warning[0]
+    lens = [line for line in capsys.readouterr().out.splitlines() if line.startswith("lens: radial")]
+    assert len(lens) == 1 and "the corners are the bent photo's, moved by the lens" in lens[0]
 
 
 @pytest.mark.slow

@@ -22,8 +22,8 @@ from .corners import GridCorners, detect_grid
 from .errors import CornerDetectionError, DegenerateGeometryError, InputError
 from .exact import four_point_map
 from .fit import FitResult, UncertaintyField, fit_points
-from .lens import (ALPHA, DistortionCheck, Intrinsics, check_distortion, radial_intrinsics,
-                   radial_sensitivity)
+from .lens import (ALPHA, DistortionCheck, Intrinsics, check_distortion, moved_corners,
+                   radial_intrinsics, radial_sensitivity)
 from .projective import ProjectiveMap
 from .units import Length, parse_length
 
@@ -385,9 +385,11 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
         term need not explain most of the residuals, as the warning asks), the photo is
         undistorted with the radial term fitted to them and calibrated again, up to
         LENS_ROUNDS times while the corners still show a bend beyond its noise; the
-        result's ``intrinsics`` holds the term and ``lens_fitted`` is True. Where they
-        show none (a term the corners do not determine would only add its noise), or
-        no grid is found in the undistorted photo, the photo is calibrated as it is.
+        result's ``intrinsics`` holds the term and ``lens_fitted`` is True. Where no
+        grid is found in the undistorted photo, the corners found before are moved by
+        the lens instead (:func:`floorcal.lens.moved_corners`). Where they show no bend
+        (a term the corners do not determine would only add its noise), the photo is
+        calibrated as it is.
 
     Returns
     -------
@@ -445,20 +447,30 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
             say(f"undistorting the photo with the radial term k1 = {k1 + check.k1:.4g}")
             fitted = radial_intrinsics(k1 + check.k1, calibration.frame)
             try:
-                calibration = _calibrate(fitted.undistort(photo), grid, loss, rng, say, source,
-                                         fitted, lens_fitted=True)
-            except CornerDetectionError:  # (keep what the last photo gave)
-                break
+                corners = _detect(fitted.undistort(photo), say, source)
+            except CornerDetectionError:
+                # The detector holds some grids by a thread (a parquet seed found on one
+                # photo, not on the next): the corners found are moved by the lens instead.
+                say("no grid found in the undistorted photo: moving the corners found through the lens")
+                corners = moved_corners(calibration.corners, k1, k1 + check.k1)
+            calibration = _fit(corners, grid, loss, rng, say, fitted, lens_fitted=True)
             k1 += check.k1
     return calibration
 
 
-def _calibrate(image, grid, loss, rng, say, source, intrinsics, lens_fitted=False) -> Calibration:
+def _calibrate(image, grid, loss, rng, say, source, intrinsics) -> Calibration:
     """calibrate_image on the photo as given (undistorted with `intrinsics`, if any)."""
+    return _fit(_detect(image, say, source), grid, loss, rng, say, intrinsics)
+
+
+def _detect(image, say, source) -> GridCorners:
     say("detecting the grid's corners")
     corners = detect_grid(image)
-    if source is not None:
-        corners = dataclasses.replace(corners, source=str(source))
+    return corners if source is None else dataclasses.replace(corners, source=str(source))
+
+
+def _fit(corners, grid, loss, rng, say, intrinsics, lens_fitted=False) -> Calibration:
+    """The calibration from the corners found."""
     floor_xy = corners.floor_xy(grid.value)
     say(f"fitting the map to {len(corners)} corners")
     fit = fit_points(floor_xy, corners.image_pq, sigma_px=corners.covariance, loss=loss,

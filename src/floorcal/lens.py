@@ -272,6 +272,53 @@ def radial_sensitivity(fit, k1: float, frame, image_pq, step: float = 1e-3) -> n
     return (floor(step) - floor(-step)) / (2.0 * step)
 
 
+def radial_jacobian(image_pq, k1: float, frame) -> np.ndarray:
+    """(..., 2, 2) derivative of :func:`distort` at pinhole pixels u (..., 2):
+    ``f I + 2 k1 (u - c)(u - c)^T / R^2``, f the :func:`radial_factor`."""
+    centre = 0.5 * np.asarray(frame, float)
+    d = np.asarray(image_pq, float) - centre
+    f = radial_factor(image_pq, k1, frame)[..., None]
+    return f * np.eye(2) + (2.0 * k1 / (centre**2).sum()) * d[..., :, None] * d[..., None, :]
+
+
+def moved_corners(corners, k1_from: float, k1_to: float):
+    """The corners of a photo undistorted with the radial term k1_from, where the photo
+    undistorted with k1_to shows them (0: the photo as it is), positions and covariances.
+
+    For a photo whose undistorted version the detector refuses: its corners, found where
+    the lens bends the grid, are then moved by the lens instead of found again.
+
+    Parameters
+    ----------
+    corners : GridCorners
+    k1_from, k1_to : float
+        The radial terms (:func:`distort`'s), of the frame of `corners.image_shape`.
+
+    Returns
+    -------
+    GridCorners
+        The same lattice indices; the grid's homography refitted to the moved positions.
+    """
+    import dataclasses
+
+    from ._detect.lattice_map import _apply, _fit_homography
+    from .projective import ProjectiveMap
+
+    height, width = corners.image_shape[:2]
+    frame = (width - 1.0, height - 1.0)
+    seen = distort(corners.image_pq, k1_from, frame)
+    pq = undistort(seen, k1_to, frame)
+    # Through the photo's own pixels: undistort's derivative is distort's inverse.
+    J = np.linalg.solve(radial_jacobian(pq, k1_to, frame), radial_jacobian(corners.image_pq, k1_from, frame))
+    covariance = J @ corners.covariance @ np.swapaxes(J, -1, -2)
+    H = _fit_homography(corners.grid_ij.astype(float), pq)
+    residual = float(np.sqrt(np.mean(np.sum((_apply(H, corners.grid_ij) - pq) ** 2, axis=1))))
+    return dataclasses.replace(
+        corners, image_pq=pq, covariance=covariance, grid_map=ProjectiveMap.from_matrix(H),
+        residual_rms_px=residual,
+        diagnostics={**corners.diagnostics, "moved_from_k1": float(k1_from), "moved_to_k1": float(k1_to)})
+
+
 @dataclass(frozen=True, eq=False)
 class Intrinsics:
     """A camera's intrinsics from OpenCV's calibration, to undistort its photos with.

@@ -163,7 +163,9 @@ def _text(calibration, out, files, radial: bool) -> str:
            + (f" +- {check.k1_std:.2g}" if check is not None else "")
            + f" fitted to the corners (it moves the frame's corners by "
            f"{abs(intrinsics.distortion[0]) * intrinsics.matrix[0, 0]:.3g} px); the photo undistorted "
-           f"with it, so every pixel here is the undistorted photo's"] if fitted_lens else []),
+           f"with it, so every pixel here is the undistorted photo's"
+           + ("; no grid was found in the undistorted photo, so the corners are the bent photo's, "
+              "moved by the lens" if "moved_to_k1" in corners.diagnostics else "")] if fitted_lens else []),
         f"corners: {len(corners)} found ({corners.kind}), {fit.n_inliers} used"
         + (f", {len(corners) - fit.n_inliers} set aside as outliers" if fit.n_inliers < len(corners) else "")
         + f"; RMS residual {fit.rms_residual_px:.3g} px",
@@ -171,7 +173,7 @@ def _text(calibration, out, files, radial: bool) -> str:
     if check is not None:
         lines.append(("warning: " if check.significant else "lens: ")
                      + ("after undistorting, " if fitted_lens else "") + check.message()
-                     + (_radial_left(check) if radial and not fitted_lens else ""))
+                     + ("; --lens radial left the photo as it is" if radial and not fitted_lens else ""))
     std = fit.std
     lines.append(format_map(fit.map, unit, frame=calibration.frame,
                             std=None if np.isnan(std).any() else std))
@@ -194,14 +196,3 @@ def _text(calibration, out, files, radial: bool) -> str:
         lines.append(f"wrote {', '.join(str(out / name) for name in files)}")
     return "\n".join(lines)
 
-
-def _radial_left(check) -> str:
-    """Why --lens radial calibrated the photo as it is: no bend, or a bend whose
-    undistorted photo showed no grid (calibrate_image's two ways to keep the photo)."""
-    from ..lens import ALPHA
-
-    if check.p_value < ALPHA:
-        return ("; --lens radial found no grid in the photo undistorted with this term, so the "
-                "photo is calibrated as it is (floor points away from the grid are off by more "
-                "than stated)")
-    return "; --lens radial left the photo as it is"
