@@ -349,7 +349,7 @@ def test_a_bent_photo_whose_undistorted_one_shows_no_grid_is_fitted_with_moved_c
     # Where no grid is found in the undistorted photo (seed 0's 17- and 29-parquet-
     # moderate through k1 = +0.02: a seed held by a thread), the bent photo's corners are
     # moved by the lens: there the floor error fell 4 and 5 times (0.22 -> 0.056 and 0.57
-    # -> 0.11 m RMS). Here the detector is made to refuse every photo but the first.
+    # -> 0.11 cm RMS). Here the detector is made to refuse every photo but the first.
     import floorcal.calibrate as calibrate
     from floorcal.errors import CornerDetectionError
 
