@@ -12,12 +12,14 @@ pinhole's.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ._detect.lattice_map import _apply, _fit_homography
 from .errors import InputError
 from .exact import normalize_points
+from .projective import ProjectiveMap
 
 #: False-alarm probability of the F test for the radial term, were the corners' errors
 #: independent and Gaussian with the shapes of their covariances.
@@ -283,7 +285,8 @@ def radial_jacobian(image_pq, k1: float, frame) -> np.ndarray:
 
 def moved_corners(corners, k1_from: float, k1_to: float):
     """The corners of a photo undistorted with the radial term k1_from, where the photo
-    undistorted with k1_to shows them (0: the photo as it is), positions and covariances.
+    undistorted with k1_to shows them: positions and covariances (a term of 0: the photo
+    as it is).
 
     For a photo whose undistorted version the detector refuses: its corners, found where
     the lens bends the grid, are then moved by the lens instead of found again.
@@ -299,11 +302,6 @@ def moved_corners(corners, k1_from: float, k1_to: float):
     GridCorners
         The same lattice indices; the grid's homography refitted to the moved positions.
     """
-    import dataclasses
-
-    from ._detect.lattice_map import _apply, _fit_homography
-    from .projective import ProjectiveMap
-
     height, width = corners.image_shape[:2]
     frame = (width - 1.0, height - 1.0)
     seen = distort(corners.image_pq, k1_from, frame)
@@ -313,7 +311,7 @@ def moved_corners(corners, k1_from: float, k1_to: float):
     covariance = J @ corners.covariance @ np.swapaxes(J, -1, -2)
     H = _fit_homography(corners.grid_ij.astype(float), pq)
     residual = float(np.sqrt(np.mean(np.sum((_apply(H, corners.grid_ij) - pq) ** 2, axis=1))))
-    return dataclasses.replace(
+    return replace(
         corners, image_pq=pq, covariance=covariance, grid_map=ProjectiveMap.from_matrix(H),
         residual_rms_px=residual,
         diagnostics={**corners.diagnostics, "moved_from_k1": float(k1_from), "moved_to_k1": float(k1_to)})
