@@ -288,6 +288,24 @@ def test_the_grain_vouches_for_block_corners_where_it_is_resolved(monkeypatch):
     assert _suite_scene_score(1, "05-parquet-moderate")["found"] <= 0.85
 
 
+def test_the_grain_vouches_for_block_corners_grown_from_a_gray_seed(monkeypatch):
+    # Seed 0's 05-parquet-moderate grows from a gray candidate's seed, with no grain
+    # seed and no second growth; block corners that fail the gray image's symmetry
+    # (offsets of 1.4-2.1 between opposite blocks) are vouched for by the grain's field
+    # in that seed's lattice frame: 531 -> 538 of 555 visible corners, 0 wrong.
+    import floorcal._detect.growth as growth
+
+    s = _suite_scene_score(0, "05-parquet-moderate")
+    assert s["wrong"] == 0
+    assert s["found"] >= 0.965
+    assert s["rms_px"] <= 0.35
+    # Without the grain at a first growth, as before.
+    init = growth._Search.__init__
+    monkeypatch.setattr(growth._Search, "__init__", lambda self, pyr, shape, settings, gray, orientation=None:
+                        init(self, pyr, shape, settings, gray))
+    assert _suite_scene_score(0, "05-parquet-moderate")["found"] <= 0.96
+
+
 def test_faint_far_lines_are_fitted_on_longer_arms():
     # Seed 2's 24-tiles-easy: the far rows' grout lines, thin at a grazing angle, show
     # 1.1-2.5 times the tiles' texture on a corner's own arms (half a cell each), and

@@ -130,10 +130,12 @@ class _Grid:
 
 
 def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: int = 100_000,
-          grain: _Feature | None = None):
+          grain: _Feature | None = None, retry: bool = False):
     """Grow the lattice ring by ring from a seed; returns the grid and the round count.
-    On parquet's gray image, `grain` (the orientation feature the seed was found on)
-    vouches for block corners that fail the symmetry tests (_grain_vouches)."""
+    On parquet's gray image, `grain` (the orientation feature, in the seed's lattice
+    frame) vouches for block corners that fail the symmetry tests (_grain_vouches); with
+    `retry`, the nodes turned down are refined again once the frontier is exhausted, from
+    predictions that have moved since (_RETRY_CELLS)."""
     grid = _Grid()
     grid.set(seed.ij, _ACCEPTED, seed.pq)
     templates = seed.templates
@@ -158,7 +160,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
         correlations = list(_correlate(patches, mask, templates.get(seed.ij.sum(axis=1) % 2)))
     rounds = 0
     wall_nodes = set()  # accepted beside a wall's foot (_wall_foot)
-    turned_down = {}  # with `grain`: node -> the prediction (px) it was turned down at
+    turned_down = {}  # with `retry`: node -> the prediction (px) it was turned down at
     while rounds < max_rounds:
         rounds += 1
         acc_ij, acc_pq = grid.accepted()
@@ -272,7 +274,7 @@ def _grow(feat: _Feature, shape, seed: _Seed, settings: _Settings, max_rounds: i
             ok &= _leap_tests(ref, x0, settings)
         grid.set(front[ok], _ACCEPTED, ref.pq[ok])
         grid.set(front[~ok], _REJECTED)
-        if grain is not None and not leap:
+        if retry and not leap:
             turned_down.update(zip(map(tuple, front[~ok]), pred[~ok]))
         grid.set_faint(faint_found)
         if feat.model == "point":
@@ -391,7 +393,12 @@ def _block_corner_tests(local: _Settings) -> _Settings:
 # it too (_blocks_meet): on a photo of seed 2's 29-parquet-moderate a node 15 px off had
 # both estimates within 0.05 cell of each other. Seed 1's 05-parquet-moderate 172 -> 192
 # of 212 visible corners, 0 wrong, the new ones 0.61 px RMS against 0.49 px
-# (docs/detection.md, step 4).
+# (docs/detection.md, step 4). The same where the gray image's growth is a first one,
+# from a candidate's seed (the grain's field in that seed's lattice frame): seed 0's
+# 05-parquet-moderate 531 -> 538 of 555, seed 2's 29- 127 -> 129 of 154, 41- 261 -> 264
+# of 306, 0 wrong, every other render of the three suites bit-identical. (The far rows
+# those miss, cells of 3-11 px, are not resolved in the grain: its field moves 0.13-0.3
+# cell or stands under 4 noise sigmas there.)
 _GRAIN_MAX_ASYMMETRY = 0.5
 _GRAIN_MAX_OFFSET = 2.5
 _GRAIN_AGREE_CELLS = 0.1
@@ -529,8 +536,9 @@ class _Search:
     second photo: 146 corners on the grain, 348 on the gray image). The larger is kept
     (the gray image's, with _SECOND_GROWTH_GAIN times the grain's corners)."""
 
-    def __init__(self, pyr, shape, settings, gray: _Feature):
+    def __init__(self, pyr, shape, settings, gray: _Feature, orientation: _Feature | None = None):
         self.pyr, self.shape, self.settings, self.gray = pyr, shape, settings, gray
+        self.orientation = orientation
         self.best: _Lattice | None = None
         self.grown = 0
         self.tried = 0
@@ -543,15 +551,22 @@ class _Search:
         return bool((np.abs(u - self.best.ij).sum(axis=1) <= 1).any())
 
     def grow(self, feat: _Feature, seed: _Seed) -> None:
-        grid, grown_on = self._grow(feat, seed)
+        # The gray image's block corners grown from their own seed (a candidate's) have
+        # the grain vouch for them too (_grain_vouches). The retry of the nodes turned
+        # down stays the second growth's: on a first growth it changes no parquet render
+        # of the three suites (and one hard printed board).
+        grain = None
+        if feat.kind == "gray" and feat.model == "point" and self.orientation is not None:
+            grain = self.orientation.with_lattice(seed.H)
+        grid, grown_on = self._grow(feat, seed, grain=grain)
         if feat.kind == "orientation" and _more_frame_nodes(grid, self.shape, self.settings,
                                                             _SECOND_GROWTH_GAIN * len(self.best.ij)):
             self._grow(self.gray, _Seed(seed.ij, seed.pq, seed.H, _Templates()), measure=True,
-                       grain=grown_on)
+                       grain=grown_on, retry=True)
         self.grown += 1
 
     def _grow(self, feat: _Feature, seed: _Seed, measure: bool = False,
-              grain: _Feature | None = None) -> tuple[_Grid, _Feature]:
+              grain: _Feature | None = None, retry: bool = False) -> tuple[_Grid, _Feature]:
         """Grow `seed` on `feat` (in the lattice frame the seed defines), keeping the
         result if it is the best so far; returns the grid and the feature it grew on."""
         growing = feat.with_lattice(seed.H)
@@ -560,7 +575,7 @@ class _Search:
             patches, _ = _patches(growing, seed.H, seed.ij.astype(float))
             seed.templates = _Templates()
             seed.templates.add(patches, seed.ij.sum(axis=1) % 2)
-        grid, rounds = _grow(growing, self.shape, seed, self.settings, grain=grain)
+        grid, rounds = _grow(growing, self.shape, seed, self.settings, grain=grain, retry=retry)
         ij, pq = grid.accepted()
         if self.best is None or len(ij) > (_SECOND_GROWTH_GAIN if measure else 1.0) * len(self.best.ij):
             self.best = _Lattice(growing, ij, pq, _fit_lattice(ij, pq), rounds, seed.templates,
@@ -636,7 +651,7 @@ def _find_lattice(gray: np.ndarray, settings: _Settings, diagnostics: dict) -> t
     # The grain is measured at the candidates' finest level: finer levels of a 12 MP photo
     # would cost more than they show.
     features = {"gray": _Feature(pyr, "gray"), "orientation": _Feature(pyr, "orientation", base=first)}
-    search = _Search(pyr, gray.shape, settings, features["gray"])
+    search = _Search(pyr, gray.shape, settings, features["gray"], features["orientation"])
     rng = np.random.default_rng(0)
     diagnostics["hypotheses"] = 0
     diagnostics["candidates"] = 0
