@@ -251,11 +251,19 @@ def test_fit_text_and_out_dir(capsys, tmp_path):
     assert status == 0
 
 
-@pytest.mark.parametrize("grid", ["30", "30 furlongs", "-30cm", "cm"])
+@pytest.mark.parametrize("grid", ["30", "30 furlongs", "-30cm", "cm", "1e400m", "1e300m", "1e-30mm", "0.05mm"])
 def test_fit_malformed_grid(capsys, grid):
     path, _ = example("tiles")
     status, out, err = run(capsys, "fit", str(path), "--grid", grid)
     assert status == 2 and out == "" and err.count("\n") == 1
+    assert "length" in err or "grid spacing" in err
+
+
+def test_grid_spacings_of_any_floor_are_taken():
+    path, _ = example("tiles")
+    small, large = calibrate_image(path, "0.1mm"), calibrate_image(path, "1000m")
+    # The same map in other units: the coefficients of x and y scale with the unit.
+    assert np.allclose(small.map.to_image([[1e-1, 2e-1]]), large.map.to_image([[1e3, 2e3]]), atol=1e-6)
 
 
 def test_fit_bad_images(capsys, tmp_path):

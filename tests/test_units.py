@@ -16,7 +16,7 @@ def test_parse_length(text, value, unit, metres):
     assert length.metres == pytest.approx(metres, rel=1e-12)
 
 
-@pytest.mark.parametrize("text", ["30", "cm", "30 furlongs", "-30cm", "0cm", "30cm20", "", "3e", "1,5cm"])
+@pytest.mark.parametrize("text", ["30", "cm", "30 furlongs", "-30cm", "0cm", "30cm20", "", "3e", "1,5cm", "1e400m"])
 def test_malformed_lengths_are_refused(text):
     with pytest.raises(InputError):
         parse_length(text)

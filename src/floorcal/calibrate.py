@@ -32,6 +32,10 @@ from .units import Length, parse_length
 #: to run on every photo.
 MAX_LEFT_OUT = 60
 
+#: The grid spacings calibrate_image takes, m: a floor pattern's lie well within them, and
+#: far beyond (1e300 m, 1e-33 m) the fit's arithmetic over- or underflows.
+MIN_GRID_M, MAX_GRID_M = 1e-4, 1e3
+
 #: Fits of calibrate_image(lens="radial") after the first, at most: each undistorts the
 #: photo with the radial term found so far and adds the term its corners still show,
 #: until that is within its own standard deviation (the first fit's corners, detected
@@ -419,6 +423,9 @@ def calibrate_image(image, grid, *, loss: str = "cauchy", rng=0, progress=None,
     if lens == "radial" and intrinsics is not None:
         raise InputError("intrinsics give the lens and lens='radial' fits it to the corners: use one")
     grid = grid if isinstance(grid, Length) else parse_length(grid)
+    if not MIN_GRID_M <= grid.metres <= MAX_GRID_M:
+        raise InputError(f"a grid spacing of {grid} is no floor pattern's: give the spacing of "
+                         f"its lines, between {MIN_GRID_M * 1e3:g} mm and {MAX_GRID_M / 1e3:g} km (e.g. 30cm)")
     say = progress or (lambda message: None)
     photo = image
     if intrinsics is not None or lens == "radial":  # the pixels themselves, to undistort

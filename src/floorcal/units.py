@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
@@ -55,6 +56,8 @@ def parse_length(text: str) -> Length:
             f"cannot read the length {text!r}: unknown unit {unit!r}; use one of "
             f"{', '.join(METRES_PER_UNIT)} (e.g. 30cm, 0.3m, 300mm, 12in)"
         )
+    if not math.isfinite(value):  # (1e400 reads as infinity)
+        raise InputError(f"the length {text!r} is too large to be a number")
     if value <= 0:
         raise InputError(f"the length {text!r} must be positive")
     return Length(value, unit)
