@@ -276,8 +276,14 @@ def test_fit_bad_images(capsys, tmp_path):
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.full((480, 640), 128, np.uint8))
     planks, _ = example("planks")
+    # Half a JPEG (OpenCV would decode it, grey below where it stops) and one with bytes
+    # after its end (a phone's appended data): only the first is refused.
+    data = example("tiles")[0].read_bytes()
+    truncated, trailing = tmp_path / "half.jpg", tmp_path / "trailing.jpg"
+    truncated.write_bytes(data[: len(data) // 2])
+    trailing.write_bytes(data + b"\0" * 100)
     cases = {tmp_path / "missing.jpg": "no such image", not_image: "cannot read", tiny: "too small",
-             tmp_path: "folder", blank: "no floor grid", planks: "no floor grid"}
+             tmp_path: "folder", blank: "no floor grid", planks: "no floor grid", truncated: "truncated"}
     for path, message in cases.items():
         status, out, err = run(capsys, "fit", str(path), "--grid", "30cm")
         assert status == 2 and out == "", path
@@ -286,6 +292,7 @@ def test_fit_bad_images(capsys, tmp_path):
         lines = err.splitlines()
         said = [line for line in lines if not line.endswith(" ...")]
         assert said == lines[-1:] and message in said[0], (path, err)
+    assert run(capsys, "fit", str(trailing), "--grid", "30cm")[0] == 0
     # A failed run leaves no output folder behind.
     status, _, _ = run(capsys, "fit", str(blank), "--grid", "30cm", "--out", str(tmp_path / "never"))
     assert status == 2 and not (tmp_path / "never").exists()
