@@ -854,11 +854,12 @@ def test_map_is_the_homography_and_its_jacobian():
 
 
 def test_column_forms_are_map_project_and_sample():
-    """_map_columns, _project_columns (from H or its _entries) and _sample_columns on the
-    coordinates apart give _map's, _project's and _sample's numbers bit for bit, and
+    """_map_columns, _project_columns (from H, its _entries or its _entries_repeated) and
+    _sample_columns on the coordinates apart give _map's, _project's and _sample's numbers bit for bit, and
     _sample reads the image's own pixels at integer points (bilinear, 3 channels)."""
     from floorcal._detect.image import _sample, _sample_columns
-    from floorcal._detect.lattice_map import _entries, _map, _map_columns, _project, _project_columns
+    from floorcal._detect.lattice_map import (_entries, _entries_repeated, _map, _map_columns, _project,
+                                              _project_columns)
 
     rng = np.random.default_rng(5)
     H = rng.normal(size=(6, 3, 3))
@@ -866,7 +867,7 @@ def test_column_forms_are_map_project_and_sample():
     H[:, 2, 2] = 1.0
     x = rng.normal(size=(6, 40, 2))
     pq, J = _map(H, x)
-    for h in (H, _entries(H)):
+    for h in (H, _entries(H), _entries_repeated(H, 40)):
         (p, q), Jab = _map_columns(h, x[..., 0], x[..., 1])
         assert np.array_equal(p, pq[..., 0]) and np.array_equal(q, pq[..., 1])
         assert all(np.array_equal(Jab[a][b], J[..., a, b]) for a in range(2) for b in range(2))

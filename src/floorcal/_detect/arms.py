@@ -9,7 +9,7 @@ import functools
 import numpy as np
 
 from .image import _Feature, _final_level, _sample_columns
-from .lattice_map import _crossing_ratio, _entries, _level_for, _line_spacing_px, _map, _map_columns, _project_columns
+from .lattice_map import _crossing_ratio, _entries_repeated, _level_for, _line_spacing_px, _map, _map_columns, _project_columns
 from .refined import _TUKEY_C, _fit_summary, _inverse, _pixel_correlation, _Refined, _weighted_median
 
 # A grout line's corner may lack one of its four arms (a segment not drawn, worn off, a
@@ -194,7 +194,7 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         shift_i = np.where(f0[None], s, 0.0)
         shift_j = np.where(f0[None], 0.0, s)
         ends_i, ends_j = np.empty((m, 2 * K)), np.empty((m, 2 * K))  # the pairs' + ends, then - ends
-        h_l = _entries(Hl)
+        h_l = _entries_repeated(Hl, 2 * K)
         rows = np.zeros((m, K, npar))
         rows[..., 4:] = -D
         for it in range(iterations + 1):
@@ -270,7 +270,7 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
             grad[:, 2:4] += lam[:, None] * turn
             grad[:, :2] += lam_pos[:, None] * (xl - x_prior)
             step = -np.matmul(_inverse(Ap), grad[..., None])[..., 0]
-            step[inside.mean(axis=1) < 0.15] = 0.0
+            step[np.count_nonzero(inside, axis=1) / K < 0.15] = 0.0  # (inside.mean(axis=1), exactly)
             norm = np.linalg.norm(step[:, :2], axis=1)
             step[:, :2] *= np.minimum(1.0, 0.1 / np.maximum(norm, 1e-12))[:, None]
             step[:, 2:4] = np.clip(step[:, 2:4], -0.05, 0.05)
@@ -292,7 +292,7 @@ def _refine_arms(feat: _Feature, H: np.ndarray, x0: np.ndarray, *, target: float
         out.contrast[idx] = np.sqrt(var)
         out.snr[idx] = np.sqrt(var) / max(noise_l, 1e-6)
         out.crossing[idx] = ratio / np.maximum(expected_ratio[idx], 1e-3)
-        out.valid[idx] = inside.mean(axis=1)
+        out.valid[idx] = np.count_nonzero(inside, axis=1) / K
         out.ok[idx] = (usable & np.isfinite(xl).all(axis=1) & (det > 0)
                        & np.isfinite(cov).all(axis=(1, 2)))
     return out

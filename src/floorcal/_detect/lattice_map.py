@@ -134,6 +134,15 @@ def _entries(H: np.ndarray) -> list:
     return [[Hc[3 * r + c] for c in range(3)] for r in range(3)]
 
 
+def _entries_repeated(H: np.ndarray, k: int) -> list:
+    """_entries of H (N, 3, 3), each repeated to (N, k) contiguous: for a caller that maps
+    (N, k) points through the same H again and again (the iterations of a refinement).
+    numpy's products with an (N, 1) column broadcast along the rows cost up to twice
+    those of whole arrays; the products are the same."""
+    Hc = np.ascontiguousarray(np.asarray(H, float).reshape(-1, 9).T)[:, :, None].repeat(k, axis=2)  # (9, N, k)
+    return [[Hc[3 * r + c] for c in range(3)] for r in range(3)]
+
+
 def _affine(hr, u, v) -> np.ndarray:
     """hr[0] u + hr[1] v + hr[2], in place."""
     out = hr[0] * u

@@ -20,7 +20,7 @@ from .arms import (
     _search_lines,
 )
 from .image import _Feature, _sample_columns
-from .lattice_map import _cell_px, _crossing_ratio, _entries, _level_for, _map, _map_columns
+from .lattice_map import _cell_px, _crossing_ratio, _entries_repeated, _level_for, _map, _map_columns
 from .refined import (
     _REFINED_FIELDS,
     _TUKEY_C,
@@ -32,6 +32,11 @@ from .refined import (
     _Refined,
     _weighted_median,
 )
+
+
+# (Made once: np.eye's cost is a fifth of _refine's regularization.)
+_EYE6 = np.eye(6)
+_EYE6.setflags(write=False)
 
 
 def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
@@ -135,15 +140,20 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         rows[..., 3] = quadrant - 1.0
         rows[..., 4:] = -2.0 * delta
         theta = np.zeros((m, 6))
-        # The lattice-to-level map's entries, and the window's offsets per coordinate
-        # (contiguous): _map_columns's arithmetic on them is _map's on (m, 2K, 2) points,
-        # without gathering its images and Jacobians into arrays and taking them apart.
-        h = _entries(Hl)
+        # The lattice-to-level map's entries (repeated along the pairs) and the window's
+        # offsets per coordinate (contiguous): _map_columns's arithmetic on them is
+        # _map's on (m, 2K, 2) points, without gathering its images and Jacobians into
+        # arrays and taking them apart.
+        h = _entries_repeated(Hl, 2 * K)
         du_l, dv_l = np.ascontiguousarray(dl[..., 0]), np.ascontiguousarray(dl[..., 1])
+        u_pm, v_pm = np.empty((m, 2 * K)), np.empty((m, 2 * K))  # the pairs' + ends, then - ends
         for it in range(iterations + 1):
             # Both ends of the pairs in one call (the calls' overhead is much of their cost).
-            (p, q), Je = _map_columns(h, np.concatenate([xl[:, 0:1] + du_l, xl[:, 0:1] - du_l], axis=1),
-                                      np.concatenate([xl[:, 1:2] + dv_l, xl[:, 1:2] - dv_l], axis=1))
+            np.add(xl[:, 0:1], du_l, out=u_pm[:, :K])
+            np.subtract(xl[:, 0:1], du_l, out=u_pm[:, K:])
+            np.add(xl[:, 1:2], dv_l, out=v_pm[:, :K])
+            np.subtract(xl[:, 1:2], dv_l, out=v_pm[:, K:])
+            (p, q), Je = _map_columns(h, u_pm, v_pm)
             in_frame = (p >= 0) & (p <= wid - 1) & (q >= 0) & (q <= hgt - 1)  # (m, 2K)
             inside = in_frame[:, :K] & in_frame[:, K:]
             samples_pm = _sample_columns(S, p, q)
@@ -175,12 +185,12 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
                 w = w * np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
             Rw = rows * w[..., None]
             A = np.matmul(Rw.transpose(0, 2, 1), rows)  # (m, 6, 6)
-            A += np.eye(6) * (1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] + 1e-30)
+            A += _EYE6 * (1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] + 1e-30)
             Ainv = _inverse(A)
             if it == iterations:
                 break
             step = -np.matmul(Ainv, np.matmul(Rw.transpose(0, 2, 1), e[..., None]))[..., 0]
-            step[inside.mean(axis=1) < 0.15] = 0.0  # too little of the window in the image
+            step[np.count_nonzero(inside, axis=1) / K < 0.15] = 0.0  # too little of the window in the image
             # Half turns about the corner also map cell centres and edge midpoints onto
             # themselves; a step longer than a tenth of a cell would head there.
             norm = np.linalg.norm(step[:, :2], axis=1)
@@ -205,7 +215,7 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         out.contrast[idx] = np.sqrt(var)
         out.snr[idx] = np.sqrt(var) / max(feat.noise(int(l)), 1e-6)
         out.crossing[idx] = ratio / np.maximum(expected_ratio[idx], 1e-3)
-        out.valid[idx] = inside.mean(axis=1)
+        out.valid[idx] = np.count_nonzero(inside, axis=1) / K  # (inside.mean(axis=1), exactly)
         out.ok[idx] = np.isfinite(xl).all(axis=1) & (det > 0) & np.isfinite(cov).all(axis=(1, 2))
     return out
 
