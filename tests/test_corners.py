@@ -982,7 +982,7 @@ def test_point_model_refines_a_board_to_its_true_corners():
 
     from floorcal._detect.image import _Feature, _noise_sigma, _Pyramid
     from floorcal._detect.lattice_map import _apply
-    from floorcal._detect.refine import _refine, _symmetric_window
+    from floorcal._detect.refine import _refine, _symmetric_window, _window_design
 
     H = np.array([[30.0, 6.0, 300.0], [-4.0, 26.0, 220.0], [2e-4, 6e-4, 1.0]])
     hgt, wid, ss = 480, 640, 4
@@ -1005,6 +1005,11 @@ def test_point_model_refines_a_board_to_its_true_corners():
     delta, weight, quadrant = _symmetric_window(24)
     assert _symmetric_window(24)[0] is delta and not delta.flags.writeable
     assert delta.shape == (288, 2) and (delta[:, 0] > 0).all() and len(np.unique(delta, axis=0)) == 288
+    # The design's nuisance columns and delta's coordinates, made once from it: the same numbers.
+    nuisance, du, dv = _window_design(24)
+    assert _window_design(24)[0] is nuisance and not nuisance.flags.writeable
+    assert np.array_equal(nuisance, np.column_stack([-quadrant, quadrant - 1.0, -2.0 * delta]))
+    assert np.array_equal(du, delta[:, 0]) and np.array_equal(dv, delta[:, 1]) and du.flags.c_contiguous
 
 
 def test_sample_in_one_row_is_the_block_of_rows(monkeypatch):

@@ -119,7 +119,7 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     steps = np.stack([np.linalg.norm(J0[:, :, 0], axis=1), np.linalg.norm(J0[:, :, 1], axis=1)], axis=1)
     reach = np.minimum(max_radius_px, 2.0 * steps.min(axis=1, keepdims=True) * _WINDOW_CELLS)
     shrink = np.minimum(1.0, reach / (_WINDOW_CELLS * steps))  # (n, 2)
-    delta, weight, quadrant = _symmetric_window(samples)
+    delta, weight, _ = _symmetric_window(samples)
     K = len(delta)
     expected_ratio = _crossing_ratio(J0)
     for l in np.unique(levels):
@@ -134,18 +134,16 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         Hl = H[idx].copy()
         Hl[:, :2, :] *= scale
         xl = x[idx]
-        dl = delta[None, :, :] * shrink[idx, None, :]  # (m, K, 2) cells
+        nuisance, du, dv = _window_design(samples)
         rows = np.empty((m, K, 6))
-        rows[..., 2] = -quadrant
-        rows[..., 3] = quadrant - 1.0
-        rows[..., 4:] = -2.0 * delta
+        rows[..., 2:] = nuisance
         theta = np.zeros((m, 6))
         # The lattice-to-level map's entries (repeated along the pairs) and the window's
         # offsets per coordinate (contiguous): _map_columns's arithmetic on them is
         # _map's on (m, 2K, 2) points, without gathering its images and Jacobians into
         # arrays and taking them apart.
         h = _entries_repeated(Hl, 2 * K)
-        du_l, dv_l = np.ascontiguousarray(dl[..., 0]), np.ascontiguousarray(dl[..., 1])
+        du_l, dv_l = du[None, :] * shrink[idx, 0:1], dv[None, :] * shrink[idx, 1:2]  # (m, K) cells
         u_pm, v_pm = np.empty((m, 2 * K)), np.empty((m, 2 * K))  # the pairs' + ends, then - ends
         for it in range(iterations + 1):
             # Both ends of the pairs in one call (the calls' overhead is much of their cost).
@@ -287,6 +285,19 @@ def _symmetric_window(samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     for a in (delta, weight, quadrant):
         a.setflags(write=False)
     return delta, weight, quadrant
+
+
+@functools.lru_cache(maxsize=None)
+def _window_design(samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What _refine's design and window take from _symmetric_window(samples), made once:
+    the nuisance columns (K, 4) of the design (-quadrant, quadrant - 1, -2 delta) and
+    delta's two coordinates (K,) apart, contiguous; read-only."""
+    delta, _, quadrant = _symmetric_window(samples)
+    nuisance = np.column_stack([-quadrant, quadrant - 1.0, -2.0 * delta])
+    du, dv = np.ascontiguousarray(delta[:, 0]), np.ascontiguousarray(delta[:, 1])
+    for a in (nuisance, du, dv):
+        a.setflags(write=False)
+    return nuisance, du, dv
 
 
 def _projected(samples: np.ndarray, project: np.ndarray) -> np.ndarray:
