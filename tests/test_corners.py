@@ -872,11 +872,12 @@ def test_map_is_the_homography_and_its_jacobian():
 
 
 def test_column_forms_are_map_project_and_sample():
-    """_map_columns, _project_columns (from H or its _entries) and _sample_columns on the
-    coordinates apart give _map's, _project's and _sample's numbers bit for bit, and
+    """_map_columns, _project_columns (from H, its _entries or its _entries_repeated) and
+    _sample_columns on the coordinates apart give _map's, _project's and _sample's numbers bit for bit, and
     _sample reads the image's own pixels at integer points (bilinear, 3 channels)."""
     from floorcal._detect.image import _sample, _sample_columns
-    from floorcal._detect.lattice_map import _entries, _map, _map_columns, _project, _project_columns
+    from floorcal._detect.lattice_map import (_entries, _entries_repeated, _map, _map_columns, _project,
+                                              _project_columns)
 
     rng = np.random.default_rng(5)
     H = rng.normal(size=(6, 3, 3))
@@ -884,7 +885,7 @@ def test_column_forms_are_map_project_and_sample():
     H[:, 2, 2] = 1.0
     x = rng.normal(size=(6, 40, 2))
     pq, J = _map(H, x)
-    for h in (H, _entries(H)):
+    for h in (H, _entries(H), _entries_repeated(H, 40)):
         (p, q), Jab = _map_columns(h, x[..., 0], x[..., 1])
         assert np.array_equal(p, pq[..., 0]) and np.array_equal(q, pq[..., 1])
         assert all(np.array_equal(Jab[a][b], J[..., a, b]) for a in range(2) for b in range(2))
@@ -999,7 +1000,7 @@ def test_point_model_refines_a_board_to_its_true_corners():
 
     from floorcal._detect.image import _Feature, _noise_sigma, _Pyramid
     from floorcal._detect.lattice_map import _apply
-    from floorcal._detect.refine import _refine, _symmetric_window
+    from floorcal._detect.refine import _refine, _symmetric_window, _window_design
 
     H = np.array([[30.0, 6.0, 300.0], [-4.0, 26.0, 220.0], [2e-4, 6e-4, 1.0]])
     hgt, wid, ss = 480, 640, 4
@@ -1022,6 +1023,11 @@ def test_point_model_refines_a_board_to_its_true_corners():
     delta, weight, quadrant = _symmetric_window(24)
     assert _symmetric_window(24)[0] is delta and not delta.flags.writeable
     assert delta.shape == (288, 2) and (delta[:, 0] > 0).all() and len(np.unique(delta, axis=0)) == 288
+    # The design's nuisance columns and delta's coordinates, made once from it: the same numbers.
+    nuisance, du, dv = _window_design(24)
+    assert _window_design(24)[0] is nuisance and not nuisance.flags.writeable
+    assert np.array_equal(nuisance, np.column_stack([-quadrant, quadrant - 1.0, -2.0 * delta]))
+    assert np.array_equal(du, delta[:, 0]) and np.array_equal(dv, delta[:, 1]) and du.flags.c_contiguous
 
 
 def test_sample_in_one_row_is_the_block_of_rows(monkeypatch):

@@ -20,7 +20,7 @@ from .arms import (
     _search_lines,
 )
 from .image import _Feature, _sample_columns
-from .lattice_map import _cell_px, _crossing_ratio, _entries, _level_for, _map, _map_columns
+from .lattice_map import _cell_px, _crossing_ratio, _entries_repeated, _level_for, _map, _map_columns
 from .refined import (
     _REFINED_FIELDS,
     _TUKEY_C,
@@ -32,6 +32,11 @@ from .refined import (
     _Refined,
     _weighted_median,
 )
+
+
+# (Made once: np.eye's cost is a fifth of _refine's regularization.)
+_EYE6 = np.eye(6)
+_EYE6.setflags(write=False)
 
 
 def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
@@ -114,7 +119,7 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     steps = np.stack([np.linalg.norm(J0[:, :, 0], axis=1), np.linalg.norm(J0[:, :, 1], axis=1)], axis=1)
     reach = np.minimum(max_radius_px, 2.0 * steps.min(axis=1, keepdims=True) * _WINDOW_CELLS)
     shrink = np.minimum(1.0, reach / (_WINDOW_CELLS * steps))  # (n, 2)
-    delta, weight, quadrant = _symmetric_window(samples)
+    delta, weight, _ = _symmetric_window(samples)
     K = len(delta)
     expected_ratio = _crossing_ratio(J0)
     for l in np.unique(levels):
@@ -129,21 +134,24 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         Hl = H[idx].copy()
         Hl[:, :2, :] *= scale
         xl = x[idx]
-        dl = delta[None, :, :] * shrink[idx, None, :]  # (m, K, 2) cells
+        nuisance, du, dv = _window_design(samples)
         rows = np.empty((m, K, 6))
-        rows[..., 2] = -quadrant
-        rows[..., 3] = quadrant - 1.0
-        rows[..., 4:] = -2.0 * delta
+        rows[..., 2:] = nuisance
         theta = np.zeros((m, 6))
-        # The lattice-to-level map's entries, and the window's offsets per coordinate
-        # (contiguous): _map_columns's arithmetic on them is _map's on (m, 2K, 2) points,
-        # without gathering its images and Jacobians into arrays and taking them apart.
-        h = _entries(Hl)
-        du_l, dv_l = np.ascontiguousarray(dl[..., 0]), np.ascontiguousarray(dl[..., 1])
+        # The lattice-to-level map's entries (repeated along the pairs) and the window's
+        # offsets per coordinate (contiguous): _map_columns's arithmetic on them is
+        # _map's on (m, 2K, 2) points, without gathering its images and Jacobians into
+        # arrays and taking them apart.
+        h = _entries_repeated(Hl, 2 * K)
+        du_l, dv_l = du[None, :] * shrink[idx, 0:1], dv[None, :] * shrink[idx, 1:2]  # (m, K) cells
+        u_pm, v_pm = np.empty((m, 2 * K)), np.empty((m, 2 * K))  # the pairs' + ends, then - ends
         for it in range(iterations + 1):
             # Both ends of the pairs in one call (the calls' overhead is much of their cost).
-            (p, q), Je = _map_columns(h, np.concatenate([xl[:, 0:1] + du_l, xl[:, 0:1] - du_l], axis=1),
-                                      np.concatenate([xl[:, 1:2] + dv_l, xl[:, 1:2] - dv_l], axis=1))
+            np.add(xl[:, 0:1], du_l, out=u_pm[:, :K])
+            np.subtract(xl[:, 0:1], du_l, out=u_pm[:, K:])
+            np.add(xl[:, 1:2], dv_l, out=v_pm[:, :K])
+            np.subtract(xl[:, 1:2], dv_l, out=v_pm[:, K:])
+            (p, q), Je = _map_columns(h, u_pm, v_pm)
             in_frame = (p >= 0) & (p <= wid - 1) & (q >= 0) & (q <= hgt - 1)  # (m, 2K)
             inside = in_frame[:, :K] & in_frame[:, K:]
             samples_pm = _sample_columns(S, p, q)
@@ -175,12 +183,12 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
                 w = w * np.where(np.abs(u) < 1.0, (1.0 - u**2) ** 2, 0.0)
             Rw = rows * w[..., None]
             A = np.matmul(Rw.transpose(0, 2, 1), rows)  # (m, 6, 6)
-            A += np.eye(6) * (1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] + 1e-30)
+            A += _EYE6 * (1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] + 1e-30)
             Ainv = _inverse(A)
             if it == iterations:
                 break
             step = -np.matmul(Ainv, np.matmul(Rw.transpose(0, 2, 1), e[..., None]))[..., 0]
-            step[inside.mean(axis=1) < 0.15] = 0.0  # too little of the window in the image
+            step[np.count_nonzero(inside, axis=1) / K < 0.15] = 0.0  # too little of the window in the image
             # Half turns about the corner also map cell centres and edge midpoints onto
             # themselves; a step longer than a tenth of a cell would head there.
             norm = np.linalg.norm(step[:, :2], axis=1)
@@ -205,7 +213,7 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         out.contrast[idx] = np.sqrt(var)
         out.snr[idx] = np.sqrt(var) / max(feat.noise(int(l)), 1e-6)
         out.crossing[idx] = ratio / np.maximum(expected_ratio[idx], 1e-3)
-        out.valid[idx] = inside.mean(axis=1)
+        out.valid[idx] = np.count_nonzero(inside, axis=1) / K  # (inside.mean(axis=1), exactly)
         out.ok[idx] = np.isfinite(xl).all(axis=1) & (det > 0) & np.isfinite(cov).all(axis=(1, 2))
     return out
 
@@ -277,6 +285,19 @@ def _symmetric_window(samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     for a in (delta, weight, quadrant):
         a.setflags(write=False)
     return delta, weight, quadrant
+
+
+@functools.lru_cache(maxsize=None)
+def _window_design(samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What _refine's design and window take from _symmetric_window(samples), made once:
+    the nuisance columns (K, 4) of the design (-quadrant, quadrant - 1, -2 delta) and
+    delta's two coordinates (K,) apart, contiguous; read-only."""
+    delta, _, quadrant = _symmetric_window(samples)
+    nuisance = np.column_stack([-quadrant, quadrant - 1.0, -2.0 * delta])
+    du, dv = np.ascontiguousarray(delta[:, 0]), np.ascontiguousarray(delta[:, 1])
+    for a in (nuisance, du, dv):
+        a.setflags(write=False)
+    return nuisance, du, dv
 
 
 def _projected(samples: np.ndarray, project: np.ndarray) -> np.ndarray:
