@@ -7,7 +7,8 @@ than the stated uncertainty says. :func:`check_distortion` fits the corners agai
 one radial term and says whether it explains them. :func:`read_intrinsics` reads a camera's
 calibration from OpenCV, and :func:`radial_intrinsics` makes one of the test's radial term
 (for a camera without a calibration); :meth:`Intrinsics.undistort` makes the photo a
-pinhole's.
+pinhole's, and :func:`moved_corners` moves corners found on one photo to where another
+undistortion shows them.
 """
 
 from __future__ import annotations
