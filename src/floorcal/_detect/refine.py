@@ -120,6 +120,7 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
     reach = np.minimum(max_radius_px, 2.0 * steps.min(axis=1, keepdims=True) * _WINDOW_CELLS)
     shrink = np.minimum(1.0, reach / (_WINDOW_CELLS * steps))  # (n, 2)
     delta, weight, _ = _symmetric_window(samples)
+    nuisance, du, dv = _window_design(samples)
     K = len(delta)
     expected_ratio = _crossing_ratio(J0)
     for l in np.unique(levels):
@@ -134,7 +135,6 @@ def _refine(feat: _Feature, H: np.ndarray, x0: np.ndarray, *,
         Hl = H[idx].copy()
         Hl[:, :2, :] *= scale
         xl = x[idx]
-        nuisance, du, dv = _window_design(samples)
         rows = np.empty((m, K, 6))
         rows[..., 2:] = nuisance
         theta = np.zeros((m, 6))
